@@ -16,14 +16,14 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 
 use sim_eval::data::{DATAROOT_ENV, LoadOptions, load_nuscenes, split_scenes};
-use sim_eval::datatypes::DrivingLog;
-use sim_eval::dynamics::DynamicsKind;
-use sim_eval::encoding::{Encoding, Loss};
-use sim_eval::env::{LoopConfig, Policy, episode_starts, run_episode};
-use sim_eval::model::{OptimConfig, Trainer};
+use sim_eval::data::types::DrivingLog;
+use sim_eval::sim::dynamics::DynamicsKind;
+use sim_eval::planner::encoding::{Encoding, Loss};
+use sim_eval::sim::env::{LoopConfig, Policy, episode_starts, run_episode};
+use sim_eval::learn::model::{OptimConfig, Trainer};
 use sim_eval::planner::{LearnedPlanner, Planner};
-use sim_eval::samples::{N_FEATURES, N_OUT};
-use sim_eval::train::{DataSpec, TrainSpec, train};
+use sim_eval::observation::{N_FEATURES, N_OUT};
+use sim_eval::learn::train::{DataSpec, TrainSpec, train};
 
 const VERSION: &str = "v1.0-mini";
 const HORIZON_S: f64 = 8.0;

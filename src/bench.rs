@@ -34,21 +34,21 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::control::Controller;
-use crate::datatypes::{DrivingLog, Pose2};
-use crate::dynamics::{Actuation, AgentBox, Dynamics, DynamicsKind, make_dynamics};
-use crate::encoding::{Encoding, Loss};
-use crate::env::{
+use crate::sim::control::Controller;
+use crate::data::types::{DrivingLog, Pose2};
+use crate::sim::dynamics::{Actuation, AgentBox, Dynamics, DynamicsKind, make_dynamics};
+use crate::planner::encoding::{Encoding, Loss};
+use crate::sim::env::{
     EpisodeTrace, HISTORY_US, LoopConfig, Policy, SIM_DT, SIM_DT_US, STEPS_PER_REPLAN, agents_at,
     episode_starts, geometric_contacts, history_at, log_command_clamped, log_pose_clamped,
     offroad_at, run_episode,
 };
-use crate::model::{Mlp, ModelConfig, OptimConfig, Trainer, encoding_loss, training_device};
+use crate::learn::model::{Mlp, ModelConfig, OptimConfig, Trainer, encoding_loss, training_device};
 use crate::planner::{LearnedPlanner, Planner};
-use crate::run::{RunContext, SCENARIONET_VERSION, build_planners, run_scenario, source_logs};
-use crate::samples::{DT_WP, DT_WP_US, N_FEATURES, N_HIST, N_OUT, PlannerInput};
-use crate::scenario;
-use crate::train::TrainSpec;
+use crate::eval::run::{RunContext, SCENARIONET_VERSION, build_planners, run_scenario, source_logs};
+use crate::observation::{DT_WP, DT_WP_US, N_FEATURES, N_HIST, N_OUT, PlannerInput};
+use crate::eval::scenario;
+use crate::learn::train::TrainSpec;
 
 /// Report format tag.
 pub const BENCH_FORMAT: &str = "sim-eval-bench-v1";
@@ -1076,7 +1076,7 @@ fn profile_parts(
     cfg: &LoopConfig,
     min_s: f64,
 ) -> Vec<ProfilePart> {
-    let frame = planner.map_or(crate::samples::Frame::Ego, |p| p.frame());
+    let frame = planner.map_or(crate::observation::Frame::Ego, |p| p.frame());
     let replays: Vec<Replay> = episodes
         .iter()
         .zip(traces)

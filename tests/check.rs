@@ -8,13 +8,13 @@
 use std::path::PathBuf;
 
 use serde_json::Value;
-use sim_eval::check::{
+use sim_eval::eval::check::{
     BASELINE_FORMAT, CheckOptions, CheckOutcome, MetricCheck, Status, baseline_path, render_json,
     render_markdown_summary, render_table, run_check,
 };
 use sim_eval::data::DATAROOT_ENV;
-use sim_eval::run::RunContext;
-use sim_eval::scenario;
+use sim_eval::eval::run::RunContext;
+use sim_eval::eval::scenario;
 use tempfile::TempDir;
 
 fn dataroot() -> PathBuf {

@@ -3,8 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use sim_eval::run::{RunContext, run_scenario};
-use sim_eval::scenario;
+use sim_eval::eval::run::{RunContext, run_scenario};
+use sim_eval::eval::scenario;
 
 fn dataroot() -> PathBuf {
     std::env::var_os("NUSCENES_DATAROOT")
@@ -211,7 +211,7 @@ fn perturbed_start_begins_offset_from_the_log() {
         let s = &tr.steps[0];
         let d = (s.sim.pose.x - s.log.x).hypot(s.sim.pose.y - s.log.y);
         assert!((d - 1.0).abs() < 1e-9, "initial offset {d}");
-        let dyaw = sim_eval::datatypes::wrap_angle(s.sim.pose.yaw - s.log.yaw);
+        let dyaw = sim_eval::data::types::wrap_angle(s.sim.pose.yaw - s.log.yaw);
         assert!((dyaw - 5f64.to_radians()).abs() < 1e-9);
     }
 }

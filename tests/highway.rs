@@ -5,12 +5,12 @@
 use std::path::Path;
 use std::process::Command;
 
-use sim_eval::control::ControllerParams;
-use sim_eval::highway::{HighwayConfig, bench_bridge, collect_demos, run_episode};
+use sim_eval::sim::control::ControllerParams;
+use sim_eval::sim::highway::{HighwayConfig, bench_bridge, collect_demos, run_episode};
 use sim_eval::metrics::episode_metrics;
 use sim_eval::planner::{ConstantVelocity, LinearRegression};
-use sim_eval::python::{PythonEnv, resolve_python_env};
-use sim_eval::samples::{Frame, Normalizer, WindowOptions, build_windows};
+use sim_eval::util::python::{PythonEnv, resolve_python_env};
+use sim_eval::observation::{Frame, Normalizer, WindowOptions, build_windows};
 
 /// The embedded interpreter runs one thread at a time anyway (the GIL); holding this lock
 /// keeps the tests from interleaving, so the throughput test measures an idle interpreter.
@@ -311,7 +311,7 @@ fn highway_bridge_throughput_against_pure_python() {
 /// expert's next 3 s of positions relative to it. Tracking it keeps the ego on the expert's
 /// path if signs, scaling, geometry and timing of the loop are right.
 struct ExpertPath {
-    log: sim_eval::datatypes::DrivingLog,
+    log: sim_eval::data::types::DrivingLog,
     pos: std::sync::Mutex<Option<(i64, [f64; 2])>>,
 }
 
@@ -322,7 +322,7 @@ impl sim_eval::planner::Planner for ExpertPath {
     fn frame(&self) -> Frame {
         Frame::Translate
     }
-    fn plan(&self, input: &sim_eval::samples::PlannerInput) -> sim_eval::planner::Plan {
+    fn plan(&self, input: &sim_eval::observation::PlannerInput) -> sim_eval::planner::Plan {
         let (first, last) = self.log.time_span();
         let at = |t: i64| self.log.ego_pose_at(t.clamp(first, last)).unwrap().xy();
         let mut g = self.pos.lock().unwrap();
@@ -382,7 +382,7 @@ fn highway_following_the_expert_path_stays_on_it() {
                 .trace
                 .steps
                 .iter()
-                .map(|s| sim_eval::geometry::to_local(&s.log, s.sim.pose.xy())[1].abs())
+                .map(|s| sim_eval::util::geometry::to_local(&s.log, s.sim.pose.xy())[1].abs())
                 .fold(0.0, f64::max);
             assert!(
                 !m.collision && m.d_mean < 0.5 && m.d_max < 2.0 && lat_max < 1.5,
@@ -418,7 +418,7 @@ impl sim_eval::planner::Planner for Rush {
     fn frame(&self) -> Frame {
         Frame::Ego
     }
-    fn plan(&self, _input: &sim_eval::samples::PlannerInput) -> sim_eval::planner::Plan {
+    fn plan(&self, _input: &sim_eval::observation::PlannerInput) -> sim_eval::planner::Plan {
         std::array::from_fn(|j| [20.0 * (j + 1) as f64, 0.0])
     }
 }

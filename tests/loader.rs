@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use serde_json::{Value, json};
 use sim_eval::data::{DATAROOT_ENV, LoadOptions, load_nuscenes, resolve_dataroot, split_scenes};
-use sim_eval::datatypes::{AgentClass, DrivingLog};
+use sim_eval::data::types::{AgentClass, DrivingLog};
 
 const MINI: &str = "v1.0-mini";
 const CITIES: [&str; 4] = [

@@ -1,4 +1,4 @@
-//! Integration tests of the Rerun recordings (`sim_eval::visualization`).
+//! Integration tests of the Rerun recordings (`sim_eval::output::recording`).
 //!
 //! They drive the real pipeline (expert replay on nuScenes mini `mini_val`, one 4 s episode
 //! per scene) from the data root named by `NUSCENES_DATAROOT`, and panic when it is not set.
@@ -10,8 +10,8 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 use sim_eval::data::DATAROOT_ENV;
-use sim_eval::run::{RunContext, RunOutput, run_scenario};
-use sim_eval::visualization::{
+use sim_eval::eval::run::{RunContext, RunOutput, run_scenario};
+use sim_eval::output::recording::{
     RecordOptions, check_rrd_file, episode_root, expected_entity_paths, record_run,
     selected_episodes,
 };
@@ -49,7 +49,7 @@ fn run() -> &'static RunOutput {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("rec-test.toml");
         std::fs::write(&path, SCENARIO).expect("write the scenario");
-        let sc = sim_eval::scenario::load(path.to_str().expect("UTF-8 temp path"))
+        let sc = sim_eval::eval::scenario::load(path.to_str().expect("UTF-8 temp path"))
             .expect("load the scenario");
         let ctx = RunContext {
             dataroot: dataroot(),

@@ -19,8 +19,8 @@ use sim_eval::data::scenarionet::{
     SCENARIONET_ENV, ScenarioNetLog, load_scenarionet, load_scenarionet_detailed,
 };
 use sim_eval::data::{DATAROOT_ENV, LoadOptions, load_nuscenes};
-use sim_eval::datatypes::{DrivingLog, EGO_LENGTH, EGO_WIDTH, Pose2, wrap_angle};
-use sim_eval::python::{PythonEnv, resolve_python_env};
+use sim_eval::data::types::{DrivingLog, EGO_LENGTH, EGO_WIDTH, Pose2, wrap_angle};
+use sim_eval::util::python::{PythonEnv, resolve_python_env};
 
 const CHILD_ENV: &str = "SIM_EVAL_SCENARIONET_TEST_CHILD";
 

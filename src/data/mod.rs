@@ -7,6 +7,7 @@
 pub mod nuscenes;
 pub mod scenarionet;
 pub mod splits;
+pub mod types;
 
 pub use nuscenes::{EGO_CHANNEL, LoadOptions, load_nuscenes};
 pub use splits::split_scenes;

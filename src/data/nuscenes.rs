@@ -24,7 +24,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use serde::Deserialize;
 use serde::de::{Deserializer as _, Error as _, SeqAccess, Visitor};
 
-use crate::datatypes::{
+use crate::data::types::{
     AgentClass, AgentPose, AgentTrack, DrivingLog, Pose2, derive_ego_states, quaternion_yaw,
 };
 use crate::map::DrivableArea;

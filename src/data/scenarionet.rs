@@ -4,7 +4,7 @@
 //!
 //! Scenario files are Python pickles of numpy arrays, so they are read by the embedded
 //! interpreter through `python/sim_eval_scenarionet.py`, which returns plain lists and dicts
-//! (it needs numpy in the venv; see [`crate::python`]). Everything else happens here.
+//! (it needs numpy in the venv; see [`crate::util::python`]). Everything else happens here.
 //!
 //! # What a scenario becomes
 //!
@@ -23,7 +23,7 @@
 //!   sample nearest to `k · 0.5 s`, when it is within half a step of it). For nuScenes-derived
 //!   scenarios these are exactly the 2 Hz annotated samples, steps 0, 5, 10, … .
 //! * `agents`: every other track with at least one valid step, poses only at valid steps (an
-//!   invalid step is "absent"; [`crate::datatypes::AgentTrack::pose_at`] interpolates only
+//!   invalid step is "absent"; [`crate::data::types::AgentTrack::pose_at`] interpolates only
 //!   across gaps up to 1.1 s). `category` is the nuScenes category of `metadata.type` when it
 //!   is one (dotted, e.g. `vehicle.car`), classed by [`AgentClass::from_nuscenes_category`];
 //!   otherwise the ScenarioNet `type`, with `VEHICLE`, `PEDESTRIAN` and `CYCLIST` mapped to
@@ -37,7 +37,7 @@
 //! ScenarioNet's nuScenes conversion swaps the ego's `length` and `width`; an ego whose length
 //! is smaller than its width is swapped back, with one warning per file on stderr. The fixed
 //! size is in [`ScenarioNetLog::ego_size`] (the simulator uses
-//! [`crate::datatypes::EGO_LENGTH`] / [`crate::datatypes::EGO_WIDTH`]).
+//! [`crate::data::types::EGO_LENGTH`] / [`crate::data::types::EGO_WIDTH`]).
 //!
 //! # Input
 //!
@@ -54,9 +54,9 @@ use std::sync::Arc;
 use anyhow::{Context, Result, anyhow, bail};
 use pyo3::prelude::*;
 
-use crate::datatypes::{AgentClass, AgentPose, AgentTrack, DrivingLog, Pose2, derive_ego_states};
-use crate::lanes::{Lane, LaneMap, RoadLine};
-use crate::python::{PythonEnv, import};
+use crate::data::types::{AgentClass, AgentPose, AgentTrack, DrivingLog, Pose2, derive_ego_states};
+use crate::map::lanes::{Lane, LaneMap, RoadLine};
+use crate::util::python::{PythonEnv, import};
 
 /// Environment variable the tests (and, if wired, the CLI) read for the ScenarioNet folder.
 pub const SCENARIONET_ENV: &str = "SCENARIONET_PATH";

@@ -21,10 +21,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::datatypes::wrap_angle;
-use crate::env::{EpisodeTrace, SIM_DT};
-use crate::geometry::{arc_length, project_on_polyline};
-use crate::stats::{Summary, summarize};
+use crate::data::types::wrap_angle;
+use crate::sim::env::{EpisodeTrace, SIM_DT};
+use crate::util::geometry::{arc_length, project_on_polyline};
+use crate::util::stats::{Summary, summarize};
 
 /// d(τ) above this counts as divergence, metres.
 pub const DIVERGENCE_M: f64 = 2.0;

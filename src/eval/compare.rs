@@ -12,13 +12,13 @@ use std::fmt::Write as _;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use crate::datatypes::{DrivingLog, NUSCENES_ATTRIBUTION};
-use crate::encoding::{Encoding, Loss};
-use crate::openloop::{OpenLoopMetrics, WindowScore, aggregate, evaluate, window_metric};
+use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
+use crate::planner::encoding::{Encoding, Loss};
+use crate::learn::openloop::{OpenLoopMetrics, WindowScore, aggregate, evaluate, window_metric};
 use crate::planner::{ConstantVelocity, LinearRegression};
-use crate::samples::{WindowOptions, build_windows};
-use crate::stats::{bootstrap_mean_ci, mean, std};
-use crate::train::{DataSpec, TrainSpec, train, training_windows};
+use crate::observation::{WindowOptions, build_windows};
+use crate::util::stats::{bootstrap_mean_ci, mean, std};
+use crate::learn::train::{DataSpec, TrainSpec, train, training_windows};
 
 /// Scene folds for cross-validation: scene names sorted, shuffled with a fixed seed, dealt
 /// round-robin into `k` folds. Fixed across training seeds, so comparisons stay paired.

@@ -1,7 +1,7 @@
 //! The highway-env backend: closed-loop episodes in highway-env (through the pyo3 bridge
 //! `python/sim_eval_highway.py`), scored by the same [`metrics::episode_metrics`] as the
 //! nuScenes log-replay loop, and IDM/MOBIL expert demonstrations as [`DrivingLog`]s that
-//! [`crate::train::train`] takes unchanged.
+//! [`crate::learn::train::train`] takes unchanged.
 //!
 //! # One episode ([`run_episode`])
 //!
@@ -77,7 +77,7 @@
 //! [`normalized_to_action`] are that map and its inverse, with the same clipping.
 //!
 //! [`metrics::episode_metrics`]: crate::metrics::episode_metrics
-//! [`Limits`]: crate::dynamics::Limits
+//! [`Limits`]: crate::sim::dynamics::Limits
 
 use std::f64::consts::FRAC_PI_4;
 use std::time::Instant;
@@ -88,18 +88,18 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyModule};
 use serde::{Deserialize, Serialize};
 
-use crate::control::{Controller, ControllerParams};
-use crate::datatypes::{
+use crate::sim::control::{Controller, ControllerParams};
+use crate::data::types::{
     AgentClass, AgentPose, AgentTrack, DrivingLog, Pose2, derive_ego_states, lerp_pose, wrap_angle,
 };
-use crate::dynamics::{Actuation, DynamicsKind, VehicleState};
-use crate::env::{
+use crate::sim::dynamics::{Actuation, DynamicsKind, VehicleState};
+use crate::sim::env::{
     EpisodeTrace, LoopConfig, Policy, ReplanRecord, SIM_DT_US, StepRecord, open_loop_counterpart,
 };
-use crate::geometry::to_local;
+use crate::util::geometry::to_local;
 use crate::planner::Planner;
-use crate::python::{PythonEnv, import};
-use crate::samples::{Command, DT_WP, DT_WP_US, N_FUT, N_HIST, PlannerInput};
+use crate::util::python::{PythonEnv, import};
+use crate::observation::{Command, DT_WP, DT_WP_US, N_FUT, N_HIST, PlannerInput};
 
 /// The highway-env scenarios this backend accepts.
 pub const ENV_IDS: [&str; 4] = ["highway-fast-v0", "highway-v0", "merge-v0", "roundabout-v0"];
@@ -728,7 +728,7 @@ fn closed_loop(
             let fut = expert_pose_clamped(expert, t + N_FUT as i64 * DT_WP_US);
             let command = Command::from_lateral(to_local(&cur.pose, fut.xy())[1]);
             let past: [[f64; 2]; N_HIST] = std::array::from_fn(|j| {
-                crate::env::history_at(&history, t - (N_HIST - j) as i64 * DT_WP_US)
+                crate::sim::env::history_at(&history, t - (N_HIST - j) as i64 * DT_WP_US)
             });
             let input = PlannerInput::from_world(
                 planner.frame(),
@@ -1167,7 +1167,7 @@ mod tests {
             (v - 20.0).abs() < 1e-9 && a.abs() < 1e-6 && w.abs() < 1e-12,
             "{v} {a} {w}"
         );
-        assert_eq!(crate::env::history_at(&h, -2_000_000), [60.0, 0.0]);
-        assert_eq!(crate::env::history_at(&h, -50_000), [99.0, 0.0]);
+        assert_eq!(crate::sim::env::history_at(&h, -2_000_000), [60.0, 0.0]);
+        assert_eq!(crate::sim::env::history_at(&h, -50_000), [99.0, 0.0]);
     }
 }

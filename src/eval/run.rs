@@ -11,18 +11,18 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use crate::compare::scene_folds;
+use crate::eval::compare::scene_folds;
 use crate::data::{LoadOptions, load_nuscenes, split_scenes};
-use crate::datatypes::{DrivingLog, NUSCENES_ATTRIBUTION};
-use crate::dynamics::{DynamicsKind, Limits};
-use crate::encoding::Encoding;
-use crate::env::{EpisodeTrace, LoopConfig, Policy, episode_starts, run_episode};
-use crate::io::write_json;
+use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
+use crate::sim::dynamics::{DynamicsKind, Limits};
+use crate::planner::encoding::Encoding;
+use crate::sim::env::{EpisodeTrace, LoopConfig, Policy, episode_starts, run_episode};
+use crate::util::io::write_json;
 use crate::metrics::{Aggregate, EpisodeMetrics, aggregate, episode_metrics};
 use crate::planner::{LearnedPlanner, Planner};
-use crate::scenario::{HIGHWAY_ENV, LoadedScenario, hex};
-use crate::stats::bootstrap_mean_ci;
-use crate::train::{DataSpec, TrainSpec, load_planner, train, write_checkpoint_files};
+use crate::eval::scenario::{HIGHWAY_ENV, LoadedScenario, hex};
+use crate::util::stats::bootstrap_mean_ci;
+use crate::learn::train::{DataSpec, TrainSpec, load_planner, train, write_checkpoint_files};
 
 /// Data version recorded for planners trained on ScenarioNet logs.
 pub const SCENARIONET_VERSION: &str = "scenarionet";
@@ -139,7 +139,7 @@ pub fn source_logs(ctx: &RunContext, sc: &LoadedScenario) -> Result<(String, Vec
     if let Some(raw) = &src.scenarionet {
         let path = &expand_env(raw)
             .with_context(|| format!("{}: source.scenarionet", sc.path.display()))?;
-        let env = crate::python::resolve_python_env(None)?;
+        let env = crate::util::python::resolve_python_env(None)?;
         let mut logs = crate::data::scenarionet::load_scenarionet(path, &env)
             .with_context(|| format!("{}: source.scenarionet", sc.path.display()))?;
         if let Some(names) = &src.scenes {
@@ -261,8 +261,8 @@ fn training_logs(
     let p = &s.planner;
     if p.train_source == HIGHWAY_ENV {
         let cfg = s.highway.clone().unwrap_or_default();
-        let env = crate::python::resolve_python_env(None)?;
-        let logs = crate::highway::collect_demos(&env, &cfg, p.demo_episodes, p.demo_seed)?;
+        let env = crate::util::python::resolve_python_env(None)?;
+        let logs = crate::sim::highway::collect_demos(&env, &cfg, p.demo_episodes, p.demo_seed)?;
         let what = format!(
             "{} highway-env {} IDM expert episodes (seeds {}…)",
             p.demo_episodes, cfg.env_id, p.demo_seed
@@ -599,11 +599,11 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
             sc.path.display()
         );
     }
-    let env = crate::python::resolve_python_env(None)?;
+    let env = crate::util::python::resolve_python_env(None)?;
     let names: Vec<String> = cfg
         .seeds
         .iter()
-        .map(|&seed| crate::highway::episode_name(&cfg, seed))
+        .map(|&seed| crate::sim::highway::episode_name(&cfg, seed))
         .collect();
     let groups = build_planner_rows(ctx, sc, &names, &[], HIGHWAY_ENV)?;
     let bar = if ctx.progress {
@@ -633,16 +633,16 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
                 .get(name)
                 .and_then(|p| p.as_ref())
                 .context("highway-env rows need a planner")?;
-            let ep = crate::highway::run_episode(&env, &cfg, seed, planner, &s.controller)?;
+            let ep = crate::sim::highway::run_episode(&env, &cfg, seed, planner, &s.controller)?;
             let mut m = episode_metrics(&ep.trace);
             m.lane_offset_mean = Some(ep.lane_offset_mean);
             m.lane_heading_err_mean = Some(ep.lane_heading_err_mean);
             eps.push(m);
-            let lanes: Vec<crate::lanes::Lane> = ep
+            let lanes: Vec<crate::map::lanes::Lane> = ep
                 .lanes
                 .iter()
                 .enumerate()
-                .map(|(i, c)| crate::lanes::Lane {
+                .map(|(i, c)| crate::map::lanes::Lane {
                     id: i.to_string(),
                     kind: "highway-env lane".into(),
                     centreline: c.clone(),
@@ -650,7 +650,7 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
                 })
                 .collect();
             let mut log = ep.expert_log.clone();
-            log.lanes = Some(std::sync::Arc::new(crate::lanes::LaneMap::from_lanes(
+            log.lanes = Some(std::sync::Arc::new(crate::map::lanes::LaneMap::from_lanes(
                 lanes,
                 Vec::new(),
             )?));

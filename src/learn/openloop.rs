@@ -15,11 +15,11 @@
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
-use crate::datatypes::{DrivingLog, EGO_LENGTH, EGO_WIDTH};
-use crate::encoding::Loss;
-use crate::geometry::Obb;
+use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WIDTH};
+use crate::planner::encoding::Loss;
+use crate::util::geometry::Obb;
 use crate::planner::{Plan, Planner};
-use crate::samples::{Actor, DT_WP_US, N_FUT, Window};
+use crate::observation::{Actor, DT_WP_US, N_FUT, Window};
 
 /// Per-window scores.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

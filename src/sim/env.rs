@@ -21,14 +21,14 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
-use crate::control::{Controller, ControllerParams};
-use crate::datatypes::{DrivingLog, EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, Pose2, wrap_angle};
-use crate::dynamics::{
+use crate::sim::control::{Controller, ControllerParams};
+use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, Pose2, wrap_angle};
+use crate::sim::dynamics::{
     Actuation, AgentBox, Dynamics, DynamicsKind, Limits, VehicleState, make_dynamics,
 };
-use crate::geometry::Obb;
+use crate::util::geometry::Obb;
 use crate::planner::Planner;
-use crate::samples::{Command, DT_WP, DT_WP_US, N_FUT, N_HIST, PlannerInput, log_input};
+use crate::observation::{Command, DT_WP, DT_WP_US, N_FUT, N_HIST, PlannerInput, log_input};
 
 /// Simulation step, microseconds (10 Hz).
 pub const SIM_DT_US: i64 = 100_000;
@@ -165,7 +165,7 @@ pub fn log_pose_clamped(log: &DrivingLog, t: i64) -> Pose2 {
 pub fn log_command_clamped(log: &DrivingLog, t: i64) -> Command {
     let origin = log_pose_clamped(log, t);
     let fut = log_pose_clamped(log, t + N_FUT as i64 * DT_WP_US);
-    Command::from_lateral(crate::geometry::to_local(&origin, fut.xy())[1])
+    Command::from_lateral(crate::util::geometry::to_local(&origin, fut.xy())[1])
 }
 
 /// Steering angle of a kinematic bicycle with this speed and yaw rate.

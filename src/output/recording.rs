@@ -76,13 +76,13 @@ use rerun::{
     Transform3D,
 };
 
-use crate::datatypes::{
+use crate::data::types::{
     DrivingLog, EGO_LENGTH, EGO_WIDTH, NUSCENES_ATTRIBUTION, Pose2, US_PER_S, wrap_angle,
 };
-use crate::env::EpisodeTrace;
-use crate::geometry::Obb;
-use crate::io::{commit_temp, temp_for};
-use crate::run::RunOutput;
+use crate::sim::env::EpisodeTrace;
+use crate::util::geometry::Obb;
+use crate::util::io::{commit_temp, temp_for};
+use crate::eval::run::RunOutput;
 
 /// Expert log (path and box), RGBA: green `#2CA02C`.
 pub const COLOR_EXPERT_LOG: [u8; 4] = [44, 160, 44, 255];
@@ -148,13 +148,13 @@ pub struct RecordOptions {
 impl Default for RecordOptions {
     fn default() -> Self {
         RecordOptions {
-            max_episodes: crate::scenario::RecordSpec::default().max_episodes,
+            max_episodes: crate::eval::scenario::RecordSpec::default().max_episodes,
         }
     }
 }
 
-impl From<&crate::scenario::RecordSpec> for RecordOptions {
-    fn from(spec: &crate::scenario::RecordSpec) -> Self {
+impl From<&crate::eval::scenario::RecordSpec> for RecordOptions {
+    fn from(spec: &crate::eval::scenario::RecordSpec) -> Self {
         RecordOptions {
             max_episodes: spec.max_episodes,
         }
@@ -329,8 +329,8 @@ impl Drop for TempGuard {
 }
 
 /// Record a finished run into an `.rrd` file at `path`, atomically: the recording streams
-/// into [`crate::io::temp_for`]`(path)`, is flushed and finished (footer written), then
-/// renamed onto `path` by [`crate::io::commit_temp`]. On any error nothing is left at `path`
+/// into [`crate::util::io::temp_for`]`(path)`, is flushed and finished (footer written), then
+/// renamed onto `path` by [`crate::util::io::commit_temp`]. On any error nothing is left at `path`
 /// (an older file there is untouched) and the temporary file is removed. Returns the number
 /// of episodes recorded ([`selected_episodes`]).
 pub fn record_run(

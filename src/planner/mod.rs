@@ -2,13 +2,15 @@
 //! positions in the input's frame. The learned MLP, and the two sanity baselines every table
 //! carries: constant velocity and least-squares linear regression on the same features.
 
+pub mod encoding;
+
 use anyhow::{Context, Result, bail};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
-use crate::encoding::Encoding;
-use crate::model::InferenceMlp;
-use crate::samples::{DT_WP, Frame, N_FEATURES, N_FUT, N_OUT, Normalizer, PlannerInput, Window};
+use crate::planner::encoding::Encoding;
+use crate::learn::model::InferenceMlp;
+use crate::observation::{DT_WP, Frame, N_FEATURES, N_FUT, N_OUT, Normalizer, PlannerInput, Window};
 
 /// Six predicted positions in the input's frame.
 pub type Plan = [[f64; 2]; N_FUT];
@@ -176,8 +178,8 @@ impl Planner for LinearRegression {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::datatypes::Pose2;
-    use crate::samples::{Actor, Command, N_HIST};
+    use crate::data::types::Pose2;
+    use crate::observation::{Actor, Command, N_HIST};
 
     #[test]
     fn constant_velocity_goes_straight_in_the_ego_frame() {

@@ -4,7 +4,7 @@
 //! - the mean closed-loop d(t) over episodes (`aggregate.d_curve`), solid, 2 px;
 //! - the mean open-loop d(t) of the same episodes (`aggregate.ol_d_curve`), dashed, same colour;
 //! - when the row has at least two episodes, a translucent band between the 10th and 90th
-//!   percentiles (linear interpolation, [`crate::stats::percentile`]) of the closed-loop
+//!   percentiles (linear interpolation, [`crate::util::stats::percentile`]) of the closed-loop
 //!   `episodes[*].d_at_s` at each second.
 //!
 //! All curves start at d(0) = 0 and are sampled at t = 1, 2, …, H s (`d_at_s[k]` is d(k + 1 s)).
@@ -21,10 +21,10 @@ use anyhow::{Context, Result, anyhow};
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
-use crate::datatypes::NUSCENES_ATTRIBUTION;
-use crate::io::{commit_temp, temp_for};
-use crate::run::RunReport;
-use crate::stats::percentile;
+use crate::data::types::NUSCENES_ATTRIBUTION;
+use crate::util::io::{commit_temp, temp_for};
+use crate::eval::run::RunReport;
+use crate::util::stats::percentile;
 
 /// Image size in pixels.
 pub const PLOT_SIZE: (u32, u32) = (900, 560);
@@ -307,7 +307,7 @@ fn render(report: &RunReport, file: &Path) -> Result<()> {
 mod tests {
     use super::*;
     use crate::metrics::{EpisodeMetrics, aggregate};
-    use crate::run::{PlannerResult, REPORT_FORMAT};
+    use crate::eval::run::{PlannerResult, REPORT_FORMAT};
 
     fn episode(scene: &str, d: Vec<f64>, ol: Vec<f64>) -> EpisodeMetrics {
         let gap: Vec<f64> = d.iter().zip(&ol).map(|(a, b)| a - b).collect();
@@ -353,7 +353,7 @@ mod tests {
         // Sanity: the summaries come from stats::summarize.
         assert_eq!(
             agg.d_mean,
-            crate::stats::summarize(&episodes.iter().map(|e| e.d_mean).collect::<Vec<_>>())
+            crate::util::stats::summarize(&episodes.iter().map(|e| e.d_mean).collect::<Vec<_>>())
         );
         PlannerResult {
             name: name.into(),

@@ -29,12 +29,12 @@
 //!
 //! The output is the *command*; the dynamics backend applies its [`Limits`] to it.
 //!
-//! [`Limits`]: crate::dynamics::Limits
+//! [`Limits`]: crate::sim::dynamics::Limits
 
 use serde::{Deserialize, Serialize};
 
-use crate::datatypes::{EGO_WHEELBASE, Pose2};
-use crate::dynamics::{Actuation, EGO_REAR_AXLE_OFFSET, VehicleState};
+use crate::data::types::{EGO_WHEELBASE, Pose2};
+use crate::sim::dynamics::{Actuation, EGO_REAR_AXLE_OFFSET, VehicleState};
 
 /// Total path length below which a plan is treated as "stop", metres.
 pub const STOP_PATH_LENGTH: f64 = 1e-3;
@@ -320,8 +320,8 @@ fn finite_or_zero(x: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::datatypes::wrap_angle;
-    use crate::dynamics::{Dynamics, KinematicBicycle, Limits};
+    use crate::data::types::wrap_angle;
+    use crate::sim::dynamics::{Dynamics, KinematicBicycle, Limits};
 
     const DT: f64 = 0.1;
     const DT_US: i64 = 100_000;
@@ -428,7 +428,7 @@ mod tests {
 
     #[test]
     fn control_tracks_with_rapier_backend() {
-        use crate::dynamics::RapierDynamics;
+        use crate::sim::dynamics::RapierDynamics;
         // Straight from a 1 m offset, then the 30 m circle, on the physics backend.
         let c = Controller::new(ControllerParams::default());
         let mut dynm = RapierDynamics::new(Limits::default());

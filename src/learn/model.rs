@@ -19,7 +19,7 @@ use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use crate::encoding::{Encoding, Loss};
+use crate::planner::encoding::{Encoding, Loss};
 
 /// Network shape.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]

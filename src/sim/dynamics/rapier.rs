@@ -112,7 +112,7 @@ use super::{
     Actuation, AgentBox, Dynamics, EGO_FRONT_AXLE_OFFSET, EGO_REAR_AXLE_OFFSET, Limits,
     StepOutcome, VehicleState,
 };
-use crate::datatypes::{EGO_LENGTH, EGO_WIDTH, Pose2, lerp_pose, wrap_angle};
+use crate::data::types::{EGO_LENGTH, EGO_WIDTH, Pose2, lerp_pose, wrap_angle};
 
 /// Physical parameters of the rapier backend (all SI units). See the module docs.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -548,14 +548,14 @@ impl Dynamics for RapierDynamics {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dynamics::KinematicBicycle;
+    use crate::sim::dynamics::KinematicBicycle;
 
     fn run_pair(speed: f64, steer: f64, secs: f64, dt: f64) -> (VehicleState, VehicleState) {
         let start = VehicleState {
             pose: Pose2::new(1234.5, -987.6, 0.7),
             speed,
             steer,
-            yaw_rate: speed * steer.tan() / crate::datatypes::EGO_WHEELBASE,
+            yaw_rate: speed * steer.tan() / crate::data::types::EGO_WHEELBASE,
             ..Default::default()
         };
         let mut k = KinematicBicycle::new(Limits::default());
@@ -891,7 +891,7 @@ mod tests {
                 pose: Pose2::new(1234.5, -987.6, 0.7),
                 speed: 5.0,
                 steer: 0.1,
-                yaw_rate: 5.0 * 0.1f64.tan() / crate::datatypes::EGO_WHEELBASE,
+                yaw_rate: 5.0 * 0.1f64.tan() / crate::data::types::EGO_WHEELBASE,
                 ..Default::default()
             };
             let mut k = KinematicBicycle::new(Limits::default());

@@ -6,16 +6,16 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 
-use crate::compare::{CompareOptions, render_markdown, run_compare};
+use crate::eval::compare::{CompareOptions, render_markdown, run_compare};
 use crate::data::{LoadOptions, load_nuscenes, resolve_dataroot, split_scenes};
-use crate::datatypes::DrivingLog;
-use crate::encoding::{Encoding, Loss};
-use crate::io::{write_atomic, write_json};
-use crate::openloop::OpenLoopMetrics;
-use crate::run::{RunContext, render_table, run_scenario, write_report};
-use crate::samples::Frame;
-use crate::scenario;
-use crate::train::{
+use crate::data::types::DrivingLog;
+use crate::planner::encoding::{Encoding, Loss};
+use crate::util::io::{write_atomic, write_json};
+use crate::learn::openloop::OpenLoopMetrics;
+use crate::eval::run::{RunContext, render_table, run_scenario, write_report};
+use crate::observation::Frame;
+use crate::eval::scenario;
+use crate::learn::train::{
     DataSpec, MetricsFile, SplitMetrics, TrainSpec, load_planner, read_config, split_metrics,
     train, write_checkpoint,
 };
@@ -343,7 +343,7 @@ fn default_threads() -> usize {
 /// Run a parsed command line.
 pub fn run(cli: Cli) -> Result<()> {
     if let Some(p) = cli.python_env {
-        crate::python::set_python_env_flag(p);
+        crate::util::python::set_python_env_flag(p);
     }
     match cli.command {
         Command::Train(a) => cmd_train(a),
@@ -397,8 +397,8 @@ fn cmd_train(a: TrainArgs) -> Result<()> {
             if a.episodes == 0 {
                 bail!("--episodes must be at least 1");
             }
-            let env = crate::python::resolve_python_env(None)?;
-            let cfg = crate::highway::HighwayConfig {
+            let env = crate::util::python::resolve_python_env(None)?;
+            let cfg = crate::sim::highway::HighwayConfig {
                 env_id: a.env_id.clone(),
                 ..Default::default()
             };
@@ -409,14 +409,14 @@ fn cmd_train(a: TrainArgs) -> Result<()> {
                 (a.episodes / 4).max(2),
                 cfg.env_id
             );
-            let tr = crate::highway::collect_demos(&env, &cfg, a.episodes, a.seed)?;
-            let va = crate::highway::collect_demos(
+            let tr = crate::sim::highway::collect_demos(&env, &cfg, a.episodes, a.seed)?;
+            let va = crate::sim::highway::collect_demos(
                 &env,
                 &cfg,
                 (a.episodes / 4).max(2),
                 a.seed + 10_000,
             )?;
-            (crate::scenario::HIGHWAY_ENV.to_string(), tr, va)
+            (crate::eval::scenario::HIGHWAY_ENV.to_string(), tr, va)
         }
     };
     let data = DataSpec {
@@ -456,7 +456,7 @@ fn cmd_train(a: TrainArgs) -> Result<()> {
 }
 
 fn data_name(version: &str) -> String {
-    if version == crate::scenario::HIGHWAY_ENV {
+    if version == crate::eval::scenario::HIGHWAY_ENV {
         "highway-env IDM/MOBIL expert episodes".into()
     } else {
         format!("nuScenes {version}")
@@ -631,7 +631,7 @@ fn cmd_run(a: RunArgs) -> Result<()> {
     let json = a.reports.join(format!("{}.json", sc.name));
     let png = a.reports.join(format!("{}.png", sc.name));
     write_report(&json, &out.report)?;
-    crate::plot::plot_drift(&out.report, &png)?;
+    crate::output::plot::plot_drift(&out.report, &png)?;
     print!("{}", render_table(&out.report));
     eprintln!(
         "{} in {elapsed:.2} s; wrote {} and {}",
@@ -652,13 +652,13 @@ fn cmd_run(a: RunArgs) -> Result<()> {
 
 fn record(
     sc: &scenario::LoadedScenario,
-    out: &crate::run::RunOutput,
+    out: &crate::eval::run::RunOutput,
     path: &std::path::Path,
 ) -> Result<()> {
-    let opts = crate::visualization::RecordOptions {
+    let opts = crate::output::recording::RecordOptions {
         max_episodes: sc.scenario.record.max_episodes,
     };
-    let n = crate::visualization::record_run(path, &format!("sim-eval/{}", sc.name), out, &opts)?;
+    let n = crate::output::recording::record_run(path, &format!("sim-eval/{}", sc.name), out, &opts)?;
     let size = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
     eprintln!(
         "recorded {n} episode(s) of {} into {} ({:.2} MB)",
@@ -694,10 +694,10 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
     let report = crate::bench::run_bench(&opts)?;
     print!("{}", crate::bench::render(&report));
     // highway-env through the bridge next to the Rust kinematic backend, in the same run.
-    let highway = match crate::python::resolve_python_env(None) {
+    let highway = match crate::util::python::resolve_python_env(None) {
         Ok(env) => {
-            let cfg = crate::highway::HighwayConfig::default();
-            let b = crate::highway::bench_bridge(&env, &cfg, 0, 400)?;
+            let cfg = crate::sim::highway::HighwayConfig::default();
+            let b = crate::sim::highway::bench_bridge(&env, &cfg, 0, 400)?;
             let rust = match &report.closed_loop {
                 crate::bench::Outcome::Measured(c) => c
                     .backends
@@ -734,21 +734,21 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
 fn cmd_check(a: CheckArgs) -> Result<()> {
     let mut ctx = a.common.context()?;
     ctx.progress = a.format == CheckFormat::Table;
-    let opts = crate::check::CheckOptions {
+    let opts = crate::eval::check::CheckOptions {
         scenarios: a.scenarios.clone(),
         all: a.all,
         update: a.update,
         baselines_dir: a.baselines.clone(),
     };
-    let outcome = crate::check::run_check(&ctx, &opts)?;
+    let outcome = crate::eval::check::run_check(&ctx, &opts)?;
     match a.format {
-        CheckFormat::Table => print!("{}", crate::check::render_table(&outcome)),
-        CheckFormat::Json => println!("{}", crate::check::render_json(&outcome)),
+        CheckFormat::Table => print!("{}", crate::eval::check::render_table(&outcome)),
+        CheckFormat::Json => println!("{}", crate::eval::check::render_json(&outcome)),
     }
     if let Some(path) = &a.summary {
         write_atomic(
             path,
-            crate::check::render_markdown_summary(&outcome).as_bytes(),
+            crate::eval::check::render_markdown_summary(&outcome).as_bytes(),
         )?;
     }
     if outcome.failed {
@@ -757,7 +757,7 @@ fn cmd_check(a: CheckArgs) -> Result<()> {
             outcome
                 .rows
                 .iter()
-                .filter(|r| r.status == crate::check::Status::Fail)
+                .filter(|r| r.status == crate::eval::check::Status::Fail)
                 .count()
         );
     }

@@ -1,11 +1,12 @@
-//! Plain data types shared by every stage of the pipeline
-//! (data → planner → sim → metrics → record/report). Nothing here depends on
-//! any other module of the crate.
+//! Driving logs and the plain data types every later stage reads: ego states, agent tracks,
+//! the log with its road geometry (from `map`). Poses and angles come from `util::geometry`.
 
 use serde::{Deserialize, Serialize};
+
+pub use crate::util::geometry::{Pose2, lerp_pose, wrap_angle};
 use std::sync::Arc;
 
-use crate::lanes::LaneMap;
+use crate::map::lanes::LaneMap;
 use crate::map::DrivableArea;
 
 /// Ego footprint of the nuScenes car (Renault Zoe), metres.
@@ -20,23 +21,6 @@ pub const NUSCENES_ATTRIBUTION: &str = "nuScenes, Motional, CC BY-NC-SA 4.0";
 
 /// Microseconds per second.
 pub const US_PER_S: f64 = 1e6;
-
-/// A planar pose in a world (city map) frame: metres and radians (yaw counter-clockwise from +x).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
-pub struct Pose2 {
-    pub x: f64,
-    pub y: f64,
-    pub yaw: f64,
-}
-
-impl Pose2 {
-    pub fn new(x: f64, y: f64, yaw: f64) -> Self {
-        Self { x, y, yaw }
-    }
-    pub fn xy(&self) -> [f64; 2] {
-        [self.x, self.y]
-    }
-}
 
 /// One ego sample of a log: time and pose, plus finite-difference derivatives over time.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -124,25 +108,6 @@ impl AgentTrack {
         }
         let s = (t_us - a.t_us) as f64 / (b.t_us - a.t_us) as f64;
         Some(lerp_pose(&a.pose, &b.pose, s))
-    }
-}
-
-/// Wrap an angle to (−π, π].
-pub fn wrap_angle(a: f64) -> f64 {
-    let mut r =
-        (a + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
-    if r <= -std::f64::consts::PI {
-        r += 2.0 * std::f64::consts::PI;
-    }
-    r
-}
-
-/// Linear interpolation of poses; yaw along the shortest arc.
-pub fn lerp_pose(a: &Pose2, b: &Pose2, s: f64) -> Pose2 {
-    Pose2 {
-        x: a.x + (b.x - a.x) * s,
-        y: a.y + (b.y - a.y) * s,
-        yaw: wrap_angle(a.yaw + wrap_angle(b.yaw - a.yaw) * s),
     }
 }
 

@@ -5,7 +5,44 @@
 //! measured from the world +x axis (see [`Pose2`]). A *local* (ego) frame has its origin at a
 //! pose, +x pointing forward along the pose's heading and +y to its left. Points are `[x, y]`.
 
-use crate::datatypes::{Pose2, wrap_angle};
+use serde::{Deserialize, Serialize};
+
+/// A planar pose in a world (city map) frame: metres and radians (yaw counter-clockwise from +x).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
+pub struct Pose2 {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+}
+
+impl Pose2 {
+    pub fn new(x: f64, y: f64, yaw: f64) -> Self {
+        Self { x, y, yaw }
+    }
+    pub fn xy(&self) -> [f64; 2] {
+        [self.x, self.y]
+    }
+}
+
+/// Wrap an angle to (−π, π].
+pub fn wrap_angle(a: f64) -> f64 {
+    let mut r =
+        (a + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
+    if r <= -std::f64::consts::PI {
+        r += 2.0 * std::f64::consts::PI;
+    }
+    r
+}
+
+/// Linear interpolation of poses; yaw along the shortest arc.
+pub fn lerp_pose(a: &Pose2, b: &Pose2, s: f64) -> Pose2 {
+    Pose2 {
+        x: a.x + (b.x - a.x) * s,
+        y: a.y + (b.y - a.y) * s,
+        yaw: wrap_angle(a.yaw + wrap_angle(b.yaw - a.yaw) * s),
+    }
+}
+
 
 /// World point → local frame of `origin`: translate by −origin, then rotate by −yaw.
 /// The result has x forward and y to the left of `origin` (metres).

@@ -6,9 +6,9 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 
-use crate::control::ControllerParams;
-use crate::encoding::Encoding;
-use crate::train::TrainSpec;
+use crate::sim::control::ControllerParams;
+use crate::planner::encoding::Encoding;
+use crate::learn::train::TrainSpec;
 
 /// Folder of the shipped scenarios, relative to the working directory.
 pub const SCENARIO_DIR: &str = "scenarios";
@@ -39,7 +39,7 @@ pub struct Scenario {
     pub record: RecordSpec,
     /// highway-env settings (with `dynamics.model = "highway-env"`).
     #[serde(default)]
-    pub highway: Option<crate::highway::HighwayConfig>,
+    pub highway: Option<crate::sim::highway::HighwayConfig>,
 }
 
 fn default_horizon() -> f64 {
@@ -332,7 +332,7 @@ fn validate(s: &Scenario) -> Result<()> {
         }
         s.dynamics
             .model
-            .parse::<crate::dynamics::DynamicsKind>()
+            .parse::<crate::sim::dynamics::DynamicsKind>()
             .map_err(|e| anyhow::anyhow!("{e}, {HIGHWAY_ENV}"))?;
     }
     if !["nuscenes", HIGHWAY_ENV].contains(&s.planner.train_source.as_str()) {

@@ -29,9 +29,9 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::io::write_atomic;
-use crate::run::{RunContext, RunReport, run_scenario};
-use crate::scenario::{self, LoadedScenario, Thresholds};
+use crate::util::io::write_atomic;
+use crate::eval::run::{RunContext, RunReport, run_scenario};
+use crate::eval::scenario::{self, LoadedScenario, Thresholds};
 
 /// Format tag of baseline files.
 pub const BASELINE_FORMAT: &str = "sim-eval-baseline-v1";
@@ -482,7 +482,7 @@ pub fn run_check(ctx: &RunContext, opts: &CheckOptions) -> Result<CheckOutcome> 
 fn compare(t: &Target, b: &Baseline, report: &RunReport, out: &mut CheckOutcome) {
     let name = &t.sc.name;
     let tol = &t.sc.scenario.thresholds;
-    let now: BTreeMap<&str, &crate::run::PlannerResult> = report
+    let now: BTreeMap<&str, &crate::eval::run::PlannerResult> = report
         .planners
         .iter()
         .map(|p| (p.name.as_str(), p))

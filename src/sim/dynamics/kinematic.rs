@@ -29,7 +29,7 @@ use nalgebra::Vector2;
 use super::{
     Actuation, AgentBox, Dynamics, EGO_REAR_AXLE_OFFSET, Limits, StepOutcome, VehicleState,
 };
-use crate::datatypes::{EGO_WHEELBASE, Pose2, wrap_angle};
+use crate::data::types::{EGO_WHEELBASE, Pose2, wrap_angle};
 
 /// `sin(x) / x`, accurate near 0.
 #[inline]

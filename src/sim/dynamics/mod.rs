@@ -28,10 +28,10 @@
 //! * Actuation is held constant over a step (zero-order hold) after the [`Limits`] are
 //!   applied (see [`Limits::apply`]).
 //!
-//! [`wrap_angle`]: crate::datatypes::wrap_angle
-//! [`EGO_LENGTH`]: crate::datatypes::EGO_LENGTH
-//! [`EGO_WIDTH`]: crate::datatypes::EGO_WIDTH
-//! [`EGO_WHEELBASE`]: crate::datatypes::EGO_WHEELBASE
+//! [`wrap_angle`]: crate::data::types::wrap_angle
+//! [`EGO_LENGTH`]: crate::data::types::EGO_LENGTH
+//! [`EGO_WIDTH`]: crate::data::types::EGO_WIDTH
+//! [`EGO_WHEELBASE`]: crate::data::types::EGO_WHEELBASE
 
 pub mod kinematic;
 pub mod rapier;
@@ -41,7 +41,7 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-use crate::datatypes::{EGO_WHEELBASE, Pose2};
+use crate::data::types::{EGO_WHEELBASE, Pose2};
 
 pub use kinematic::KinematicBicycle;
 pub use rapier::{RapierDynamics, RapierParams};
@@ -238,7 +238,7 @@ impl Limits {
             pose: Pose2 {
                 x: f(s.pose.x),
                 y: f(s.pose.y),
-                yaw: crate::datatypes::wrap_angle(f(s.pose.yaw)),
+                yaw: crate::data::types::wrap_angle(f(s.pose.yaw)),
             },
             speed: f(s.speed).max(0.0),
             accel: clamp_f(f(s.accel), -ma, ma),

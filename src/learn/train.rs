@@ -13,13 +13,13 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-use crate::datatypes::{DrivingLog, NUSCENES_ATTRIBUTION};
-use crate::encoding::{Encoding, Loss};
-use crate::io::{write_atomic, write_json};
-use crate::model::{InferenceMlp, ModelConfig, OptimConfig, Trainer, load_checkpoint};
-use crate::openloop::{OpenLoopMetrics, aggregate, evaluate};
+use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
+use crate::planner::encoding::{Encoding, Loss};
+use crate::util::io::{write_atomic, write_json};
+use crate::learn::model::{InferenceMlp, ModelConfig, OptimConfig, Trainer, load_checkpoint};
+use crate::learn::openloop::{OpenLoopMetrics, aggregate, evaluate};
 use crate::planner::{ConstantVelocity, LearnedPlanner, LinearRegression, Planner};
-use crate::samples::{Frame, N_FEATURES, N_OUT, Normalizer, Window, WindowOptions, build_windows};
+use crate::observation::{Frame, N_FEATURES, N_OUT, Normalizer, Window, WindowOptions, build_windows};
 
 /// Everything that decides a training run (besides the data).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -15,8 +15,8 @@
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
-use crate::datatypes::{AgentClass, DrivingLog, Pose2, US_PER_S, wrap_angle};
-use crate::geometry::{to_local, translate_only};
+use crate::data::types::{AgentClass, DrivingLog, Pose2, US_PER_S, wrap_angle};
+use crate::util::geometry::{to_local, translate_only};
 
 /// Past poses in the input.
 pub const N_HIST: usize = 4;
@@ -55,7 +55,7 @@ impl Frame {
     /// A point in this frame around `origin` back to the world.
     pub fn to_world(&self, origin: &Pose2, p: [f64; 2]) -> [f64; 2] {
         match self {
-            Frame::Ego => crate::geometry::to_world(origin, p),
+            Frame::Ego => crate::util::geometry::to_world(origin, p),
             Frame::Translate => [p[0] + origin.x, p[1] + origin.y],
         }
     }
@@ -480,7 +480,7 @@ mod tests {
             name: name.into(),
             token: name.into(),
             location: "test".into(),
-            ego: crate::datatypes::derive_ego_states(&samples),
+            ego: crate::data::types::derive_ego_states(&samples),
             keyframes: (0..n).step_by(5).collect(),
             agents: Vec::new(),
             map: None,

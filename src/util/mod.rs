@@ -1,0 +1,8 @@
+//! Infrastructure below every pipeline stage: atomic file output, statistics, planar
+//! geometry, and the embedded CPython that both the ScenarioNet importer (data) and the
+//! highway-env bridge (sim) use. Nothing here imports another module of the crate.
+
+pub mod geometry;
+pub mod io;
+pub mod python;
+pub mod stats;
