@@ -1,6 +1,5 @@
 //! sim-eval: a closed-loop evaluator for learned driving planners.
 
-pub mod bench;
 pub mod cli;
 pub mod data;
 pub mod eval;

@@ -154,7 +154,7 @@ fn highway_collect_demos_gives_plausible_logs_that_train() {
     // drives a closed-loop episode.
     let windows = build_windows(&logs, &WindowOptions::default()).unwrap();
     assert!(windows.len() >= 3 * 10, "{} windows", windows.len());
-    let feats: Vec<_> = windows.iter().map(|w| w.input.features()).collect();
+    let feats: Vec<_> = windows.iter().map(|w| w.input().features()).collect();
     let lr = LinearRegression::fit(&windows, &Normalizer::fit(&feats)).unwrap();
     let ep = run_episode(&env, &cfg, 3, &lr, &ControllerParams::default()).unwrap();
     let m = episode_metrics(&ep.trace);
@@ -322,7 +322,8 @@ impl sim_eval::planner::Planner for ExpertPath {
     fn frame(&self) -> Frame {
         Frame::Translate
     }
-    fn plan(&self, input: &sim_eval::observation::PlannerInput) -> sim_eval::planner::Plan {
+    fn plan(&self, obs: &sim_eval::observation::Observation) -> sim_eval::planner::Plan {
+        let input = &obs.input;
         let (first, last) = self.log.time_span();
         let at = |t: i64| self.log.ego_pose_at(t.clamp(first, last)).unwrap().xy();
         let mut g = self.pos.lock().unwrap();
@@ -418,7 +419,7 @@ impl sim_eval::planner::Planner for Rush {
     fn frame(&self) -> Frame {
         Frame::Ego
     }
-    fn plan(&self, _input: &sim_eval::observation::PlannerInput) -> sim_eval::planner::Plan {
+    fn plan(&self, _obs: &sim_eval::observation::Observation) -> sim_eval::planner::Plan {
         std::array::from_fn(|j| [20.0 * (j + 1) as f64, 0.0])
     }
 }

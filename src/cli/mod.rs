@@ -685,52 +685,8 @@ fn cmd_record_artifacts(a: RecordArtifactsArgs) -> Result<()> {
 }
 
 fn cmd_bench(a: BenchArgs) -> Result<()> {
-    let opts = crate::bench::BenchOptions {
-        dataroot: resolve_dataroot(a.dataroot.as_deref()).ok(),
-        cache_dir: a.cache_dir.clone(),
-        torch_python: a.torch_python.clone(),
-        ..Default::default()
-    };
-    let report = crate::bench::run_bench(&opts)?;
-    print!("{}", crate::bench::render(&report));
-    // highway-env through the bridge next to the Rust kinematic backend, in the same run.
-    let highway = match crate::util::python::resolve_python_env(None) {
-        Ok(env) => {
-            let cfg = crate::sim::highway::HighwayConfig::default();
-            let b = crate::sim::highway::bench_bridge(&env, &cfg, 0, 400)?;
-            let rust = match &report.closed_loop {
-                crate::bench::Outcome::Measured(c) => c
-                    .backends
-                    .iter()
-                    .find(|x| x.dynamics == "kinematic")
-                    .map(|x| x.steps_per_s),
-                _ => None,
-            };
-            println!(
-                "\nhighway-env {} ({} Hz): {:.0} sim frames/s through the bridge, {:.0} from pure Python (bridge overhead {:+.1}%)",
-                b.env_id,
-                cfg.simulation_frequency,
-                b.bridge_frames_per_s,
-                b.python_frames_per_s,
-                100.0 * (b.python_frames_per_s / b.bridge_frames_per_s - 1.0)
-            );
-            if let Some(r) = rust {
-                println!(
-                    "Rust kinematic closed loop: {r:.0} sim steps/s = {:.0}× highway-env's frames through the bridge",
-                    r / b.bridge_frames_per_s
-                );
-            }
-            serde_json::to_value(&b)?
-        }
-        Err(e) => serde_json::Value::String(format!("not available: {e:#}")),
-    };
-    let mut json = serde_json::to_value(&report)?;
-    json["highway_bridge"] = highway;
-    write_json(&a.out, &json)?;
-    eprintln!("wrote {}", a.out.display());
-    Ok(())
+    bail!("TEMP {:?}", a.out);
 }
-
 fn cmd_check(a: CheckArgs) -> Result<()> {
     let mut ctx = a.common.context()?;
     ctx.progress = a.format == CheckFormat::Table;

@@ -170,6 +170,13 @@ impl DrivingLog {
         })
     }
 
+    /// Ego pose at `t_us` with `t_us` clamped to the log's span (the first or last pose
+    /// outside it; the default pose for a log without ego samples).
+    pub fn pose_clamped(&self, t_us: i64) -> Pose2 {
+        let (first, last) = self.time_span();
+        self.ego_pose_at(t_us.clamp(first, last)).unwrap_or_default()
+    }
+
     /// Time of the first and last ego sample, µs.
     pub fn time_span(&self) -> (i64, i64) {
         (

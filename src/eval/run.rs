@@ -16,10 +16,12 @@ use crate::data::{LoadOptions, load_nuscenes, split_scenes};
 use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
 use crate::sim::dynamics::{DynamicsKind, Limits};
 use crate::planner::encoding::Encoding;
-use crate::sim::env::{EpisodeTrace, LoopConfig, Policy, episode_starts, run_episode};
+use crate::sim::log_replay::{LoopConfig, drive_log, episode_starts};
+use crate::sim::rollout::NoiseConfig;
+use crate::sim::trace::EpisodeTrace;
 use crate::util::io::write_json;
 use crate::metrics::{Aggregate, EpisodeMetrics, aggregate, episode_metrics};
-use crate::planner::{LearnedPlanner, Planner};
+use crate::planner::{LearnedPlanner, LogExpert};
 use crate::eval::scenario::{HIGHWAY_ENV, LoadedScenario, hex};
 use crate::util::stats::bootstrap_mean_ci;
 use crate::learn::train::{DataSpec, TrainSpec, load_planner, train, write_checkpoint_files};
@@ -489,9 +491,11 @@ pub fn run_scenario(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> 
         lateral_m: q.lateral_m,
         heading_rad: q.heading_deg.to_radians(),
         speed_scale: q.speed_scale,
-        accel_noise_std: q.accel_noise_std,
-        steer_noise_std: q.steer_noise_std,
-        noise_seed: q.seed,
+        noise: NoiseConfig {
+            accel_std: q.accel_noise_std,
+            steer_std: q.steer_noise_std,
+            seed: q.seed,
+        },
         open_loop: true,
     };
     let total = (episodes.len() * groups.len()) as u64;
@@ -526,10 +530,8 @@ pub fn run_scenario(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> 
                     let (li, t0) = episodes[e];
                     let log = &logs[li];
                     let r = match groups[g].by_scene.get(&log.name) {
-                        Some(Some(p)) => {
-                            run_episode(log, t0, &Policy::Planner(p as &dyn Planner), &cfg)
-                        }
-                        Some(None) => run_episode(log, t0, &Policy::Expert, &cfg),
+                        Some(Some(p)) => drive_log(log, t0, p, &cfg),
+                        Some(None) => drive_log(log, t0, &LogExpert { log }, &cfg),
                         None => Err(anyhow::anyhow!("no planner for scene {}", log.name)),
                     };
                     results

@@ -20,6 +20,7 @@ use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::planner::encoding::{Encoding, Loss};
+use crate::planner::{DenseLayer, InferenceMlp};
 
 /// Network shape.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
@@ -260,52 +261,6 @@ impl Trainer {
         self.model
             .as_ref()
             .expect("trainer holds its model between steps")
-    }
-}
-
-/// One dense layer, weight row-major `[n_in][n_out]`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct DenseLayer {
-    pub n_in: usize,
-    pub n_out: usize,
-    pub weight: Vec<f32>,
-    pub bias: Vec<f32>,
-}
-
-/// The trained MLP as plain arrays: ReLU after every layer but the last.
-#[derive(Clone, Debug, PartialEq)]
-pub struct InferenceMlp {
-    pub layers: Vec<DenseLayer>,
-}
-
-impl InferenceMlp {
-    pub fn n_in(&self) -> usize {
-        self.layers.first().map_or(0, |l| l.n_in)
-    }
-    pub fn n_out(&self) -> usize {
-        self.layers.last().map_or(0, |l| l.n_out)
-    }
-
-    /// Forward one input vector.
-    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
-        let mut h = x.to_vec();
-        let last = self.layers.len().saturating_sub(1);
-        for (k, l) in self.layers.iter().enumerate() {
-            let mut out = l.bias.clone();
-            for (i, &xi) in h.iter().enumerate() {
-                let row = &l.weight[i * l.n_out..(i + 1) * l.n_out];
-                for (o, w) in out.iter_mut().zip(row) {
-                    *o += xi * w;
-                }
-            }
-            if k != last {
-                for o in out.iter_mut() {
-                    *o = o.max(0.0);
-                }
-            }
-            h = out;
-        }
-        h
     }
 }
 

@@ -119,12 +119,12 @@ pub fn score_window(w: &Window, plan: &Plan, log: Option<&DrivingLog>) -> Window
         let world = |p: [f64; 2]| w.to_world(p);
         let pred: Vec<[f64; 2]> = plan.iter().map(|p| world(*p)).collect();
         let truth: Vec<[f64; 2]> = w.future.iter().map(|p| world(*p)).collect();
-        let o = w.origin.xy();
-        let pred_yaw = headings_along(o, w.origin.yaw, &pred);
+        let o = w.obs.origin.xy();
+        let pred_yaw = headings_along(o, w.obs.origin.yaw, &pred);
         for k in 0..N_FUT {
-            let t = w.t0_us + (k as i64 + 1) * DT_WP_US;
+            let t = w.t0_us() + (k as i64 + 1) * DT_WP_US;
             let agents = agent_boxes_at(log, t);
-            let expert_yaw = log.ego_pose_at(t).map_or(w.origin.yaw, |p| p.yaw);
+            let expert_yaw = log.ego_pose_at(t).map_or(w.obs.origin.yaw, |p| p.yaw);
             let expert = Obb {
                 center: truth[k],
                 yaw: expert_yaw,
@@ -145,7 +145,7 @@ pub fn score_window(w: &Window, plan: &Plan, log: Option<&DrivingLog>) -> Window
     }
     WindowScore {
         scene: w.scene.clone(),
-        t0_us: w.t0_us,
+        t0_us: w.t0_us(),
         loss_l1: Loss::L1.on_positions(plan, &w.future),
         loss_l2: Loss::L2.on_positions(plan, &w.future),
         ade: err.iter().sum::<f64>() / N_FUT as f64,
@@ -167,7 +167,7 @@ pub fn evaluate(
         .map(|w| {
             score_window(
                 w,
-                &planner.plan(&w.input),
+                &planner.plan(&w.obs),
                 by_name.get(w.scene.as_str()).copied(),
             )
         })

@@ -16,7 +16,8 @@ use std::path::Path;
 use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
 use crate::planner::encoding::{Encoding, Loss};
 use crate::util::io::{write_atomic, write_json};
-use crate::learn::model::{InferenceMlp, ModelConfig, OptimConfig, Trainer, load_checkpoint};
+use crate::learn::model::{ModelConfig, OptimConfig, Trainer, load_checkpoint};
+use crate::planner::InferenceMlp;
 use crate::learn::openloop::{OpenLoopMetrics, aggregate, evaluate};
 use crate::planner::{ConstantVelocity, LearnedPlanner, LinearRegression, Planner};
 use crate::observation::{Frame, N_FEATURES, N_OUT, Normalizer, Window, WindowOptions, build_windows};
@@ -167,7 +168,7 @@ fn flatten(windows: &[Window], idx: &[usize], norm: &Normalizer) -> (Vec<f32>, V
     let mut x = Vec::with_capacity(idx.len() * N_FEATURES);
     let mut y = Vec::with_capacity(idx.len() * N_OUT);
     for &i in idx {
-        x.extend_from_slice(&norm.apply(&windows[i].input.features()));
+        x.extend_from_slice(&norm.apply(&windows[i].input().features()));
         y.extend(
             windows[i]
                 .future
@@ -203,7 +204,7 @@ pub fn training_windows(
         let mirrored: Vec<Window> = windows.iter().map(Window::mirror).collect();
         windows.extend(mirrored);
     }
-    let feats: Vec<_> = windows.iter().map(|w| w.input.features()).collect();
+    let feats: Vec<_> = windows.iter().map(|w| w.input().features()).collect();
     Ok((windows, Normalizer::fit(&feats)))
 }
 

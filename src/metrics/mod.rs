@@ -22,7 +22,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::data::types::wrap_angle;
-use crate::sim::env::{EpisodeTrace, SIM_DT};
+use crate::sim::trace::{EpisodeTrace, SIM_DT};
 use crate::util::geometry::{arc_length, project_on_polyline};
 use crate::util::stats::{Summary, summarize};
 

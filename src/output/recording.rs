@@ -79,7 +79,7 @@ use rerun::{
 use crate::data::types::{
     DrivingLog, EGO_LENGTH, EGO_WIDTH, NUSCENES_ATTRIBUTION, Pose2, US_PER_S, wrap_angle,
 };
-use crate::sim::env::EpisodeTrace;
+use crate::sim::trace::EpisodeTrace;
 use crate::util::geometry::Obb;
 use crate::util::io::{commit_temp, temp_for};
 use crate::eval::run::RunOutput;

@@ -1,18 +1,21 @@
-//! Planners ("agents" in Waymax's terms): anything that maps a [`PlannerInput`] to 6 future
-//! positions in the input's frame. The learned MLP, and the two sanity baselines every table
-//! carries: constant velocity and least-squares linear regression on the same features.
+//! Planners ("agents" in Waymax's terms): anything that maps an [`Observation`] to 6 future
+//! positions in the observation's frame — the learned MLP ([`learned`]), the two sanity
+//! baselines every table carries ([`baselines`]: constant velocity and least-squares linear
+//! regression on the same features), and the log expert ([`expert`]) that validates the loop.
+//! The target encodings that turn network outputs into positions are in [`encoding`].
 
+pub mod baselines;
 pub mod encoding;
+pub mod expert;
+pub mod learned;
 
-use anyhow::{Context, Result, bail};
-use nalgebra::DMatrix;
-use serde::{Deserialize, Serialize};
+use crate::observation::{Frame, N_FUT, Observation};
 
-use crate::planner::encoding::Encoding;
-use crate::learn::model::InferenceMlp;
-use crate::observation::{DT_WP, Frame, N_FEATURES, N_FUT, N_OUT, Normalizer, PlannerInput, Window};
+pub use baselines::{ConstantVelocity, LinearRegression, RIDGE};
+pub use expert::LogExpert;
+pub use learned::{DenseLayer, InferenceMlp, LearnedPlanner};
 
-/// Six predicted positions in the input's frame.
+/// Six predicted positions in the observation's frame.
 pub type Plan = [[f64; 2]; N_FUT];
 
 pub trait Planner: Sync {
@@ -20,218 +23,11 @@ pub trait Planner: Sync {
     fn name(&self) -> String;
     /// The frame this planner's inputs and outputs use.
     fn frame(&self) -> Frame;
-    fn plan(&self, input: &PlannerInput) -> Plan;
-}
-
-/// The trained MLP with its normalisation and encoding.
-#[derive(Clone, Debug)]
-pub struct LearnedPlanner {
-    pub label: String,
-    pub encoding: Encoding,
-    pub frame: Frame,
-    pub normalizer: Normalizer,
-    pub mlp: InferenceMlp,
-}
-
-impl LearnedPlanner {
-    pub fn new(
-        label: String,
-        encoding: Encoding,
-        frame: Frame,
-        normalizer: Normalizer,
-        mlp: InferenceMlp,
-    ) -> Result<Self> {
-        normalizer.check()?;
-        if mlp.n_in() != N_FEATURES || mlp.n_out() != N_OUT {
-            bail!(
-                "model maps {} inputs to {} outputs, but this build's inputs have {N_FEATURES} features and {N_OUT} outputs",
-                mlp.n_in(),
-                mlp.n_out()
-            );
-        }
-        Ok(LearnedPlanner {
-            label,
-            encoding,
-            frame,
-            normalizer,
-            mlp,
-        })
-    }
-}
-
-fn to_plan(pts: &[[f64; 2]]) -> Plan {
-    let mut out = [[0.0; 2]; N_FUT];
-    out.copy_from_slice(&pts[..N_FUT]);
-    out
-}
-
-impl Planner for LearnedPlanner {
-    fn name(&self) -> String {
-        self.label.clone()
-    }
-    fn frame(&self) -> Frame {
-        self.frame
-    }
-    fn plan(&self, input: &PlannerInput) -> Plan {
-        let x = self.normalizer.apply(&input.features());
-        let o = self.mlp.forward(&x);
-        let out: Vec<[f64; 2]> = o.chunks(2).map(|c| [c[0] as f64, c[1] as f64]).collect();
-        to_plan(&self.encoding.recover(&out))
-    }
-}
-
-/// Constant velocity: the current speed, straight ahead along the current heading.
-#[derive(Clone, Copy, Debug)]
-pub struct ConstantVelocity {
-    pub frame: Frame,
-}
-
-impl Planner for ConstantVelocity {
-    fn name(&self) -> String {
-        "constant-velocity".into()
-    }
-    fn frame(&self) -> Frame {
-        self.frame
-    }
-    fn plan(&self, input: &PlannerInput) -> Plan {
-        let (c, s) = (input.heading.cos(), input.heading.sin());
-        let v = input.speed.max(0.0);
-        std::array::from_fn(|k| {
-            let d = v * DT_WP * (k + 1) as f64;
-            [d * c, d * s]
-        })
-    }
-}
-
-/// Ridge-stabilised least squares from the normalised features (plus a bias) to positions.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct LinearRegression {
-    pub frame: Frame,
-    pub normalizer: Normalizer,
-    /// Row-major `(N_FEATURES + 1) × N_OUT`, last row the bias.
-    pub weights: Vec<f64>,
-}
-
-/// Ridge term on the normalised features (not on the bias); it only keeps constant
-/// features (an unseen command, the constant heading of the ego frame) from making the
-/// normal equations singular.
-pub const RIDGE: f64 = 1e-6;
-
-impl LinearRegression {
-    pub fn fit(windows: &[Window], normalizer: &Normalizer) -> Result<Self> {
-        let n = windows.len();
-        let d = N_FEATURES + 1;
-        if n == 0 {
-            bail!("linear regression needs at least one window");
-        }
-        let frame = windows[0].frame;
-        let x = DMatrix::from_fn(n, d, |i, j| {
-            if j == N_FEATURES {
-                1.0
-            } else {
-                normalizer.apply(&windows[i].input.features())[j] as f64
-            }
-        });
-        let y = DMatrix::from_fn(n, N_OUT, |i, j| windows[i].future[j / 2][j % 2]);
-        let mut xtx = x.transpose() * &x;
-        for j in 0..N_FEATURES {
-            xtx[(j, j)] += RIDGE * n as f64;
-        }
-        let xty = x.transpose() * y;
-        let w = xtx
-            .cholesky()
-            .context("linear regression: the normal equations are singular")?
-            .solve(&xty);
-        let weights = (0..d)
-            .flat_map(|i| (0..N_OUT).map(move |j| (i, j)))
-            .map(|(i, j)| w[(i, j)])
-            .collect();
-        Ok(LinearRegression {
-            frame,
-            normalizer: normalizer.clone(),
-            weights,
-        })
-    }
-}
-
-impl Planner for LinearRegression {
-    fn name(&self) -> String {
-        "linear-regression".into()
-    }
-    fn frame(&self) -> Frame {
-        self.frame
-    }
-    fn plan(&self, input: &PlannerInput) -> Plan {
-        let x = self.normalizer.apply(&input.features());
-        let mut out = [0.0; N_OUT];
-        for (j, o) in out.iter_mut().enumerate() {
-            let mut acc = self.weights[N_FEATURES * N_OUT + j];
-            for (i, xi) in x.iter().enumerate() {
-                acc += *xi as f64 * self.weights[i * N_OUT + j];
-            }
-            *o = acc;
-        }
-        std::array::from_fn(|k| [out[2 * k], out[2 * k + 1]])
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::data::types::Pose2;
-    use crate::observation::{Actor, Command, N_HIST};
-
-    #[test]
-    fn constant_velocity_goes_straight_in_the_ego_frame() {
-        let input = PlannerInput {
-            past: [[0.0; 2]; N_HIST],
-            speed: 4.0,
-            accel: 0.0,
-            yaw_rate: 0.0,
-            heading: 0.0,
-            command: Command::Forward,
-        };
-        let p = ConstantVelocity { frame: Frame::Ego }.plan(&input);
-        assert_eq!(p[0], [2.0, 0.0]);
-        assert!((p[5][0] - 12.0).abs() < 1e-12 && p[5][1] == 0.0);
-    }
-
-    #[test]
-    fn linear_regression_recovers_a_linear_map() {
-        // future_k = (speed·0.5·(k+1), 0): exactly linear in the speed feature.
-        let windows: Vec<Window> = (0..50)
-            .map(|i| {
-                let v = i as f64 * 0.3;
-                let input = PlannerInput {
-                    past: [[-v * 2.0, 0.0], [-v * 1.5, 0.0], [-v, 0.0], [-v * 0.5, 0.0]],
-                    speed: v,
-                    accel: (i % 3) as f64,
-                    yaw_rate: 0.0,
-                    heading: 0.0,
-                    command: Command::Forward,
-                };
-                Window {
-                    scene: "s".into(),
-                    t0_us: i,
-                    actor: Actor::Ego,
-                    origin: Pose2::default(),
-                    frame: Frame::Ego,
-                    input,
-                    future: std::array::from_fn(|k| [v * 0.5 * (k + 1) as f64, 0.0]),
-                    mirrored: false,
-                }
-            })
-            .collect();
-        let feats: Vec<_> = windows.iter().map(|w| w.input.features()).collect();
-        let norm = Normalizer::fit(&feats);
-        let lr = LinearRegression::fit(&windows, &norm).unwrap();
-        let p = lr.plan(&windows[17].input);
-        for k in 0..N_FUT {
-            assert!(
-                (p[k][0] - windows[17].future[k][0]).abs() < 1e-3,
-                "{:?}",
-                p[k]
-            );
-        }
+    /// Six positions in the observation's frame.
+    fn plan(&self, obs: &Observation) -> Plan;
+    /// The plan in the world frame (the default maps [`Planner::plan`] through the
+    /// observation's frame).
+    fn plan_world(&self, obs: &Observation) -> Vec<[f64; 2]> {
+        self.plan(obs).iter().map(|p| obs.to_world(*p)).collect()
     }
 }

@@ -3,6 +3,7 @@
 //! highway-env bridge (sim) use. Nothing here imports another module of the crate.
 
 pub mod geometry;
+pub mod hash;
 pub mod io;
 pub mod python;
 pub mod stats;

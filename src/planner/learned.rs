@@ -1,0 +1,113 @@
+//! The trained MLP as a planner: normalised features → plain-Rust MLP forward → the
+//! encoding's recovered positions. Inference needs no tensor library; training (burn) is in
+//! `learn`, which writes the weights this module reads.
+
+use anyhow::{Result, bail};
+
+use super::encoding::Encoding;
+use super::{Plan, Planner};
+use crate::observation::{Frame, N_FEATURES, N_FUT, N_OUT, Normalizer, Observation};
+
+/// The trained MLP with its normalisation and encoding.
+#[derive(Clone, Debug)]
+pub struct LearnedPlanner {
+    pub label: String,
+    pub encoding: Encoding,
+    pub frame: Frame,
+    pub normalizer: Normalizer,
+    pub mlp: InferenceMlp,
+}
+
+impl LearnedPlanner {
+    pub fn new(
+        label: String,
+        encoding: Encoding,
+        frame: Frame,
+        normalizer: Normalizer,
+        mlp: InferenceMlp,
+    ) -> Result<Self> {
+        normalizer.check()?;
+        if mlp.n_in() != N_FEATURES || mlp.n_out() != N_OUT {
+            bail!(
+                "model maps {} inputs to {} outputs, but this build's inputs have {N_FEATURES} features and {N_OUT} outputs",
+                mlp.n_in(),
+                mlp.n_out()
+            );
+        }
+        Ok(LearnedPlanner {
+            label,
+            encoding,
+            frame,
+            normalizer,
+            mlp,
+        })
+    }
+}
+
+fn to_plan(pts: &[[f64; 2]]) -> Plan {
+    let mut out = [[0.0; 2]; N_FUT];
+    out.copy_from_slice(&pts[..N_FUT]);
+    out
+}
+
+impl Planner for LearnedPlanner {
+    fn name(&self) -> String {
+        self.label.clone()
+    }
+    fn frame(&self) -> Frame {
+        self.frame
+    }
+    fn plan(&self, obs: &Observation) -> Plan {
+        let x = self.normalizer.apply(&obs.input.features());
+        let o = self.mlp.forward(&x);
+        let out: Vec<[f64; 2]> = o.chunks(2).map(|c| [c[0] as f64, c[1] as f64]).collect();
+        to_plan(&self.encoding.recover(&out))
+    }
+}
+
+/// One dense layer, weight row-major `[n_in][n_out]`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DenseLayer {
+    pub n_in: usize,
+    pub n_out: usize,
+    pub weight: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+/// The trained MLP as plain arrays: ReLU after every layer but the last.
+#[derive(Clone, Debug, PartialEq)]
+pub struct InferenceMlp {
+    pub layers: Vec<DenseLayer>,
+}
+
+impl InferenceMlp {
+    pub fn n_in(&self) -> usize {
+        self.layers.first().map_or(0, |l| l.n_in)
+    }
+    pub fn n_out(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.n_out)
+    }
+
+    /// Forward one input vector.
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        let mut h = x.to_vec();
+        let last = self.layers.len().saturating_sub(1);
+        for (k, l) in self.layers.iter().enumerate() {
+            let mut out = l.bias.clone();
+            for (i, &xi) in h.iter().enumerate() {
+                let row = &l.weight[i * l.n_out..(i + 1) * l.n_out];
+                for (o, w) in out.iter_mut().zip(row) {
+                    *o += xi * w;
+                }
+            }
+            if k != last {
+                for o in out.iter_mut() {
+                    *o = o.max(0.0);
+                }
+            }
+            h = out;
+        }
+        h
+    }
+}
+

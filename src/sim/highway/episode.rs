@@ -1,0 +1,439 @@
+//! One closed-loop highway-env episode: the [`HighwayEnv`] world driven by the rollout, the
+//! IDM expert's run of the same seed as the reference, and the open-loop counterpart in the
+//! Rust kinematic simulator; resampled to a 10 Hz [`EpisodeTrace`].
+
+use anyhow::{Context, Result, bail};
+use pyo3::prelude::*;
+
+use super::bridge::{Bridge, SimFrame, ego_at, frame_at_or_before, ticks};
+use super::demos::{agent_tracks, expert_frames, expert_log};
+use super::{
+    HIGHWAY_WHEELBASE, HighwayConfig, KEYFRAME_US, action_to_normalized, episode_name,
+    highway_controller, normalized_to_action,
+};
+use crate::data::types::{AgentTrack, DrivingLog, Pose2, derive_ego_states, wrap_angle};
+use crate::observation::{Command, DT_WP_US, EgoStatus, N_FUT, N_HIST, PoseHistory, command_towards};
+use crate::planner::Planner;
+use crate::sim::control::{Controller, ControllerParams};
+use crate::sim::dynamics::{Actuation, DynamicsKind, Limits, VehicleState};
+use crate::sim::log_replay::OpenLoopReplay;
+use crate::sim::rollout::{NoProbe, Probe, RolloutOptions, rollout};
+use crate::sim::trace::{EpisodeTrace, ReplanRecord, SIM_DT_US, StepRecord, Trace};
+use crate::sim::world::World;
+use crate::util::python::PythonEnv;
+
+/// One closed-loop highway-env episode.
+#[derive(Clone, Debug)]
+pub struct HighwayEpisode {
+    /// The 10 Hz trace, ready for [`crate::metrics::episode_metrics`].
+    pub trace: EpisodeTrace,
+    /// Mean |lateral offset| of the closed-loop ego from the closest lane centre, over
+    /// every simulation frame (t = 0 included), m.
+    pub lane_offset_mean: f64,
+    /// Mean |ego heading − lane heading| over the same frames, rad.
+    pub lane_heading_err_mean: f64,
+    /// The expert's run of the same seed (what `trace.steps[].log` is).
+    pub expert_log: DrivingLog,
+    /// The other vehicles of the *closed-loop* run at every 10 Hz step (they react to the
+    /// ego, so they differ from `expert_log.agents`). Ids match the expert log's.
+    pub agents: Vec<AgentTrack>,
+    /// Lane centre lines of the road network (for drawing).
+    pub lanes: Vec<Vec<[f64; 2]>>,
+}
+
+/// Past positions by constant-velocity extrapolation backwards from the initial frame, at
+/// times `t < 0` (`dt_us` spacing, covering the planner's 2 s history plus one sample).
+fn synthetic_past(first: &SimFrame, dt_us: i64) -> Vec<(i64, Pose2)> {
+    let n = (N_HIST as i64 * DT_WP_US) / dt_us + 2;
+    let (s, c) = first.pose.yaw.sin_cos();
+    (1..=n)
+        .rev()
+        .map(|k| {
+            let t = -k * dt_us;
+            let d = first.speed * t as f64 * 1e-6;
+            (
+                t,
+                Pose2::new(first.pose.x + d * c, first.pose.y + d * s, first.pose.yaw),
+            )
+        })
+        .collect()
+}
+
+/// Signed speed over a history interval (positive along the later heading).
+fn interval_speed(a: &(i64, Pose2), b: &(i64, Pose2)) -> f64 {
+    let dt = (b.0 - a.0) as f64 * 1e-6;
+    let (dx, dy) = (b.1.x - a.1.x, b.1.y - a.1.y);
+    let d = dx.hypot(dy);
+    let along = dx * b.1.yaw.cos() + dy * b.1.yaw.sin();
+    if along >= 0.0 { d / dt } else { -d / dt }
+}
+
+/// Speed, acceleration and yaw rate at the end of `history` by backward finite differences
+/// over its last frames (at least three samples: the synthetic past guarantees them).
+fn backward_differences(history: &[(i64, Pose2)]) -> (f64, f64, f64) {
+    let n = history.len();
+    let (a, b, c) = (&history[n - 3], &history[n - 2], &history[n - 1]);
+    let v_prev = interval_speed(a, b);
+    let v = interval_speed(b, c);
+    let dt = (c.0 - b.0) as f64 * 1e-6;
+    let dt_mid = (c.0 - a.0) as f64 * 0.5e-6;
+    (v, (v - v_prev) / dt_mid, wrap_angle(c.1.yaw - b.1.yaw) / dt)
+}
+
+/// `log` with the constant-velocity past of its first state prepended (10 Hz, t < 0), so the
+/// open-loop counterpart sees the same history as the closed loop before t = 0.
+fn with_synthetic_past(log: &DrivingLog, first: &SimFrame) -> DrivingLog {
+    let mut samples = synthetic_past(first, SIM_DT_US);
+    samples.extend(log.ego.iter().map(|e| (e.t_us, e.pose)));
+    let ego = derive_ego_states(&samples);
+    let keyframes = (0..ego.len())
+        .filter(|&i| ego[i].t_us.rem_euclid(KEYFRAME_US) == 0)
+        .collect();
+    DrivingLog {
+        ego,
+        keyframes,
+        ..log.clone()
+    }
+}
+
+/// highway-env as a [`World`]: the ego takes `ContinuousAction`s at every simulation frame
+/// (see the module docs of [`super`]); the reference is the IDM expert's run of the same seed.
+pub struct HighwayEnv<'b, 'py> {
+    bridge: &'b Bridge<'py>,
+    cfg: &'b HighwayConfig,
+    expert: &'b DrivingLog,
+    frames: Vec<SimFrame>,
+    /// Actuation applied over the frame that ended at each frame (0 for the first).
+    applied: Vec<Actuation>,
+    history: Vec<(i64, Pose2)>,
+    last_steer: f64,
+    /// The 10 Hz tick at or after the first crash: the episode ends there.
+    crash_end: Option<i64>,
+}
+
+impl<'b, 'py> HighwayEnv<'b, 'py> {
+    /// Reset the environment with `seed` (which must reproduce the expert's start) and start
+    /// the ego with a constant-velocity past.
+    pub fn new(
+        bridge: &'b Bridge<'py>,
+        cfg: &'b HighwayConfig,
+        seed: u64,
+        expert: &'b DrivingLog,
+    ) -> Result<Self> {
+        let first = bridge.reset(seed)?;
+        let e0 = expert.ego.first().map(|e| e.pose).unwrap_or_default();
+        if (first.pose.x - e0.x).abs() > 1e-9
+            || (first.pose.y - e0.y).abs() > 1e-9
+            || (first.pose.yaw - e0.yaw).abs() > 1e-9
+        {
+            bail!(
+                "{}: highway-env is not deterministic: the closed-loop start {:?} differs from the expert's {:?}",
+                expert.name,
+                first.pose,
+                e0
+            );
+        }
+        let mut history = synthetic_past(&first, cfg.frame_time_us(1));
+        history.push((0, first.pose));
+        Ok(HighwayEnv {
+            bridge,
+            cfg,
+            expert,
+            frames: vec![first],
+            applied: vec![Actuation::default()],
+            history,
+            last_steer: 0.0,
+            crash_end: None,
+        })
+    }
+
+    fn current(&self) -> &SimFrame {
+        self.frames.last().expect("at least one frame")
+    }
+}
+
+impl World for HighwayEnv<'_, '_> {
+    fn name(&self) -> &str {
+        &self.expert.name
+    }
+    fn t0(&self) -> i64 {
+        0
+    }
+    fn now(&self) -> i64 {
+        self.current().t_us
+    }
+    fn done(&self) -> bool {
+        self.frames.len() > self.cfg.n_frames() || self.crash_end.is_some_and(|e| self.now() >= e)
+    }
+    fn ego(&self) -> VehicleState {
+        let (_, accel, yaw_rate) = backward_differences(&self.history);
+        let cur = self.current();
+        VehicleState {
+            pose: cur.pose,
+            speed: cur.speed.max(0.0),
+            accel,
+            steer: self.last_steer,
+            yaw_rate,
+        }
+    }
+    fn history(&self) -> &dyn PoseHistory {
+        &self.history
+    }
+    fn status(&self) -> EgoStatus {
+        let (speed, accel, yaw_rate) = backward_differences(&self.history);
+        EgoStatus {
+            speed,
+            accel,
+            yaw_rate,
+        }
+    }
+    /// The lateral offset of the expert pose 3 s later (clamped to the expert log's end) in
+    /// the ego's current frame.
+    fn command(&self) -> Command {
+        let fut = self.expert.pose_clamped(self.now() + N_FUT as i64 * DT_WP_US);
+        command_towards(&self.current().pose, &fut)
+    }
+    fn step(&mut self, cmd: Actuation, _probe: &mut dyn Probe) -> Result<()> {
+        let (an, sn) = action_to_normalized(cmd);
+        let act = normalized_to_action(an, sn);
+        self.last_steer = act.steer;
+        let f = self
+            .bridge
+            .step(an, sn, self.cfg.frame_time_us(self.frames.len()))?;
+        self.history.push((f.t_us, f.pose));
+        if f.crashed && self.crash_end.is_none() {
+            // Stop at the first 10 Hz step at or after the crash.
+            self.crash_end = Some((f.t_us + SIM_DT_US - 1) / SIM_DT_US * SIM_DT_US);
+        }
+        self.applied.push(act);
+        self.frames.push(f);
+        Ok(())
+    }
+    /// The frame's own record (at the simulation rate; [`run_episode`] resamples the frames
+    /// to the 10 Hz trace).
+    fn record(&self) -> StepRecord {
+        let f = self.current();
+        StepRecord {
+            t_us: f.t_us,
+            sim: self.ego(),
+            log: self.expert.pose_clamped(f.t_us),
+            log_speed: 0.0,
+            open_loop: f.pose,
+            applied: *self.applied.last().expect("one per frame"),
+            collision: f.crashed,
+            collided_with: Vec::new(),
+            offroad: Some(!f.on_road),
+        }
+    }
+}
+
+/// What the closed-loop run left: frames, actuations per frame, replans, and the lanes.
+struct ClosedLoop {
+    expert: DrivingLog,
+    frames: Vec<SimFrame>,
+    applied: Vec<Actuation>,
+    trace: Trace,
+    lanes: Vec<Vec<[f64; 2]>>,
+}
+
+/// The expert's run, then the planner's, on one environment of `seed`.
+fn simulate(
+    py_env: &PythonEnv,
+    cfg: &HighwayConfig,
+    seed: u64,
+    planner: &dyn Planner,
+    controller: &Controller,
+) -> Result<ClosedLoop> {
+    let name = episode_name(cfg, seed);
+    Python::attach(|py| -> Result<_> {
+        let bridge = Bridge::make(py, py_env, cfg, seed)?;
+        let ef =
+            expert_frames(&bridge, cfg, seed).with_context(|| format!("{name}: expert run"))?;
+        let expert = expert_log(cfg, seed, &ef);
+        let mut world = HighwayEnv::new(&bridge, cfg, seed, &expert)?;
+        let opts = RolloutOptions {
+            replan_us: 1_000_000 / cfg.policy_frequency as i64,
+            ..RolloutOptions::default()
+        };
+        let trace = rollout(&mut world, planner, controller, &opts, &mut NoProbe)
+            .with_context(|| format!("{name}: closed-loop run"))?;
+        let HighwayEnv {
+            frames, applied, ..
+        } = world;
+        let lanes = bridge.lanes()?;
+        bridge.close();
+        Ok(ClosedLoop {
+            expert,
+            frames,
+            applied,
+            trace,
+            lanes,
+        })
+    })
+}
+
+/// The 10 Hz steps of the closed-loop frames: `sim` interpolated at each tick (acceleration
+/// and yaw rate by finite differences of the ticks), `applied` the action of the frame
+/// interval holding the tick, `offroad` any frame since the previous tick, `collision`
+/// highway-env's `crashed` at the last frame at or before the tick, `log` the expert.
+fn resample(cl: &ClosedLoop, times: &[i64], ol: &Trace) -> Vec<StepRecord> {
+    let (first_t, last_t) = cl.expert.time_span();
+    let samples: Vec<(Pose2, f64)> = times.iter().map(|&t| ego_at(&cl.frames, t)).collect();
+    let mut steps = Vec::with_capacity(times.len());
+    for (j, &t) in times.iter().enumerate() {
+        let (pose, speed) = samples[j];
+        let (accel, yaw_rate) = if j == 0 {
+            (0.0, 0.0)
+        } else {
+            let dt = (t - times[j - 1]) as f64 * 1e-6;
+            (
+                (speed - samples[j - 1].1) / dt,
+                wrap_angle(pose.yaw - samples[j - 1].0.yaw) / dt,
+            )
+        };
+        let k_end = cl
+            .frames
+            .partition_point(|f| f.t_us < t)
+            .min(cl.frames.len() - 1);
+        let applied = if j == 0 {
+            Actuation::default()
+        } else {
+            cl.applied[k_end]
+        };
+        let k_last = frame_at_or_before(&cl.frames, t);
+        let k_from = if j == 0 {
+            0
+        } else {
+            cl.frames.partition_point(|f| f.t_us <= times[j - 1])
+        };
+        let offroad = (k_from..=k_last.max(k_from)).any(|k| !cl.frames[k].on_road);
+        let collision = cl.frames[k_last].crashed;
+        let log_state = cl.expert.ego_state_at(t.clamp(first_t, last_t));
+        steps.push(StepRecord {
+            t_us: t,
+            sim: VehicleState {
+                pose,
+                speed,
+                accel,
+                steer: applied.steer,
+                yaw_rate,
+            },
+            log: log_state.map_or_else(|| cl.expert.pose_clamped(t), |s| s.pose),
+            log_speed: log_state.map_or(0.0, |s| s.speed),
+            open_loop: ol.steps.get(j).map_or(pose, |s| s.sim.pose),
+            applied,
+            collision,
+            collided_with: if collision {
+                crash_partner(&cl.frames[k_last], &cl.expert.agents)
+            } else {
+                Vec::new()
+            },
+            offroad: Some(offroad),
+        });
+    }
+    steps
+}
+
+/// Run one closed-loop highway-env episode (see the module docs of [`super`]): the IDM expert
+/// and the planner on the same seed, scored against each other.
+pub fn run_episode(
+    py_env: &PythonEnv,
+    cfg: &HighwayConfig,
+    seed: u64,
+    planner: &dyn Planner,
+    controller: &ControllerParams,
+) -> Result<HighwayEpisode> {
+    cfg.validate()?;
+    let name = episode_name(cfg, seed);
+    let cl = simulate(py_env, cfg, seed, planner, &highway_controller(*controller))?;
+    let times = ticks(&cl.frames);
+    let n_steps = times.len() - 1;
+    // highway-env cannot be reset to the expert's state: the counterpart runs in the Rust
+    // kinematic simulator on the expert log, with the same constant-velocity past.
+    let ol_log = with_synthetic_past(&cl.expert, &cl.frames[0]);
+    let mut ol_world =
+        OpenLoopReplay::new(&ol_log, 0, n_steps, DynamicsKind::Kinematic, Limits::default())?;
+    let ol = rollout(
+        &mut ol_world,
+        planner,
+        &Controller::new(*controller),
+        &RolloutOptions::default(),
+        &mut NoProbe,
+    )
+    .with_context(|| format!("{name}: open-loop counterpart"))?;
+    let steps = resample(&cl, &times, &ol);
+    let replans = cl
+        .trace
+        .replans
+        .iter()
+        .map(|r| ReplanRecord {
+            open_loop: ol
+                .replans
+                .get((r.t_us / DT_WP_US) as usize)
+                .map(|o| o.closed_loop.clone())
+                .unwrap_or_default(),
+            ..r.clone()
+        })
+        .collect();
+    let nf = cl.frames.len() as f64;
+    let lane_offset_mean = cl.frames.iter().map(|f| f.lane_offset.abs()).sum::<f64>() / nf;
+    let lane_heading_err_mean = cl
+        .frames
+        .iter()
+        .map(|f| wrap_angle(f.pose.yaw - f.lane_heading).abs())
+        .sum::<f64>()
+        / nf;
+    Ok(HighwayEpisode {
+        trace: EpisodeTrace {
+            scene: name,
+            t0_us: 0,
+            steps,
+            replans,
+        },
+        lane_offset_mean,
+        lane_heading_err_mean,
+        agents: agent_tracks(&cl.frames, &times),
+        expert_log: cl.expert,
+        lanes: cl.lanes,
+    })
+}
+
+/// Index into `agents` of the vehicle nearest to the ego at `frame` (within touching range).
+fn crash_partner(frame: &SimFrame, agents: &[AgentTrack]) -> Vec<usize> {
+    let ego_r = 0.5 * HIGHWAY_WHEELBASE.hypot(2.0);
+    let nearest = frame
+        .neighbours
+        .iter()
+        .map(|n| (n, (n.pose.x - frame.pose.x).hypot(n.pose.y - frame.pose.y)))
+        .filter(|(n, d)| *d <= ego_r + 0.5 * n.length.hypot(n.width) + 1.0)
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    nearest
+        .and_then(|(n, _)| {
+            agents
+                .iter()
+                .position(|a| a.id == format!("vehicle-{}", n.id))
+        })
+        .into_iter()
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+
+    #[test]
+    fn highway_history_differences_and_synthetic_past() {
+        let f0 = crate::sim::highway::bridge::test_frame(0, 100.0, false);
+        let mut h = synthetic_past(&f0, SIM_DT_US);
+        assert!(h.first().unwrap().0 <= -(N_HIST as i64) * DT_WP_US);
+        h.push((0, f0.pose));
+        let (v, a, w) = backward_differences(&h);
+        assert!(
+            (v - 20.0).abs() < 1e-9 && a.abs() < 1e-6 && w.abs() < 1e-12,
+            "{v} {a} {w}"
+        );
+        assert_eq!(crate::observation::history_at(&h, -2_000_000), [60.0, 0.0]);
+        assert_eq!(crate::observation::history_at(&h, -50_000), [99.0, 0.0]);
+    }
+}

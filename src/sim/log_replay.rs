@@ -1,0 +1,501 @@
+//! The log-replay worlds (10 Hz simulation, replanning at 2 Hz):
+//!
+//! - [`LogReplay`], the closed loop. The ego starts from the log at t0: its pose (plus the
+//!   scenario's perturbation) and speed; its history at t0 is the log's own past. Each step
+//!   the dynamics backend ([`Dynamics`]: kinematic bicycle or rapier2d) advances it under the
+//!   controller's actuation, while the log agents are replayed non-reactively, interpolated
+//!   between their 2 Hz annotations.
+//! - [`OpenLoopReplay`], the **open-loop counterpart**: the same controller and dynamics, but
+//!   at every replan its ego is reset to the log's state and the planner sees the log's
+//!   history. Its drift never compounds; the difference between the two is the
+//!   compounding-error gap.
+//!
+//! [`drive_log`] runs both through the one [`rollout`] and merges them into an
+//! [`EpisodeTrace`].
+
+use anyhow::{Result, bail};
+
+use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, Pose2, wrap_angle};
+use crate::observation::{
+    Command, DT_WP_US, EgoStatus, N_HIST, PoseHistory, log_command, log_command_clamped,
+};
+use crate::planner::Planner;
+use crate::sim::control::{Controller, ControllerParams};
+use crate::sim::dynamics::{
+    Actuation, AgentBox, Dynamics, DynamicsKind, Limits, VehicleState, make_dynamics,
+};
+use crate::sim::rollout::{NoProbe, NoiseConfig, Probe, RolloutOptions, Stage, rollout, timed};
+use crate::sim::trace::{EpisodeTrace, HISTORY_US, SIM_DT, SIM_DT_US, StepRecord};
+use crate::sim::world::World;
+use crate::util::geometry::Obb;
+
+/// Off-road tolerance: a box corner further than this outside the drivable area (nuPlan).
+pub const OFFROAD_TOLERANCE_M: f64 = 0.3;
+/// Timestamp jitter allowed at a log's ends when choosing starts, µs.
+pub const START_JITTER_US: i64 = 1000;
+
+/// Closed-loop settings of one scenario.
+#[derive(Clone, Debug)]
+pub struct LoopConfig {
+    pub horizon_s: f64,
+    pub dynamics: DynamicsKind,
+    pub limits: Limits,
+    pub controller: ControllerParams,
+    pub lateral_m: f64,
+    pub heading_rad: f64,
+    pub speed_scale: f64,
+    pub noise: NoiseConfig,
+    /// Also run the open-loop counterpart.
+    pub open_loop: bool,
+}
+
+impl LoopConfig {
+    /// No perturbation, no noise, default limits and controller, no open-loop counterpart.
+    pub fn unperturbed(horizon_s: f64, dynamics: DynamicsKind) -> Self {
+        LoopConfig {
+            horizon_s,
+            dynamics,
+            limits: Limits::default(),
+            controller: ControllerParams::default(),
+            lateral_m: 0.0,
+            heading_rad: 0.0,
+            speed_scale: 1.0,
+            noise: NoiseConfig::default(),
+            open_loop: false,
+        }
+    }
+    /// Simulation steps over the horizon.
+    pub fn n_steps(&self) -> usize {
+        (self.horizon_s / SIM_DT).round() as usize
+    }
+}
+
+/// Start times of a log: keyframes with 2 s of history and at least `horizon_s` of log after
+/// them, every `every_s` seconds from the first such keyframe.
+pub fn episode_starts(
+    log: &DrivingLog,
+    horizon_s: f64,
+    every_s: f64,
+    max: Option<usize>,
+) -> Vec<i64> {
+    let (first, last) = log.time_span();
+    let horizon_us = (horizon_s * 1e6).round() as i64;
+    let every_us = (every_s * 1e6).round() as i64;
+    let mut out: Vec<i64> = Vec::new();
+    for &k in &log.keyframes {
+        let t = log.ego[k].t_us;
+        if t - HISTORY_US < first - START_JITTER_US || t + horizon_us > last + START_JITTER_US {
+            continue;
+        }
+        if out.last().is_none_or(|&prev| t - prev >= every_us - 50_000) {
+            out.push(t);
+        }
+    }
+    if let Some(m) = max {
+        out.truncate(m);
+    }
+    out
+}
+
+/// Steering angle of a kinematic bicycle with this speed and yaw rate.
+fn steer_from_yaw_rate(speed: f64, yaw_rate: f64, limits: &Limits) -> f64 {
+    if speed < 0.5 {
+        return 0.0;
+    }
+    (EGO_WHEELBASE * yaw_rate / speed)
+        .atan()
+        .clamp(-limits.max_steer, limits.max_steer)
+}
+
+/// The log's ego as a vehicle state at `t` (clamped to the log's span): speed ≥ 0,
+/// acceleration within the limits, steering from the yaw rate.
+pub fn log_vehicle_state(log: &DrivingLog, t: i64, limits: &Limits) -> Result<VehicleState> {
+    let (first, last) = log.time_span();
+    let Some(s) = log.ego_state_at(t.clamp(first, last)) else {
+        bail!("{}: no ego pose at t = {} µs", log.name, t)
+    };
+    Ok(VehicleState {
+        pose: s.pose,
+        speed: s.speed.max(0.0),
+        accel: s.accel.clamp(-limits.max_accel, limits.max_accel),
+        steer: steer_from_yaw_rate(s.speed, s.yaw_rate, limits),
+        yaw_rate: s.yaw_rate,
+    })
+}
+
+/// Agent boxes at time `t` (collision partners only), with their indices.
+pub fn agents_at(log: &DrivingLog, t: i64) -> Vec<AgentBox> {
+    log.agents
+        .iter()
+        .enumerate()
+        .filter(|(_, a)| a.class.is_collision_partner())
+        .filter_map(|(id, a)| {
+            a.pose_at(t).map(|pose| AgentBox {
+                id,
+                pose,
+                length: a.size[1],
+                width: a.size[0],
+            })
+        })
+        .collect()
+}
+
+/// Ids of agents whose boxes overlap the ego box at `pose`.
+pub fn geometric_contacts(pose: &Pose2, agents: &[AgentBox]) -> Vec<usize> {
+    let ego = Obb::from_pose(pose, EGO_LENGTH, EGO_WIDTH);
+    let reach = 0.5 * (EGO_LENGTH.hypot(EGO_WIDTH));
+    agents
+        .iter()
+        .filter(|a| {
+            let r = reach + 0.5 * a.length.hypot(a.width);
+            (a.pose.x - pose.x).abs() <= r && (a.pose.y - pose.y).abs() <= r
+        })
+        .filter(|a| ego.overlaps(&Obb::from_pose(&a.pose, a.length, a.width)))
+        .map(|a| a.id)
+        .collect()
+}
+
+/// Whether the ego box at `pose` has a corner more than 0.3 m outside the drivable area.
+/// Without a polygon (ScenarioNet sources) the lane rule is used instead: a corner further
+/// than half the lane width + 0.3 m from the nearest lane centre line.
+pub fn offroad_at(log: &DrivingLog, pose: &Pose2) -> Option<bool> {
+    let corners = Obb::from_pose(pose, EGO_LENGTH, EGO_WIDTH).corners();
+    if let Some(map) = log.map.as_ref() {
+        return Some(
+            corners
+                .iter()
+                .any(|c| map.outside_by(*c) > OFFROAD_TOLERANCE_M),
+        );
+    }
+    let lanes = log.lanes.as_ref().filter(|l| !l.is_empty())?;
+    Some(corners.iter().any(|c| lanes.offroad(*c)))
+}
+
+/// Check that `t0` has 2 s of history and `n_steps` of log after it.
+fn check_start(log: &DrivingLog, t0: i64, n_steps: usize, horizon_s: f64) -> Result<()> {
+    let (first, last) = log.time_span();
+    if t0 - HISTORY_US < first - START_JITTER_US
+        || t0 + n_steps as i64 * SIM_DT_US > last + START_JITTER_US
+    {
+        bail!(
+            "{}: start t0 = {} µs needs {:.1} s of history and {:.1} s of log after it",
+            log.name,
+            t0,
+            HISTORY_US as f64 / 1e6,
+            horizon_s
+        );
+    }
+    Ok(())
+}
+
+/// The closed loop on a log (see the module docs).
+pub struct LogReplay<'a> {
+    log: &'a DrivingLog,
+    t0: i64,
+    n_steps: usize,
+    step: usize,
+    limits: Limits,
+    dynamics: Box<dyn Dynamics>,
+    history: Vec<(i64, Pose2)>,
+    record: StepRecord,
+}
+
+impl<'a> LogReplay<'a> {
+    /// Start at `t0` with the perturbation of `cfg` (lateral offset to the left of the log
+    /// heading, heading offset, speed scale).
+    pub fn new(log: &'a DrivingLog, t0: i64, cfg: &LoopConfig) -> Result<Self> {
+        let n_steps = cfg.n_steps();
+        check_start(log, t0, n_steps, cfg.horizon_s)?;
+        let mut dynamics = make_dynamics(cfg.dynamics, cfg.limits);
+        let log_t0 = log_vehicle_state(log, t0, &cfg.limits)?;
+        let (s, c) = log_t0.pose.yaw.sin_cos();
+        let start_pose = Pose2 {
+            x: log_t0.pose.x - s * cfg.lateral_m,
+            y: log_t0.pose.y + c * cfg.lateral_m,
+            yaw: wrap_angle(log_t0.pose.yaw + cfg.heading_rad),
+        };
+        dynamics.reset(VehicleState {
+            pose: start_pose,
+            speed: log_t0.speed * cfg.speed_scale,
+            ..log_t0
+        });
+        let state = dynamics.state();
+        // The history at t0 is the log's own past, at 10 Hz.
+        let mut history: Vec<(i64, Pose2)> = (0..(HISTORY_US / SIM_DT_US))
+            .map(|k| {
+                let t = t0 - HISTORY_US + k * SIM_DT_US;
+                (t, log.pose_clamped(t))
+            })
+            .collect();
+        history.push((t0, state.pose));
+        let contacts = geometric_contacts(&state.pose, &agents_at(log, t0));
+        let record = StepRecord {
+            t_us: t0,
+            sim: state,
+            log: log_t0.pose,
+            log_speed: log_t0.speed,
+            open_loop: log_t0.pose,
+            applied: state.actuation(),
+            collision: !contacts.is_empty(),
+            collided_with: contacts,
+            offroad: offroad_at(log, &state.pose),
+        };
+        Ok(LogReplay {
+            log,
+            t0,
+            n_steps,
+            step: 0,
+            limits: cfg.limits,
+            dynamics,
+            history,
+            record,
+        })
+    }
+}
+
+impl World for LogReplay<'_> {
+    fn name(&self) -> &str {
+        &self.log.name
+    }
+    fn t0(&self) -> i64 {
+        self.t0
+    }
+    fn now(&self) -> i64 {
+        self.t0 + self.step as i64 * SIM_DT_US
+    }
+    fn done(&self) -> bool {
+        self.step >= self.n_steps
+    }
+    fn ego(&self) -> VehicleState {
+        self.dynamics.state()
+    }
+    fn history(&self) -> &dyn PoseHistory {
+        &self.history
+    }
+    fn status(&self) -> EgoStatus {
+        let s = self.dynamics.state();
+        EgoStatus {
+            speed: s.speed,
+            accel: s.accel,
+            yaw_rate: s.yaw_rate,
+        }
+    }
+    fn command(&self) -> Command {
+        log_command_clamped(self.log, self.now())
+    }
+    fn step(&mut self, cmd: Actuation, probe: &mut dyn Probe) -> Result<()> {
+        let t_next = self.now() + SIM_DT_US;
+        let log = self.log;
+        let agents = timed(probe, Stage::Agents, || agents_at(log, t_next));
+        let dynamics = &mut self.dynamics;
+        let outcome = timed(probe, Stage::Dynamics, || {
+            dynamics.step(cmd, SIM_DT, &agents)
+        });
+        let state = outcome.state;
+        if !state.is_finite() {
+            bail!(
+                "{}: the simulated ego state became non-finite at t = {} µs",
+                log.name,
+                t_next
+            );
+        }
+        let contacts = if self.dynamics.detects_collisions() {
+            outcome.contacts
+        } else {
+            timed(probe, Stage::Collision, || {
+                geometric_contacts(&state.pose, &agents)
+            })
+        };
+        self.history.push((t_next, state.pose));
+        self.step += 1;
+        let limits = self.limits;
+        let log_next = timed(probe, Stage::Reference, || {
+            log_vehicle_state(log, t_next, &limits)
+        })?;
+        let offroad = timed(probe, Stage::Offroad, || offroad_at(log, &state.pose));
+        self.record = StepRecord {
+            t_us: t_next,
+            sim: state,
+            log: log_next.pose,
+            log_speed: log_next.speed,
+            open_loop: log_next.pose,
+            applied: state.actuation(),
+            collision: !contacts.is_empty(),
+            collided_with: contacts,
+            offroad,
+        };
+        Ok(())
+    }
+    fn record(&self) -> StepRecord {
+        self.record.clone()
+    }
+}
+
+/// The log's ego track clamped to its span: what the open-loop counterpart's planner sees.
+struct ClampedLog<'a>(&'a DrivingLog);
+
+impl PoseHistory for ClampedLog<'_> {
+    fn pose_at(&self, t_us: i64) -> Option<Pose2> {
+        Some(self.0.pose_clamped(t_us))
+    }
+}
+
+/// The open-loop counterpart (see the module docs).
+pub struct OpenLoopReplay<'a> {
+    log: ClampedLog<'a>,
+    t0: i64,
+    n_steps: usize,
+    step: usize,
+    limits: Limits,
+    dynamics: Box<dyn Dynamics>,
+    /// The log pose the ego was last reset to.
+    origin: Pose2,
+}
+
+impl<'a> OpenLoopReplay<'a> {
+    /// The counterpart over `n_steps` from `t0` with `dynamics` and `limits`.
+    pub fn new(
+        log: &'a DrivingLog,
+        t0: i64,
+        n_steps: usize,
+        dynamics: DynamicsKind,
+        limits: Limits,
+    ) -> Result<Self> {
+        let mut dynamics = make_dynamics(dynamics, limits);
+        let start = log_vehicle_state(log, t0, &limits)?;
+        dynamics.reset(start);
+        Ok(OpenLoopReplay {
+            origin: start.pose,
+            log: ClampedLog(log),
+            t0,
+            n_steps,
+            step: 0,
+            limits,
+            dynamics,
+        })
+    }
+    /// Whether the log itself covers the whole observation at `t` (its 2 s past, its state
+    /// and its 3 s command future).
+    fn log_covers(&self, t: i64) -> bool {
+        let log = self.log.0;
+        log.ego_state_at(t).is_some()
+            && (1..=N_HIST as i64).all(|k| log.ego_pose_at(t - k * DT_WP_US).is_some())
+            && log_command(log, t).is_some()
+    }
+}
+
+impl World for OpenLoopReplay<'_> {
+    fn name(&self) -> &str {
+        &self.log.0.name
+    }
+    fn t0(&self) -> i64 {
+        self.t0
+    }
+    fn now(&self) -> i64 {
+        self.t0 + self.step as i64 * SIM_DT_US
+    }
+    fn done(&self) -> bool {
+        self.step >= self.n_steps
+    }
+    fn ego(&self) -> VehicleState {
+        self.dynamics.state()
+    }
+    /// The log pose itself (not the dynamics' copy, whose yaw the reset re-wraps).
+    fn plan_origin(&self) -> Pose2 {
+        self.origin
+    }
+    fn history(&self) -> &dyn PoseHistory {
+        &self.log
+    }
+    /// The log's own state; near the log's end (no 3 s future for the command) the clamped
+    /// vehicle state.
+    fn status(&self) -> EgoStatus {
+        let t = self.now();
+        let log = self.log.0;
+        let s = match log.ego_state_at(t) {
+            Some(s) if self.log_covers(t) => (s.speed, s.accel, s.yaw_rate),
+            _ => {
+                let v = log_vehicle_state(log, t, &self.limits).unwrap_or_default();
+                (v.speed, v.accel, v.yaw_rate)
+            }
+        };
+        EgoStatus {
+            speed: s.0,
+            accel: s.1,
+            yaw_rate: s.2,
+        }
+    }
+    fn command(&self) -> Command {
+        log_command(self.log.0, self.now())
+            .unwrap_or_else(|| log_command_clamped(self.log.0, self.now()))
+    }
+    fn begin_replan(&mut self) -> Result<()> {
+        let s = log_vehicle_state(self.log.0, self.now(), &self.limits)?;
+        self.dynamics.reset(s);
+        self.origin = s.pose;
+        Ok(())
+    }
+    fn step(&mut self, cmd: Actuation, probe: &mut dyn Probe) -> Result<()> {
+        let dynamics = &mut self.dynamics;
+        timed(probe, Stage::Dynamics, || dynamics.step(cmd, SIM_DT, &[]));
+        self.step += 1;
+        Ok(())
+    }
+    fn record(&self) -> StepRecord {
+        let sim = self.dynamics.state();
+        StepRecord {
+            t_us: self.now(),
+            sim,
+            log: sim.pose,
+            log_speed: sim.speed,
+            open_loop: sim.pose,
+            applied: sim.actuation(),
+            collision: false,
+            collided_with: Vec::new(),
+            offroad: None,
+        }
+    }
+}
+
+/// Run one log episode from `t0`: the closed loop and, if `cfg.open_loop`, its open-loop
+/// counterpart, merged.
+pub fn drive_log(
+    log: &DrivingLog,
+    t0: i64,
+    planner: &dyn Planner,
+    cfg: &LoopConfig,
+) -> Result<EpisodeTrace> {
+    drive_log_probed(log, t0, planner, cfg, &mut NoProbe)
+}
+
+/// [`drive_log`] with a timing probe on the closed loop.
+pub fn drive_log_probed(
+    log: &DrivingLog,
+    t0: i64,
+    planner: &dyn Planner,
+    cfg: &LoopConfig,
+    probe: &mut dyn Probe,
+) -> Result<EpisodeTrace> {
+    let controller = Controller::new(cfg.controller);
+    let n_steps = cfg.n_steps();
+    let open = if cfg.open_loop {
+        check_start(log, t0, n_steps, cfg.horizon_s)?;
+        let mut world = OpenLoopReplay::new(log, t0, n_steps, cfg.dynamics, cfg.limits)?;
+        Some(rollout(
+            &mut world,
+            planner,
+            &controller,
+            &RolloutOptions::default(),
+            &mut NoProbe,
+        )?)
+    } else {
+        None
+    };
+    let mut world = LogReplay::new(log, t0, cfg)?;
+    let opts = RolloutOptions {
+        noise: cfg.noise,
+        ..RolloutOptions::default()
+    };
+    let closed = rollout(&mut world, planner, &controller, &opts, probe)?;
+    Ok(EpisodeTrace::merge(&log.name, t0, closed, open.as_ref()))
+}

@@ -1,0 +1,281 @@
+//! The one rollout loop: the only place that orders the stages
+//! observation → planner → controller → (actuation noise) → world, and writes the
+//! [`Trace`] that the metrics and the recorder read (after rapier's physics pipeline and
+//! Waymax's `rollout`). Every world, the open-loop counterpart, training-data collection and
+//! the benchmark go through [`rollout`].
+//!
+//! Replanning: at the first step and then at the first step at or after every multiple of
+//! the replan period after the start ([`ReplanClock`]). Between replans the controller keeps
+//! tracking the latest plan (it reads the plan by elapsed time).
+
+use std::time::Instant;
+
+use anyhow::{Result, anyhow, bail};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rand_distr::{Distribution, Normal};
+
+use crate::observation::{DT_WP, observe};
+use crate::planner::Planner;
+use crate::sim::control::Controller;
+use crate::sim::dynamics::Actuation;
+use crate::sim::trace::{ReplanRecord, Trace};
+use crate::sim::world::World;
+use crate::util::hash::fnv;
+
+/// A stage of the loop, for timing ([`Probe`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Stage {
+    /// Building the observation (history interpolation, frame, status, command).
+    Observe,
+    /// The planner's forward pass and the plan into the world frame.
+    Plan,
+    /// The tracking controller.
+    Control,
+    /// The reference (log) lookups of a step.
+    Reference,
+    /// Placing the agents of the step (interpolating their tracks).
+    Agents,
+    /// The dynamics backend's step.
+    Dynamics,
+    /// Ego–agent overlap tests.
+    Collision,
+    /// Off-road queries.
+    Offroad,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 8] = [
+        Stage::Observe,
+        Stage::Plan,
+        Stage::Control,
+        Stage::Reference,
+        Stage::Agents,
+        Stage::Dynamics,
+        Stage::Collision,
+        Stage::Offroad,
+    ];
+    /// Label for reports.
+    pub fn label(self) -> &'static str {
+        match self {
+            Stage::Observe => "observation (history interpolation, frame, status, command)",
+            Stage::Plan => "planner forward (features, normalise, network, decode, to world)",
+            Stage::Control => "controller (pure pursuit + speed P)",
+            Stage::Reference => "reference lookups (log state every step)",
+            Stage::Agents => "agents (interpolate every agent box)",
+            Stage::Dynamics => "dynamics step",
+            Stage::Collision => "collision check (ego box vs agent boxes)",
+            Stage::Offroad => "off-road query (4 box corners)",
+        }
+    }
+}
+
+/// Receives the time spent in each stage (the benchmark's profile). [`NoProbe`] times nothing.
+pub trait Probe {
+    /// Whether stages should be timed at all.
+    fn enabled(&self) -> bool;
+    /// `ns` nanoseconds were spent in `stage`.
+    fn add(&mut self, stage: Stage, ns: u64);
+}
+
+/// A probe that times nothing.
+pub struct NoProbe;
+
+impl Probe for NoProbe {
+    fn enabled(&self) -> bool {
+        false
+    }
+    fn add(&mut self, _: Stage, _: u64) {}
+}
+
+/// Run `f`, charging its time to `stage` when the probe is enabled.
+pub fn timed<T>(probe: &mut dyn Probe, stage: Stage, f: impl FnOnce() -> T) -> T {
+    if !probe.enabled() {
+        return f();
+    }
+    let t = Instant::now();
+    let r = f();
+    probe.add(stage, t.elapsed().as_nanos() as u64);
+    r
+}
+
+/// When to replan: at `start`, then at the first time at or after each multiple of `period`.
+#[derive(Clone, Copy, Debug)]
+pub struct ReplanClock {
+    next: i64,
+    period: i64,
+}
+
+impl ReplanClock {
+    pub fn new(start: i64, period_us: i64) -> Self {
+        ReplanClock {
+            next: start,
+            period: period_us.max(1),
+        }
+    }
+    /// Whether to replan at `t` (and, if so, move on to the next period).
+    pub fn due(&mut self, t: i64) -> bool {
+        if t < self.next {
+            return false;
+        }
+        while self.next <= t {
+            self.next += self.period;
+        }
+        true
+    }
+}
+
+/// Gaussian actuation noise (standard deviations; 0 = off).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct NoiseConfig {
+    pub accel_std: f64,
+    pub steer_std: f64,
+    pub seed: u64,
+}
+
+/// The noise stream of one episode, seeded from the noise seed, the episode's start and name
+/// (so every episode differs and the same episode repeats).
+struct ActuationNoise {
+    cfg: NoiseConfig,
+    rng: StdRng,
+    accel: Normal<f64>,
+    steer: Normal<f64>,
+}
+
+impl ActuationNoise {
+    fn new(cfg: NoiseConfig, name: &str, t0: i64) -> Result<Self> {
+        let rng = StdRng::seed_from_u64(
+            cfg.seed ^ (t0 as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ fnv(name),
+        );
+        Ok(ActuationNoise {
+            cfg,
+            rng,
+            accel: Normal::new(0.0, cfg.accel_std.max(0.0))
+                .map_err(|e| anyhow!("accel noise: {e}"))?,
+            steer: Normal::new(0.0, cfg.steer_std.max(0.0))
+                .map_err(|e| anyhow!("steer noise: {e}"))?,
+        })
+    }
+    fn apply(&mut self, cmd: &mut Actuation) {
+        if self.cfg.accel_std > 0.0 {
+            cmd.accel += self.accel.sample(&mut self.rng);
+        }
+        if self.cfg.steer_std > 0.0 {
+            cmd.steer += self.steer.sample(&mut self.rng);
+        }
+    }
+}
+
+/// How a rollout replans and perturbs the actuation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RolloutOptions {
+    /// Replanning period, µs.
+    pub replan_us: i64,
+    pub noise: NoiseConfig,
+}
+
+impl Default for RolloutOptions {
+    fn default() -> Self {
+        RolloutOptions {
+            replan_us: crate::sim::trace::REPLAN_US,
+            noise: NoiseConfig::default(),
+        }
+    }
+}
+
+/// The plan the controller is tracking.
+struct ActivePlan {
+    t_us: i64,
+    start: crate::data::types::Pose2,
+    points: Vec<[f64; 2]>,
+}
+
+/// Drive `world` with `planner` through `controller` until the world is done.
+///
+/// Per step: at a replan, the observation is built by [`observe`] from the world's history,
+/// status and command, and the planner's plan (world frame) must be finite — a non-finite
+/// plan is an error naming the episode, time and planner, never a silent stop. Then the
+/// controller's command, plus actuation noise, advances the world by one step.
+pub fn rollout(
+    world: &mut dyn World,
+    planner: &dyn Planner,
+    controller: &Controller,
+    opts: &RolloutOptions,
+    probe: &mut dyn Probe,
+) -> Result<Trace> {
+    let frame = planner.frame();
+    let mut noise = ActuationNoise::new(opts.noise, world.name(), world.t0())?;
+    let mut clock = ReplanClock::new(world.now(), opts.replan_us);
+    let mut steps = vec![world.record()];
+    let mut replans = Vec::new();
+    let mut active: Option<ActivePlan> = None;
+    while !world.done() {
+        let t = world.now();
+        if clock.due(t) {
+            world.begin_replan()?;
+            let origin = world.plan_origin();
+            let obs = timed(probe, Stage::Observe, || {
+                observe(frame, t, origin, world.history(), world.status(), world.command())
+            })
+            .ok_or_else(|| {
+                anyhow!(
+                    "{}: the ego history does not cover the observation at t = {} µs",
+                    world.name(),
+                    t
+                )
+            })?;
+            let points = timed(probe, Stage::Plan, || planner.plan_world(&obs));
+            if points.iter().flatten().any(|v| !v.is_finite()) {
+                bail!(
+                    "{}: planner {} returned a non-finite plan at t = {:.1} s ({} µs)",
+                    world.name(),
+                    planner.name(),
+                    (t - world.t0()) as f64 * 1e-6,
+                    t
+                );
+            }
+            replans.push(ReplanRecord {
+                t_us: t,
+                command: obs.input.command,
+                closed_loop: std::iter::once(origin.xy())
+                    .chain(points.iter().copied())
+                    .collect(),
+                open_loop: Vec::new(),
+            });
+            active = Some(ActivePlan {
+                t_us: t,
+                start: origin,
+                points,
+            });
+        }
+        let plan = active.as_ref().expect("the first step replans");
+        let ego = world.ego();
+        let mut cmd = timed(probe, Stage::Control, || {
+            controller.actuation(&ego, t, plan.t_us, plan.start, &plan.points, DT_WP)
+        });
+        noise.apply(&mut cmd);
+        world.step(cmd, probe)?;
+        steps.push(world.record());
+    }
+    Ok(Trace { steps, replans })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn replan_clock_fires_at_the_start_and_every_period() {
+        let mut c = ReplanClock::new(0, 500_000);
+        let fired: Vec<i64> = (0..12)
+            .map(|i| i * 100_000)
+            .filter(|&t| c.due(t))
+            .collect();
+        assert_eq!(fired, vec![0, 500_000, 1_000_000]);
+        // 15 Hz frames: the first frame at or after each multiple.
+        let mut c = ReplanClock::new(0, 500_000);
+        let frames: Vec<i64> = (0..20).map(|k| (k * 1_000_000 + 7) / 15).collect();
+        let fired: Vec<i64> = frames.into_iter().filter(|&t| c.due(t)).collect();
+        assert_eq!(fired, vec![0, 533_333, 1_000_000]);
+    }
+}

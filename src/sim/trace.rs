@@ -1,0 +1,97 @@
+//! What a rollout writes and the metrics and recordings read: one record per simulation step
+//! and one per replan, plus the time constants of the loop. This module sits below both the
+//! rollout and the metrics, so neither imports the other.
+
+use serde::{Deserialize, Serialize};
+
+use crate::data::types::Pose2;
+use crate::observation::{Command, DT_WP_US, N_HIST};
+use crate::sim::dynamics::{Actuation, VehicleState};
+
+/// Simulation step, microseconds (10 Hz).
+pub const SIM_DT_US: i64 = 100_000;
+/// Simulation step, seconds.
+pub const SIM_DT: f64 = 0.1;
+/// Replanning period, microseconds (2 Hz).
+pub const REPLAN_US: i64 = DT_WP_US;
+/// Simulation steps per replan (2 Hz at 10 Hz).
+pub const STEPS_PER_REPLAN: usize = (REPLAN_US / SIM_DT_US) as usize;
+/// History needed before a start, microseconds.
+pub const HISTORY_US: i64 = N_HIST as i64 * DT_WP_US;
+
+/// One simulated step (index 0 is the state at t0).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StepRecord {
+    pub t_us: i64,
+    pub sim: VehicleState,
+    /// Reference (log or expert) pose at the same time.
+    pub log: Pose2,
+    pub log_speed: f64,
+    /// Open-loop counterpart's pose (reset to the log at every replan).
+    pub open_loop: Pose2,
+    /// Actuation applied over the step that ended here (after limits and noise).
+    pub applied: Actuation,
+    /// Ego box overlaps an agent box (vehicle, pedestrian, cyclist).
+    pub collision: bool,
+    /// Agent ids (indices into the log's agents) in collision.
+    pub collided_with: Vec<usize>,
+    /// Some corner of the ego box is more than 0.3 m outside the drivable area; `None`
+    /// without a map.
+    pub offroad: Option<bool>,
+}
+
+/// One replan.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReplanRecord {
+    pub t_us: i64,
+    pub command: Command,
+    /// Closed-loop plan in the world frame, starting at the simulated pose.
+    pub closed_loop: Vec<[f64; 2]>,
+    /// Open-loop plan from the log's history, starting at the log pose (empty without an
+    /// open-loop counterpart).
+    pub open_loop: Vec<[f64; 2]>,
+}
+
+/// What one rollout wrote.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Trace {
+    pub steps: Vec<StepRecord>,
+    pub replans: Vec<ReplanRecord>,
+}
+
+/// A whole episode: the closed-loop trace with its open-loop counterpart merged in.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeTrace {
+    pub scene: String,
+    pub t0_us: i64,
+    pub steps: Vec<StepRecord>,
+    pub replans: Vec<ReplanRecord>,
+}
+
+impl EpisodeTrace {
+    /// Merge a closed-loop trace and its open-loop counterpart (same steps and replans):
+    /// the counterpart's poses go to `open_loop` of each step, its plans to `open_loop` of
+    /// each replan. Without a counterpart the log pose stands in.
+    pub fn merge(scene: &str, t0_us: i64, closed: Trace, open: Option<&Trace>) -> EpisodeTrace {
+        let Trace {
+            mut steps,
+            mut replans,
+        } = closed;
+        for (i, s) in steps.iter_mut().enumerate() {
+            s.open_loop = open
+                .and_then(|o| o.steps.get(i))
+                .map_or(s.log, |o| o.sim.pose);
+        }
+        if let Some(o) = open {
+            for (r, o) in replans.iter_mut().zip(&o.replans) {
+                r.open_loop = o.closed_loop.clone();
+            }
+        }
+        EpisodeTrace {
+            scene: scene.to_string(),
+            t0_us,
+            steps,
+            replans,
+        }
+    }
+}

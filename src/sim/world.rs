@@ -1,0 +1,45 @@
+//! The [`World`] a rollout drives: whatever advances the ego under an actuation and knows
+//! the reference (expert) state and what an observation needs. Implemented by the log-replay
+//! worlds ([`super::log_replay::LogReplay`] over any [`super::dynamics::Dynamics`], and
+//! [`super::log_replay::OpenLoopReplay`], reset to the log at every replan) and by
+//! highway-env ([`super::highway::HighwayEnv`]).
+
+use anyhow::Result;
+
+use crate::data::types::Pose2;
+use crate::observation::{Command, EgoStatus, PoseHistory};
+use crate::sim::dynamics::{Actuation, VehicleState};
+use crate::sim::rollout::Probe;
+use crate::sim::trace::StepRecord;
+
+pub trait World {
+    /// Episode name (the scene), for traces and errors.
+    fn name(&self) -> &str;
+    /// Start time, µs.
+    fn t0(&self) -> i64;
+    /// Current time, µs.
+    fn now(&self) -> i64;
+    /// Whether the episode has ended (horizon reached, or a crash in highway-env).
+    fn done(&self) -> bool;
+    /// The ego state the controller tracks from.
+    fn ego(&self) -> VehicleState;
+    /// Where the planner's frame and the plan's start sit at a replan (the ego's pose).
+    fn plan_origin(&self) -> Pose2 {
+        self.ego().pose
+    }
+    /// The ego's pose history up to now (world frame), for the observation.
+    fn history(&self) -> &dyn PoseHistory;
+    /// Speed, acceleration and yaw rate as the planner is given them now.
+    fn status(&self) -> EgoStatus;
+    /// The driving command now (from the reference's future).
+    fn command(&self) -> Command;
+    /// Called at each replan, before the observation is built (the open-loop world resets
+    /// the ego to the log here).
+    fn begin_replan(&mut self) -> Result<()> {
+        Ok(())
+    }
+    /// Advance one step with `cmd` held over it; `probe` times the world's own stages.
+    fn step(&mut self, cmd: Actuation, probe: &mut dyn Probe) -> Result<()>;
+    /// The record of the current step.
+    fn record(&self) -> StepRecord;
+}
