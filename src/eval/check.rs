@@ -30,7 +30,10 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use crate::util::io::write_atomic;
-use crate::eval::run::{RunContext, RunReport, run_scenario};
+use crate::eval::RunContext;
+use crate::eval::run::run_scenario;
+use crate::metrics::{Aggregate, Direction, Metric, Tolerance};
+use crate::output::report::{PlannerResult, RunReport};
 use crate::eval::scenario::{self, LoadedScenario, Thresholds};
 
 /// Format tag of baseline files.
@@ -42,13 +45,13 @@ pub const BASELINE_DIR: &str = "baselines";
 /// Smallest relative tolerance band, so a zero baseline still has a (tiny) band.
 pub const MIN_REL_TOLERANCE: f64 = 1e-9;
 
-/// Metric names, in the order rows are reported.
-pub const METRICS: [&str; 5] = [
-    "d_mean",
-    "d_final",
-    "time_to_divergence_s",
-    "collision_rate",
-    "offroad_rate",
+/// The metrics checked, in the order rows are reported.
+pub const CHECKED: [Metric; 5] = [
+    Metric::DMean,
+    Metric::DFinal,
+    Metric::TimeToDivergence,
+    Metric::CollisionRate,
+    Metric::OffroadRate,
 ];
 /// Pseudo-metric of the episode count row.
 pub const EPISODES_ROW: &str = "episodes";
@@ -175,33 +178,28 @@ fn nan_from_null<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<f64, D:
 }
 
 impl PlannerBaseline {
-    /// Value of a metric of [`METRICS`]; `None` when not available (off-road without maps).
-    pub fn get(&self, metric: &str) -> Option<f64> {
-        match metric {
-            "d_mean" => Some(self.d_mean),
-            "d_final" => Some(self.d_final),
-            "time_to_divergence_s" => Some(self.time_to_divergence_s),
-            "collision_rate" => Some(self.collision_rate),
-            "offroad_rate" => self.offroad_rate,
-            _ => None,
+    /// The recorded values of a row's aggregate.
+    pub fn from_aggregate(a: &Aggregate) -> Self {
+        PlannerBaseline {
+            d_mean: a.d_mean.mean,
+            d_final: a.d_final.mean,
+            time_to_divergence_s: a.time_to_divergence_s.mean,
+            collision_rate: a.collision_rate,
+            offroad_rate: a.offroad_rate,
+            episodes: a.episodes,
         }
     }
-}
-
-/// How a metric is compared.
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Kind {
-    /// Relative tolerance (`drift_rel`).
-    Drift,
-    /// Absolute tolerance (`rate_abs`).
-    Rate,
-}
-
-fn metric_kind(metric: &str) -> (Kind, bool /* lower is better */) {
-    match metric {
-        "time_to_divergence_s" => (Kind::Drift, false),
-        "d_mean" | "d_final" => (Kind::Drift, true),
-        _ => (Kind::Rate, true),
+    /// Value of a checked metric; `None` when not recorded (off-road without maps) or not
+    /// one that baselines record.
+    pub fn get(&self, metric: Metric) -> Option<f64> {
+        match metric {
+            Metric::DMean => Some(self.d_mean),
+            Metric::DFinal => Some(self.d_final),
+            Metric::TimeToDivergence => Some(self.time_to_divergence_s),
+            Metric::CollisionRate => Some(self.collision_rate),
+            Metric::OffroadRate => self.offroad_rate,
+            Metric::GapFinal => None,
+        }
     }
 }
 
@@ -214,15 +212,7 @@ pub fn baseline_path(dir: &Path, name: &str) -> PathBuf {
 pub fn baseline_from_report(report: &RunReport, tolerances: &Thresholds) -> Result<Baseline> {
     let mut planners = BTreeMap::new();
     for p in &report.planners {
-        let a = &p.aggregate;
-        let b = PlannerBaseline {
-            d_mean: a.d_mean.mean,
-            d_final: a.d_final.mean,
-            time_to_divergence_s: a.time_to_divergence_s.mean,
-            collision_rate: a.collision_rate,
-            offroad_rate: a.offroad_rate,
-            episodes: a.episodes,
-        };
+        let b = PlannerBaseline::from_aggregate(&p.aggregate);
         if planners.insert(p.name.clone(), b).is_some() {
             bail!(
                 "scenario {}: two planner rows are named {:?}; baselines key rows by name",
@@ -361,24 +351,25 @@ fn trim_num(v: f64) -> String {
     if s == "-0" { "0".into() } else { s }
 }
 
-fn tolerance_text(kind: Kind, t: &Thresholds) -> String {
+fn tolerance_text(kind: Tolerance, t: &Thresholds) -> String {
     match kind {
-        Kind::Drift => format!("rel {}%", trim_num(t.drift_rel * 100.0)),
-        Kind::Rate => format!("abs {}", trim_num(t.rate_abs)),
+        Tolerance::Relative => format!("rel {}%", trim_num(t.drift_rel * 100.0)),
+        Tolerance::Absolute => format!("abs {}", trim_num(t.rate_abs)),
     }
 }
 
 /// Compare one value. `lower_better` picks the good direction.
-fn judge(baseline: f64, now: f64, kind: Kind, lower_better: bool, t: &Thresholds) -> (f64, Status) {
+fn judge(baseline: f64, now: f64, metric: Metric, t: &Thresholds) -> (f64, Status) {
+    let lower_better = metric.direction() == Direction::LowerIsBetter;
     match (baseline.is_nan(), now.is_nan()) {
         (true, true) => return (0.0, Status::Pass),
         (false, false) => {}
         _ => return (f64::NAN, Status::Fail),
     }
     let change = now - baseline;
-    let tol = match kind {
-        Kind::Drift => (baseline.abs() * t.drift_rel).max(MIN_REL_TOLERANCE),
-        Kind::Rate => t.rate_abs,
+    let tol = match metric.tolerance() {
+        Tolerance::Relative => (baseline.abs() * t.drift_rel).max(MIN_REL_TOLERANCE),
+        Tolerance::Absolute => t.rate_abs,
     };
     let worse = if lower_better { change } else { -change };
     let status = if worse > tol || worse.is_nan() {
@@ -479,10 +470,143 @@ pub fn run_check(ctx: &RunContext, opts: &CheckOptions) -> Result<CheckOutcome> 
     Ok(out)
 }
 
-fn compare(t: &Target, b: &Baseline, report: &RunReport, out: &mut CheckOutcome) {
+/// One check row of a scenario.
+#[allow(clippy::too_many_arguments)]
+fn row(
+    scenario: &str,
+    planner: &str,
+    metric: &str,
+    baseline: f64,
+    now: f64,
+    change: f64,
+    tolerance: String,
+    status: Status,
+) -> MetricCheck {
+    MetricCheck {
+        scenario: scenario.to_string(),
+        planner: planner.to_string(),
+        metric: metric.to_string(),
+        baseline,
+        now,
+        change,
+        tolerance,
+        status,
+    }
+}
+
+/// A planner row in only one of baseline and run: a failed presence row with a note.
+fn missing_row(t: &Target, report: &RunReport, planner: &str, in_run: bool, out: &mut CheckOutcome) {
+    let name = &t.sc.name;
+    let (b, n) = if in_run { (0.0, 1.0) } else { (1.0, 0.0) };
+    out.rows.push(row(
+        name,
+        planner,
+        PRESENCE_ROW,
+        b,
+        n,
+        n - b,
+        "exact".into(),
+        Status::Fail,
+    ));
+    out.notes.push(if in_run {
+        format!(
+            "scenario {name}: the run has planner row {planner:?} that {} does not record; \
+             if intended, run `sim-eval check --update {}`",
+            t.path.display(),
+            t.arg
+        )
+    } else {
+        format!(
+            "scenario {name}: planner row {planner:?} is in {} but the run has no such row (rows now: {})",
+            t.path.display(),
+            report
+                .planners
+                .iter()
+                .map(|p| p.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
+    });
+}
+
+/// Compare one planner row present in both; returns how many metrics improved.
+fn compare_row(
+    t: &Target,
+    planner: &str,
+    old: &PlannerBaseline,
+    cur: &PlannerResult,
+    out: &mut CheckOutcome,
+) -> usize {
     let name = &t.sc.name;
     let tol = &t.sc.scenario.thresholds;
-    let now: BTreeMap<&str, &crate::eval::run::PlannerResult> = report
+    let a = &cur.aggregate;
+    let (eb, en) = (old.episodes as f64, a.episodes as f64);
+    let ep_status = if old.episodes == a.episodes {
+        Status::Pass
+    } else {
+        Status::Fail
+    };
+    out.rows.push(row(
+        name,
+        planner,
+        EPISODES_ROW,
+        eb,
+        en,
+        en - eb,
+        "exact".into(),
+        ep_status,
+    ));
+    if ep_status == Status::Fail {
+        out.notes.push(format!(
+            "scenario {name}, {planner}: {} episodes now, the baseline has {}; the metrics are over different episodes",
+            a.episodes, old.episodes
+        ));
+    }
+    let cur_b = PlannerBaseline::from_aggregate(a);
+    let mut improved = 0;
+    for m in CHECKED {
+        let tt = tolerance_text(m.tolerance(), tol);
+        let mn = m.name();
+        match (old.get(m), cur_b.get(m)) {
+            (None, None) => {}
+            (Some(bv), Some(nv)) => {
+                let (change, status) = judge(bv, nv, m, tol);
+                improved += (status == Status::Improved) as usize;
+                if status == Status::Fail && (bv.is_nan() != nv.is_nan()) {
+                    out.notes.push(format!(
+                        "scenario {name}, {planner}: {mn} is {} now, {} in the baseline",
+                        fmt_val(nv),
+                        fmt_val(bv)
+                    ));
+                }
+                out.rows
+                    .push(row(name, planner, mn, bv, nv, change, tt, status));
+            }
+            (bv, nv) => {
+                out.rows.push(row(
+                    name,
+                    planner,
+                    mn,
+                    bv.unwrap_or(f64::NAN),
+                    nv.unwrap_or(f64::NAN),
+                    f64::NAN,
+                    tt,
+                    Status::Fail,
+                ));
+                out.notes.push(format!(
+                    "scenario {name}, {planner}: {mn} is {} now but {} in the baseline (map availability changed?)",
+                    if nv.is_some() { "measured" } else { "unavailable" },
+                    if bv.is_some() { "recorded" } else { "absent" }
+                ));
+            }
+        }
+    }
+    improved
+}
+
+fn compare(t: &Target, b: &Baseline, report: &RunReport, out: &mut CheckOutcome) {
+    let name = &t.sc.name;
+    let now: BTreeMap<&str, &PlannerResult> = report
         .planners
         .iter()
         .map(|p| (p.name.as_str(), p))
@@ -494,128 +618,13 @@ fn compare(t: &Target, b: &Baseline, report: &RunReport, out: &mut CheckOutcome)
             .map(String::as_str)
             .filter(|k| !now.contains_key(k)),
     );
-    let row = |planner: &str,
-               metric: &str,
-               baseline: f64,
-               now: f64,
-               change: f64,
-               tolerance: String,
-               status: Status| MetricCheck {
-        scenario: name.clone(),
-        planner: planner.to_string(),
-        metric: metric.to_string(),
-        baseline,
-        now,
-        change,
-        tolerance,
-        status,
-    };
     let mut improved = 0;
     for planner in order {
-        let (old, cur) = (b.planners.get(planner), now.get(planner));
-        let (old, cur) = match (old, cur) {
-            (Some(o), Some(c)) => (o, c),
-            (Some(_), None) => {
-                out.rows.push(row(
-                    planner,
-                    PRESENCE_ROW,
-                    1.0,
-                    0.0,
-                    -1.0,
-                    "exact".into(),
-                    Status::Fail,
-                ));
-                out.notes.push(format!(
-                    "scenario {name}: planner row {planner:?} is in {} but the run has no such row (rows now: {})",
-                    t.path.display(),
-                    report.planners.iter().map(|p| p.name.as_str()).collect::<Vec<_>>().join(", ")
-                ));
-                continue;
-            }
-            (None, Some(_)) => {
-                out.rows.push(row(
-                    planner,
-                    PRESENCE_ROW,
-                    0.0,
-                    1.0,
-                    1.0,
-                    "exact".into(),
-                    Status::Fail,
-                ));
-                out.notes.push(format!(
-                    "scenario {name}: the run has planner row {planner:?} that {} does not record; \
-                     if intended, run `sim-eval check --update {}`",
-                    t.path.display(),
-                    t.arg
-                ));
-                continue;
-            }
-            (None, None) => continue,
-        };
-        let a = &cur.aggregate;
-        let (eb, en) = (old.episodes as f64, a.episodes as f64);
-        let ep_status = if old.episodes == a.episodes {
-            Status::Pass
-        } else {
-            Status::Fail
-        };
-        out.rows.push(row(
-            planner,
-            EPISODES_ROW,
-            eb,
-            en,
-            en - eb,
-            "exact".into(),
-            ep_status,
-        ));
-        if ep_status == Status::Fail {
-            out.notes.push(format!(
-                "scenario {name}, {planner}: {} episodes now, the baseline has {}; the metrics are over different episodes",
-                a.episodes, old.episodes
-            ));
-        }
-        let cur_b = PlannerBaseline {
-            d_mean: a.d_mean.mean,
-            d_final: a.d_final.mean,
-            time_to_divergence_s: a.time_to_divergence_s.mean,
-            collision_rate: a.collision_rate,
-            offroad_rate: a.offroad_rate,
-            episodes: a.episodes,
-        };
-        for m in METRICS {
-            let (kind, lower_better) = metric_kind(m);
-            let tt = tolerance_text(kind, tol);
-            match (old.get(m), cur_b.get(m)) {
-                (None, None) => {}
-                (Some(bv), Some(nv)) => {
-                    let (change, status) = judge(bv, nv, kind, lower_better, tol);
-                    improved += (status == Status::Improved) as usize;
-                    if status == Status::Fail && (bv.is_nan() != nv.is_nan()) {
-                        out.notes.push(format!(
-                            "scenario {name}, {planner}: {m} is {} now, {} in the baseline",
-                            fmt_val(nv),
-                            fmt_val(bv)
-                        ));
-                    }
-                    out.rows.push(row(planner, m, bv, nv, change, tt, status));
-                }
-                (bv, nv) => {
-                    out.rows.push(row(
-                        planner,
-                        m,
-                        bv.unwrap_or(f64::NAN),
-                        nv.unwrap_or(f64::NAN),
-                        f64::NAN,
-                        tt,
-                        Status::Fail,
-                    ));
-                    out.notes.push(format!(
-                        "scenario {name}, {planner}: {m} is {} now but {} in the baseline (map availability changed?)",
-                        if nv.is_some() { "measured" } else { "unavailable" },
-                        if bv.is_some() { "recorded" } else { "absent" }
-                    ));
-                }
-            }
+        match (b.planners.get(planner), now.get(planner)) {
+            (Some(o), Some(c)) => improved += compare_row(t, planner, o, c, out),
+            (Some(_), None) => missing_row(t, report, planner, false, out),
+            (None, Some(_)) => missing_row(t, report, planner, true, out),
+            (None, None) => {}
         }
     }
     if improved > 0 {
@@ -666,24 +675,23 @@ fn update_one(ctx: &RunContext, t: &Target, out: &mut CheckOutcome) -> Result<()
             tolerance: "exact".into(),
             status: Status::Updated,
         });
-        for m in METRICS {
-            let (kind, _) = metric_kind(m);
+        for m in CHECKED {
             let (ov, nv) = (ob.and_then(|o| o.get(m)), nb.get(m));
             if ov.is_none() && nv.is_none() {
                 continue;
             }
             let (ov, nv) = (ov.unwrap_or(f64::NAN), nv.unwrap_or(f64::NAN));
             if ob.is_some() && ov.to_bits() != nv.to_bits() {
-                changed.push(format!("{planner} {m} {} → {}", fmt_val(ov), fmt_val(nv)));
+                changed.push(format!("{planner} {} {} → {}", m.name(), fmt_val(ov), fmt_val(nv)));
             }
             out.rows.push(MetricCheck {
                 scenario: name.clone(),
                 planner: planner.clone(),
-                metric: m.into(),
+                metric: m.name().into(),
                 baseline: ov,
                 now: nv,
                 change: nv - ov,
-                tolerance: tolerance_text(kind, tol),
+                tolerance: tolerance_text(m.tolerance(), tol),
                 status: Status::Updated,
             });
         }
@@ -998,51 +1006,51 @@ mod tests {
     #[test]
     fn direction_and_tolerance() {
         // Lower is better, relative 5% of 1.0.
-        assert_eq!(judge(1.0, 1.04, Kind::Drift, true, &t()).1, Status::Pass);
-        assert_eq!(judge(1.0, 1.06, Kind::Drift, true, &t()).1, Status::Fail);
+        assert_eq!(judge(1.0, 1.04, Metric::DMean, &t()).1, Status::Pass);
+        assert_eq!(judge(1.0, 1.06, Metric::DMean, &t()).1, Status::Fail);
         assert_eq!(
-            judge(1.0, 0.90, Kind::Drift, true, &t()).1,
+            judge(1.0, 0.90, Metric::DMean, &t()).1,
             Status::Improved
         );
         // Higher is better.
-        assert_eq!(judge(4.0, 3.0, Kind::Drift, false, &t()).1, Status::Fail);
+        assert_eq!(judge(4.0, 3.0, Metric::TimeToDivergence, &t()).1, Status::Fail);
         assert_eq!(
-            judge(4.0, 4.5, Kind::Drift, false, &t()).1,
+            judge(4.0, 4.5, Metric::TimeToDivergence, &t()).1,
             Status::Improved
         );
-        assert_eq!(judge(4.0, 4.1, Kind::Drift, false, &t()).1, Status::Pass);
+        assert_eq!(judge(4.0, 4.1, Metric::TimeToDivergence, &t()).1, Status::Pass);
         // Rates: absolute.
-        assert_eq!(judge(0.0, 0.02, Kind::Rate, true, &t()).1, Status::Pass);
-        assert_eq!(judge(0.0, 0.03, Kind::Rate, true, &t()).1, Status::Fail);
-        assert_eq!(judge(0.5, 0.4, Kind::Rate, true, &t()).1, Status::Improved);
+        assert_eq!(judge(0.0, 0.02, Metric::CollisionRate, &t()).1, Status::Pass);
+        assert_eq!(judge(0.0, 0.03, Metric::CollisionRate, &t()).1, Status::Fail);
+        assert_eq!(judge(0.5, 0.4, Metric::CollisionRate, &t()).1, Status::Improved);
         // A zero baseline keeps a tiny band.
         assert_eq!(
-            judge(0.0, 0.0, Kind::Drift, true, &t()),
+            judge(0.0, 0.0, Metric::DMean, &t()),
             (0.0, Status::Pass)
         );
-        assert_eq!(judge(0.0, 1e-6, Kind::Drift, true, &t()).1, Status::Fail);
+        assert_eq!(judge(0.0, 1e-6, Metric::DMean, &t()).1, Status::Fail);
         // NaN.
         assert_eq!(
-            judge(f64::NAN, f64::NAN, Kind::Drift, true, &t()),
+            judge(f64::NAN, f64::NAN, Metric::DMean, &t()),
             (0.0, Status::Pass)
         );
         assert_eq!(
-            judge(1.0, f64::NAN, Kind::Drift, true, &t()).1,
+            judge(1.0, f64::NAN, Metric::DMean, &t()).1,
             Status::Fail
         );
         assert_eq!(
-            judge(f64::NAN, 1.0, Kind::Drift, true, &t()).1,
+            judge(f64::NAN, 1.0, Metric::DMean, &t()).1,
             Status::Fail
         );
     }
 
     #[test]
     fn tolerance_texts() {
-        assert_eq!(tolerance_text(Kind::Drift, &t()), "rel 5%");
-        assert_eq!(tolerance_text(Kind::Rate, &t()), "abs 0.02");
+        assert_eq!(tolerance_text(Tolerance::Relative, &t()), "rel 5%");
+        assert_eq!(tolerance_text(Tolerance::Absolute, &t()), "abs 0.02");
         assert_eq!(
             tolerance_text(
-                Kind::Drift,
+                Tolerance::Relative,
                 &Thresholds {
                     drift_rel: 0.125,
                     rate_abs: 0.0

@@ -1,6 +1,34 @@
-//! Evaluation jobs: scenario files, `run`, `compare` and `check`.
+//! Evaluation jobs: scenario files ([`scenario`]), where their logs come from ([`sources`]),
+//! their planner rows ([`planners`]), and the `run`, `compare`, `check`, `train` and `eval`
+//! commands.
 
 pub mod check;
 pub mod compare;
+pub mod planners;
 pub mod run;
 pub mod scenario;
+pub mod sources;
+pub mod train;
+
+use std::path::PathBuf;
+
+use crate::util::python::{PythonEnv, resolve_python_env};
+
+/// Where a run finds its data and caches its planners.
+#[derive(Clone, Debug)]
+pub struct RunContext {
+    pub dataroot: PathBuf,
+    pub cache_dir: PathBuf,
+    pub threads: usize,
+    pub progress: bool,
+    /// The Python venv for highway-env and ScenarioNet (`--python-env`); `None`: `$VIRTUAL_ENV`.
+    pub python_env: Option<PathBuf>,
+}
+
+impl RunContext {
+    /// The Python environment of this run.
+    pub fn python(&self) -> anyhow::Result<PythonEnv> {
+        resolve_python_env(self.python_env.as_deref())
+    }
+}
+

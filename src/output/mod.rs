@@ -1,4 +1,6 @@
-//! Outputs read from finished runs: PNG plots and rerun recordings.
+//! Outputs read from finished runs: the report and its table ([`report`]), PNG plots
+//! ([`plot`]) and rerun recordings ([`recording`]).
 
 pub mod plot;
 pub mod recording;
+pub mod report;

@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 
 use crate::data::types::NUSCENES_ATTRIBUTION;
 use crate::util::io::{commit_temp, temp_for};
-use crate::eval::run::RunReport;
+use crate::output::report::RunReport;
 use crate::util::stats::percentile;
 
 /// Image size in pixels.
@@ -104,12 +104,12 @@ fn band(eps: &[crate::metrics::EpisodeMetrics]) -> Vec<(f64, f64, f64)> {
     if eps.len() < 2 {
         return Vec::new();
     }
-    let len = eps.iter().map(|e| e.d_at_s.len()).max().unwrap_or(0);
+    let len = eps.iter().map(|e| e.drift.d_at_s.len()).max().unwrap_or(0);
     let mut out = vec![(0.0, 0.0, 0.0)];
     for k in 0..len {
         let xs: Vec<f64> = eps
             .iter()
-            .filter_map(|e| e.d_at_s.get(k).copied())
+            .filter_map(|e| e.drift.d_at_s.get(k).copied())
             .collect();
         out.push(((k + 1) as f64, percentile(&xs, 10.0), percentile(&xs, 90.0)));
     }
@@ -307,7 +307,8 @@ fn render(report: &RunReport, file: &Path) -> Result<()> {
 mod tests {
     use super::*;
     use crate::metrics::{EpisodeMetrics, aggregate};
-    use crate::eval::run::{PlannerResult, REPORT_FORMAT};
+    use crate::metrics::{Comfort, Drift, Progress, Safety};
+    use crate::output::report::{PlannerResult, REPORT_FORMAT};
 
     fn episode(scene: &str, d: Vec<f64>, ol: Vec<f64>) -> EpisodeMetrics {
         let gap: Vec<f64> = d.iter().zip(&ol).map(|(a, b)| a - b).collect();
@@ -315,26 +316,34 @@ mod tests {
         EpisodeMetrics {
             scene: scene.into(),
             t0_us: 0,
-            d_mean: mean(&d),
-            d_final: *d.last().unwrap_or(&0.0),
-            d_max: d.iter().copied().fold(0.0, f64::max),
-            heading_err_mean: 0.01,
-            heading_err_final: 0.02,
-            heading_err_max: 0.03,
-            time_to_divergence_s: 4.0,
-            ol_d_mean: mean(&ol),
-            ol_d_final: *ol.last().unwrap_or(&0.0),
-            ol_d_at_s: ol,
-            d_at_s: d,
-            gap_at_s: gap,
-            collision: false,
-            first_collision_s: None,
-            offroad: None,
-            progress_ratio: 0.9,
-            speed_err_mean: 0.3,
-            comfortable: true,
-            comfort_violations: Vec::new(),
-            infeasible: false,
+            drift: Drift {
+                d_mean: mean(&d),
+                d_final: *d.last().unwrap_or(&0.0),
+                d_max: d.iter().copied().fold(0.0, f64::max),
+                heading_err_mean: 0.01,
+                heading_err_final: 0.02,
+                heading_err_max: 0.03,
+                time_to_divergence_s: 4.0,
+                ol_d_mean: mean(&ol),
+                ol_d_final: *ol.last().unwrap_or(&0.0),
+                ol_d_at_s: ol,
+                d_at_s: d,
+                gap_at_s: gap,
+            },
+            safety: Safety {
+                collision: false,
+                first_collision_s: None,
+                offroad: None,
+            },
+            progress: Progress {
+                progress_ratio: 0.9,
+                speed_err_mean: 0.3,
+            },
+            comfort: Comfort {
+                comfortable: true,
+                comfort_violations: Vec::new(),
+                infeasible: false,
+            },
             lane_offset_mean: None,
             lane_heading_err_mean: None,
         }
@@ -353,7 +362,7 @@ mod tests {
         // Sanity: the summaries come from stats::summarize.
         assert_eq!(
             agg.d_mean,
-            crate::util::stats::summarize(&episodes.iter().map(|e| e.d_mean).collect::<Vec<_>>())
+            crate::util::stats::summarize(&episodes.iter().map(|e| e.drift.d_mean).collect::<Vec<_>>())
         );
         PlannerResult {
             name: name.into(),
@@ -423,7 +432,7 @@ mod tests {
         let mut a = row("nan-row", 1.0, 3);
         a.aggregate.d_curve[3] = f64::NAN;
         a.aggregate.ol_d_curve = vec![f64::NAN; 8];
-        a.episodes[0].d_at_s[2] = f64::NAN;
+        a.episodes[0].drift.d_at_s[2] = f64::NAN;
         let b = row("single", 0.5, 1);
         let path = dir.path().join("odd.png");
         plot_drift(&report(vec![a, b]), &path).unwrap();

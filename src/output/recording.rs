@@ -82,7 +82,7 @@ use crate::data::types::{
 use crate::sim::trace::EpisodeTrace;
 use crate::util::geometry::Obb;
 use crate::util::io::{commit_temp, temp_for};
-use crate::eval::run::RunOutput;
+use crate::output::report::RunOutput;
 
 /// Expert log (path and box), RGBA: green `#2CA02C`.
 pub const COLOR_EXPERT_LOG: [u8; 4] = [44, 160, 44, 255];

@@ -34,17 +34,8 @@ pub fn python_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("python")
 }
 
-static PYTHON_ENV_FLAG: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-
-/// Record the command line's `--python-env` once; [`resolve_python_env`]`(None)` then uses it
-/// ahead of `$VIRTUAL_ENV`.
-pub fn set_python_env_flag(path: PathBuf) {
-    let _ = PYTHON_ENV_FLAG.set(path);
-}
-
-/// The venv from `flag`, else the command line's `--python-env`, else `$VIRTUAL_ENV`.
+/// The venv from `flag` (the command line's `--python-env`), else `$VIRTUAL_ENV`.
 pub fn resolve_python_env(flag: Option<&Path>) -> Result<PythonEnv> {
-    let flag = flag.or_else(|| PYTHON_ENV_FLAG.get().map(PathBuf::as_path));
     let venv = match flag {
         Some(p) => p.to_path_buf(),
         None => match std::env::var_os("VIRTUAL_ENV") {

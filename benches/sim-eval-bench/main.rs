@@ -1,5 +1,6 @@
-//! `sim-eval bench`: throughput numbers for the performance goals, measured in one
-//! invocation so that peers are compared under the same machine load.
+//! `sim-eval-bench` (run as `sim-eval bench`): the project's speed figures, every peer
+//! measured side by side in one invocation so that they share the machine's load. It lives
+//! outside the library (`src/`): it only calls the library's public API.
 //!
 //! 1. **Training throughput** of the default MLP (16 → 256 → 256 → 12, ReLU, AdamW, L1 loss,
 //!    relative encoding, batch 256) on seeded random data: burn flex (single-threaded: this
@@ -21,6 +22,7 @@
 //! the process was waiting for a core).
 
 use anyhow::{Context, Result, bail};
+use clap::Parser;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
@@ -34,30 +36,30 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::sim::control::Controller;
-use crate::data::types::{DrivingLog, Pose2};
-use crate::sim::dynamics::{Actuation, AgentBox, Dynamics, DynamicsKind, make_dynamics};
-use crate::planner::encoding::{Encoding, Loss};
-use crate::sim::env::{
-    EpisodeTrace, HISTORY_US, LoopConfig, Policy, SIM_DT, SIM_DT_US, STEPS_PER_REPLAN, agents_at,
-    episode_starts, geometric_contacts, history_at, log_command_clamped, log_pose_clamped,
-    offroad_at, run_episode,
-};
-use crate::learn::model::{Mlp, ModelConfig, OptimConfig, Trainer, encoding_loss, training_device};
-use crate::planner::{LearnedPlanner, Planner};
-use crate::eval::run::{RunContext, SCENARIONET_VERSION, build_planners, run_scenario, source_logs};
-use crate::observation::{DT_WP, DT_WP_US, N_FEATURES, N_HIST, N_OUT, PlannerInput};
-use crate::eval::scenario;
-use crate::learn::train::TrainSpec;
+use sim_eval::data::types::DrivingLog;
+use sim_eval::eval::RunContext;
+use sim_eval::eval::planners::build_planners;
+use sim_eval::eval::run::run_scenario;
+use sim_eval::eval::sources::{SCENARIONET_VERSION, source_logs};
+use sim_eval::eval::scenario;
+use sim_eval::learn::model::{Mlp, ModelConfig, OptimConfig, Trainer, encoding_loss, training_device};
+use sim_eval::learn::train::TrainSpec;
+use sim_eval::observation::{N_FEATURES, N_OUT};
+use sim_eval::planner::encoding::{Encoding, Loss};
+use sim_eval::planner::{LearnedPlanner, LogExpert, Planner};
+use sim_eval::sim::dynamics::DynamicsKind;
+use sim_eval::sim::log_replay::{LoopConfig, agents_at, drive_log, drive_log_probed, episode_starts};
+use sim_eval::sim::rollout::{Probe, Stage};
+use sim_eval::sim::trace::{SIM_DT, SIM_DT_US, STEPS_PER_REPLAN};
 
 /// Report format tag.
 pub const BENCH_FORMAT: &str = "sim-eval-bench-v1";
-/// The goal for closed-loop throughput on one core with the kinematic backend.
+/// Goal for closed-loop throughput on one core with the kinematic backend.
 pub const GOAL_SIM_STEPS_PER_S: f64 = 100_000.0;
-/// The goal for `sim-eval run nuscenes-mini-val` with a warm planner cache, seconds.
+/// Goal for `sim-eval run nuscenes-mini-val` with a warm planner cache, seconds.
 pub const GOAL_RUN_WALL_S: f64 = 2.0;
 /// The PyTorch side of the training benchmark.
-pub const TORCH_SCRIPT: &str = include_str!("../python/bench_torch.py");
+pub const TORCH_SCRIPT: &str = include_str!("../../python/bench_torch.py");
 /// How long the PyTorch subprocess may take before it is killed.
 pub const TORCH_TIMEOUT: Duration = Duration::from_secs(300);
 
@@ -917,6 +919,7 @@ fn run_context(opts: &BenchOptions, root: &Path, threads: usize) -> RunContext {
         cache_dir: opts.cache_dir.clone(),
         threads,
         progress: false,
+        python_env: None,
     }
 }
 
@@ -980,10 +983,6 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
     if episodes.is_empty() {
         bail!("scenario {}: no episode start", sc.name);
     }
-    let policy = match &planner {
-        Some(p) => Policy::Planner(p as &dyn Planner),
-        None => Policy::Expert,
-    };
     let steps_per_episode = (s.horizon_s / SIM_DT).round() as usize;
     let agent_counts: Vec<usize> = episodes
         .iter()
@@ -995,17 +994,16 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
     let mut backends = Vec::new();
     for kind in DynamicsKind::ALL {
         let cfg = loop_config(s.horizon_s, kind);
-        // One untimed pass: warms caches and gives the traces the profile replays.
-        let traces: Vec<EpisodeTrace> = episodes
-            .iter()
-            .map(|&(i, t0)| run_episode(&logs[i], t0, &policy, &cfg))
-            .collect::<Result<_>>()?;
+        // One untimed pass warms the caches.
+        for &(i, t0) in &episodes {
+            black_box(drive(&logs[i], t0, planner.as_ref(), &cfg, None)?);
+        }
         let mut passes = 0;
         let mut steps = 0;
         let sw = Stopwatch::start();
         while passes == 0 || sw.wall.elapsed().as_secs_f64() < opts.closed_loop_min_s {
             for &(i, t0) in &episodes {
-                let tr = run_episode(&logs[i], t0, &policy, &cfg)?;
+                let tr = drive(&logs[i], t0, planner.as_ref(), &cfg, None)?;
                 steps += tr.steps.len() - 1;
                 black_box(tr);
             }
@@ -1014,15 +1012,7 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
         let timing = sw.stop();
         let ns_per_step = 1e9 * timing.wall_s / steps as f64;
         let profile = if opts.profile {
-            profile_parts(
-                &logs,
-                &episodes,
-                &traces,
-                planner.as_ref(),
-                &policy,
-                &cfg,
-                opts.closed_loop_min_s,
-            )
+            profile_parts(&logs, &episodes, planner.as_ref(), &cfg, opts.closed_loop_min_s)?
         } else {
             Vec::new()
         };
@@ -1053,247 +1043,94 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
     })
 }
 
-/// What one episode's replay needs, precomputed from its trace.
-struct Replay<'a> {
-    log: &'a DrivingLog,
-    trace: &'a EpisodeTrace,
-    /// Agent boxes after every step (`agents[i]` at `steps[i + 1].t_us`).
-    agents: Vec<Vec<AgentBox>>,
-    /// Planner input of every replan.
-    inputs: Vec<PlannerInput>,
-    /// Simulated history (10 Hz) as the loop holds it at the end.
-    history: Vec<(i64, Pose2)>,
+/// One episode with the scenario's planner, or the log expert when it has none; with a
+/// probe when profiling.
+fn drive(
+    log: &DrivingLog,
+    t0: i64,
+    planner: Option<&LearnedPlanner>,
+    cfg: &LoopConfig,
+    probe: Option<&mut StageTimes>,
+) -> Result<sim_eval::sim::trace::EpisodeTrace> {
+    let expert = LogExpert { log };
+    let p: &dyn Planner = match planner {
+        Some(p) => p,
+        None => &expert,
+    };
+    match probe {
+        Some(probe) => drive_log_probed(log, t0, p, cfg, probe),
+        None => drive_log(log, t0, p, cfg),
+    }
 }
 
-/// Time each part of the closed loop alone, replaying the recorded episodes, and report
-/// nanoseconds per simulated step (fastest of at least 3 rounds, more until `min_s`).
+/// Nanoseconds per stage, summed over a pass.
+#[derive(Default)]
+struct StageTimes {
+    ns: std::collections::BTreeMap<Stage, u64>,
+}
+
+impl Probe for StageTimes {
+    fn enabled(&self) -> bool {
+        true
+    }
+    fn add(&mut self, stage: Stage, ns: u64) {
+        *self.ns.entry(stage).or_default() += ns;
+    }
+}
+
+/// Where a closed-loop step's time goes: rounds of one unprobed pass over every episode (the
+/// whole loop) and one pass with the rollout's stage probe; the fastest of each is kept
+/// (at least 3 rounds, more until `min_s`), in nanoseconds per simulated step.
 fn profile_parts(
     logs: &[DrivingLog],
     episodes: &[(usize, i64)],
-    traces: &[EpisodeTrace],
     planner: Option<&LearnedPlanner>,
-    policy: &Policy,
     cfg: &LoopConfig,
     min_s: f64,
-) -> Vec<ProfilePart> {
-    let frame = planner.map_or(crate::observation::Frame::Ego, |p| p.frame());
-    let replays: Vec<Replay> = episodes
-        .iter()
-        .zip(traces)
-        .map(|(&(i, t0), trace)| {
-            let log = &logs[i];
-            let mut history: Vec<(i64, Pose2)> = (0..(HISTORY_US / SIM_DT_US))
-                .map(|k| {
-                    let t = t0 - HISTORY_US + k * SIM_DT_US;
-                    (t, log_pose_clamped(log, t))
-                })
-                .collect();
-            history.extend(trace.steps.iter().map(|s| (s.t_us, s.sim.pose)));
-            let inputs = trace
-                .replans
-                .iter()
-                .enumerate()
-                .map(|(k, r)| {
-                    let st = &trace.steps[k * STEPS_PER_REPLAN].sim;
-                    let past: [[f64; 2]; N_HIST] = std::array::from_fn(|j| {
-                        history_at(&history, r.t_us - (N_HIST - j) as i64 * DT_WP_US)
-                    });
-                    PlannerInput::from_world(
-                        frame,
-                        &st.pose,
-                        &past,
-                        st.speed,
-                        st.accel,
-                        st.yaw_rate,
-                        r.command,
-                    )
-                })
-                .collect();
-            let agents = trace.steps[1..]
-                .iter()
-                .map(|s| agents_at(log, s.t_us))
-                .collect();
-            Replay {
-                log,
-                trace,
-                agents,
-                inputs,
-                history,
-            }
-        })
-        .collect();
-    let steps: usize = replays.iter().map(|r| r.trace.steps.len() - 1).sum();
-    let controller = Controller::new(cfg.controller);
-    // The controller's commands, recorded for the dynamics replay.
-    let commands: Vec<Vec<Actuation>> = replays
-        .iter()
-        .map(|r| {
-            (0..r.trace.steps.len() - 1)
-                .map(|i| replay_actuation(&controller, r, i))
-                .collect()
-        })
-        .collect();
-    type Part<'p> = (String, Box<dyn FnMut(usize, &Replay) + 'p>);
-    let mut parts: Vec<Part> = Vec::new();
-    if let Some(p) = planner {
-        parts.push((
-            "planner forward (features, normalise, MLP, decode, to world)".into(),
-            Box::new(move |_, r: &Replay| {
-                for (input, st) in r
-                    .inputs
-                    .iter()
-                    .zip(r.trace.steps.iter().step_by(STEPS_PER_REPLAN))
-                {
-                    let plan = p.plan(input);
-                    let world: Vec<[f64; 2]> = plan
-                        .iter()
-                        .map(|q| p.frame().to_world(&st.sim.pose, *q))
-                        .collect();
-                    black_box(world);
-                }
-            }),
-        ));
-    }
-    parts.push((
-        "planner input (history interpolation, frame)".into(),
-        Box::new(move |_, r: &Replay| {
-            for (k, rep) in r.trace.replans.iter().enumerate() {
-                let st = &r.trace.steps[k * STEPS_PER_REPLAN].sim;
-                let past: [[f64; 2]; N_HIST] = std::array::from_fn(|j| {
-                    history_at(&r.history, rep.t_us - (N_HIST - j) as i64 * DT_WP_US)
-                });
-                black_box(PlannerInput::from_world(
-                    frame,
-                    &st.pose,
-                    &past,
-                    st.speed,
-                    st.accel,
-                    st.yaw_rate,
-                    rep.command,
-                ));
-            }
-        }),
-    ));
-    parts.push((
-        "log lookups (log state every step, command every replan)".into(),
-        Box::new(|_, r: &Replay| {
-            let (first, last) = r.log.time_span();
-            for (i, s) in r.trace.steps[1..].iter().enumerate() {
-                black_box(r.log.ego_state_at(s.t_us.clamp(first, last)));
-                if i % STEPS_PER_REPLAN == 0 {
-                    black_box(log_command_clamped(r.log, r.trace.steps[i].t_us));
-                }
-            }
-        }),
-    ));
-    parts.push((
-        "agents_at (interpolate every agent box)".into(),
-        Box::new(|_, r: &Replay| {
-            for s in &r.trace.steps[1..] {
-                black_box(agents_at(r.log, s.t_us));
-            }
-        }),
-    ));
-    if !make_dynamics(cfg.dynamics, cfg.limits).detects_collisions() {
-        parts.push((
-            "collision check (geometric_contacts)".into(),
-            Box::new(|_, r: &Replay| {
-                for (s, agents) in r.trace.steps[1..].iter().zip(&r.agents) {
-                    black_box(geometric_contacts(&s.sim.pose, agents));
-                }
-            }),
-        ));
-    }
-    parts.push((
-        "off-road query (offroad_at, 4 corners)".into(),
-        Box::new(|_, r: &Replay| {
-            for s in &r.trace.steps {
-                black_box(offroad_at(r.log, &s.sim.pose));
-            }
-        }),
-    ));
-    parts.push((
-        "controller (pure pursuit + speed P)".into(),
-        Box::new(|_, r: &Replay| {
-            for i in 0..r.trace.steps.len() - 1 {
-                black_box(replay_actuation(&controller, r, i));
-            }
-        }),
-    ));
-    parts.push((
-        format!(
-            "dynamics step ({}, incl. per-episode construction)",
-            cfg.dynamics
-        ),
-        Box::new(|e, r: &Replay| {
-            let mut dynamics: Box<dyn Dynamics> = make_dynamics(cfg.dynamics, cfg.limits);
-            dynamics.reset(r.trace.steps[0].sim);
-            for (cmd, agents) in commands[e].iter().zip(&r.agents) {
-                black_box(dynamics.step(*cmd, SIM_DT, agents));
-            }
-        }),
-    ));
-    // The whole loop, timed in the same rounds, is what the parts are shares of.
-    let mut whole: Box<dyn FnMut(usize, &Replay)> = Box::new(|_, r: &Replay| {
-        black_box(run_episode(r.log, r.trace.t0_us, policy, cfg).ok());
-    });
-    // Rounds of one pass per part (and one of the whole loop); the fastest pass of each is
-    // kept, which discards the rounds that other load on the machine disturbed.
-    let mut best = vec![f64::INFINITY; parts.len() + 1];
+) -> Result<Vec<ProfilePart>> {
+    let mut steps;
+    let mut whole = f64::INFINITY;
+    let mut best: std::collections::BTreeMap<Stage, f64> = Default::default();
     let started = Instant::now();
     let mut rounds = 0;
     while rounds < 3 || started.elapsed().as_secs_f64() < min_s {
-        for (k, f) in parts
-            .iter_mut()
-            .map(|p| &mut p.1)
-            .chain(std::iter::once(&mut whole))
-            .enumerate()
-        {
-            let t = Instant::now();
-            for (e, r) in replays.iter().enumerate() {
-                f(e, r);
-            }
-            best[k] = best[k].min(1e9 * t.elapsed().as_secs_f64() / steps as f64);
+        let t = Instant::now();
+        steps = 0;
+        for &(i, t0) in episodes {
+            steps += drive(&logs[i], t0, planner, cfg, None)?.steps.len() - 1;
+        }
+        whole = whole.min(1e9 * t.elapsed().as_secs_f64() / steps as f64);
+        let mut probe = StageTimes::default();
+        for &(i, t0) in episodes {
+            black_box(drive(&logs[i], t0, planner, cfg, Some(&mut probe))?);
+        }
+        for (stage, ns) in probe.ns {
+            let v = ns as f64 / steps as f64;
+            let b = best.entry(stage).or_insert(f64::INFINITY);
+            *b = b.min(v);
         }
         rounds += 1;
     }
-    let total = best[parts.len()];
-    let explained: f64 = best[..parts.len()].iter().sum();
-    let mut out: Vec<ProfilePart> = parts
+    let explained: f64 = best.values().sum();
+    let mut out: Vec<ProfilePart> = best
         .iter()
-        .zip(&best)
-        .map(|((name, _), &ns)| ProfilePart {
-            part: name.clone(),
+        .map(|(stage, &ns)| ProfilePart {
+            part: stage.label().into(),
             ns_per_step: ns,
-            share: ns / total,
+            share: ns / whole,
         })
         .collect();
     out.push(ProfilePart {
         part: "rest (records, allocations, loop; whole − parts)".into(),
-        ns_per_step: total - explained,
-        share: (total - explained) / total,
+        ns_per_step: whole - explained,
+        share: (whole - explained) / whole,
     });
     out.push(ProfilePart {
-        part: format!("whole closed loop (run_episode, fastest of {rounds} passes)"),
-        ns_per_step: total,
+        part: format!("whole closed loop (unprobed, fastest of {rounds} passes)"),
+        ns_per_step: whole,
         share: 1.0,
     });
-    out
-}
-
-/// The controller's command at step `i` of a recorded episode.
-fn replay_actuation(controller: &Controller, r: &Replay, i: usize) -> Actuation {
-    let k = i / STEPS_PER_REPLAN;
-    let start = &r.trace.steps[k * STEPS_PER_REPLAN];
-    let plan = &r.trace.replans[k].closed_loop[1..];
-    controller.actuation(
-        &r.trace.steps[i].sim,
-        r.trace.steps[i].t_us,
-        start.t_us,
-        start.sim.pose,
-        plan,
-        DT_WP,
-    )
+    Ok(out)
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1676,7 +1513,7 @@ mod tests {
     #[ignore = "minutes of benchmarking; run by hand"]
     fn full_default_bench_prints_its_table() {
         let opts = BenchOptions {
-            dataroot: crate::data::resolve_dataroot(None).ok(),
+            dataroot: sim_eval::data::resolve_dataroot(None).ok(),
             torch_python: std::env::var_os("SIM_EVAL_TORCH_PYTHON").map(PathBuf::from),
             ..BenchOptions::default()
         };
@@ -1732,5 +1569,86 @@ mod tests {
             text.contains("kinematic") && text.contains("rapier2d") && text.contains("off-road"),
             "{text}"
         );
+    }
+}
+
+/// `sim-eval bench`: training throughput vs PyTorch, FLOP/s vs the machine's matmul rate,
+/// closed-loop sim steps/s (kinematic, rapier2d) with a per-stage profile, the `run` wall
+/// time, and highway-env through the bridge beside the Rust simulator, in one run.
+#[derive(Parser, Debug)]
+#[command(name = "sim-eval bench", version)]
+struct BenchArgs {
+    /// Folder holding `<version>/` and `maps/` [default: $NUSCENES_DATAROOT]
+    #[arg(long, env = "NUSCENES_DATAROOT")]
+    dataroot: Option<PathBuf>,
+    /// Planner cache.
+    #[arg(long, env = "SIM_EVAL_CACHE", default_value = "cache/planners")]
+    cache_dir: PathBuf,
+    /// Python with torch for the side-by-side PyTorch run (a venv from
+    /// python/bench-requirements.txt); without it PyTorch is reported as not available.
+    #[arg(long, env = "SIM_EVAL_TORCH_PYTHON")]
+    torch_python: Option<PathBuf>,
+    /// Python venv with highway-env for the bridge section [default: $VIRTUAL_ENV].
+    #[arg(long, env = "VIRTUAL_ENV")]
+    python_env: Option<PathBuf>,
+    /// Write the report as JSON here too.
+    #[arg(long, default_value = "reports/bench.json")]
+    out: PathBuf,
+}
+
+/// highway-env through the bridge next to the Rust kinematic backend, in the same run.
+fn highway_section(a: &BenchArgs, report: &BenchReport) -> Result<serde_json::Value> {
+    let env = match sim_eval::util::python::resolve_python_env(a.python_env.as_deref()) {
+        Ok(env) => env,
+        Err(e) => return Ok(serde_json::Value::String(format!("not available: {e:#}"))),
+    };
+    let cfg = sim_eval::sim::highway::HighwayConfig::default();
+    let b = sim_eval::sim::highway::bench_bridge(&env, &cfg, 0, 400)?;
+    let rust = report.closed_loop.measured().and_then(|c| {
+        c.backends
+            .iter()
+            .find(|x| x.dynamics == "kinematic")
+            .map(|x| x.steps_per_s)
+    });
+    println!(
+        "\nhighway-env {} ({} Hz): {:.0} sim frames/s through the bridge, {:.0} from pure Python (bridge overhead {:+.1}%)",
+        b.env_id,
+        cfg.simulation_frequency,
+        b.bridge_frames_per_s,
+        b.python_frames_per_s,
+        100.0 * (b.python_frames_per_s / b.bridge_frames_per_s - 1.0)
+    );
+    if let Some(r) = rust {
+        println!(
+            "Rust kinematic closed loop: {r:.0} sim steps/s = {:.0}× highway-env's frames through the bridge",
+            r / b.bridge_frames_per_s
+        );
+    }
+    Ok(serde_json::to_value(&b)?)
+}
+
+fn run_main(a: BenchArgs) -> Result<()> {
+    let opts = BenchOptions {
+        dataroot: a.dataroot.clone(),
+        cache_dir: a.cache_dir.clone(),
+        torch_python: a.torch_python.clone(),
+        ..Default::default()
+    };
+    let report = run_bench(&opts)?;
+    print!("{}", render(&report));
+    let mut json = serde_json::to_value(&report)?;
+    json["highway_bridge"] = highway_section(&a, &report)?;
+    sim_eval::util::io::write_json(&a.out, &json)?;
+    eprintln!("wrote {}", a.out.display());
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    match run_main(BenchArgs::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
     }
 }

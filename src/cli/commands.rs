@@ -1,0 +1,247 @@
+//! The commands: each turns parsed arguments into a call of the library and prints or writes
+//! its result. No evaluation logic lives here.
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+
+use super::args::{
+    BenchArgs, CheckArgs, CheckFormat, CompareArgs, EvalArgs, RecordArtifactsArgs, RunArgs,
+    SourceArg, TrainArgs,
+};
+use crate::data::resolve_dataroot;
+use crate::eval::check::{CheckOptions, CheckOutcome, Status, run_check};
+use crate::eval::compare::{CompareOptions, render_markdown, run_compare};
+use crate::eval::run::run_scenario;
+use crate::eval::scenario::{self, LoadedScenario};
+use crate::eval::train::{Demos, evaluate_checkpoint, load_split, train_checkpoint};
+use crate::eval::RunContext;
+use crate::output::recording::{RecordOptions, record_run};
+use crate::output::report::{RunOutput, render_checkpoint_metrics, render_table, write_report};
+use crate::planner::encoding::{Encoding, Loss};
+use crate::util::io::{write_atomic, write_json};
+use crate::util::python::resolve_python_env;
+
+fn progress_bar(len: u64, prefix: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix:>9} [{bar:40}] {pos}/{len} {msg} ({elapsed}, eta {eta})",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(prefix.to_string());
+    bar
+}
+
+pub fn train(a: TrainArgs, python_env: Option<PathBuf>) -> Result<()> {
+    let spec = a.spec.spec(a.encoding, a.loss, a.seed);
+    let demos = match a.source {
+        SourceArg::Nuscenes => Demos::Nuscenes {
+            dataroot: resolve_dataroot(a.data.dataroot.as_deref())?,
+            version: a.data.version.clone(),
+            train_split: a.train_split.clone(),
+            val_split: a.val_split.clone(),
+        },
+        SourceArg::HighwayEnv => Demos::HighwayEnv {
+            python: resolve_python_env(python_env.as_deref())?,
+            env_id: a.env_id.clone(),
+            episodes: a.episodes,
+            seed: a.seed,
+        },
+    };
+    let bar = progress_bar(spec.epochs as u64, "train");
+    bar.set_message("epochs");
+    let metrics = train_checkpoint(&spec, &demos, &a.out, Some(&bar))?;
+    bar.finish_and_clear();
+    print!("{}", render_checkpoint_metrics(&metrics));
+    println!(
+        "wrote {}/{{model.safetensors,config.json,metrics.json}}",
+        a.out.display()
+    );
+    Ok(())
+}
+
+pub fn eval(a: EvalArgs) -> Result<()> {
+    let root = resolve_dataroot(a.data.dataroot.as_deref())?;
+    let metrics = evaluate_checkpoint(&a.checkpoint, &root, &a.data.version)?;
+    print!("{}", render_checkpoint_metrics(&metrics));
+    Ok(())
+}
+
+pub fn compare(a: CompareArgs) -> Result<()> {
+    if a.seeds == 0 {
+        bail!("--seeds must be at least 1");
+    }
+    if a.cv == 1 {
+        bail!("--cv needs at least 2 folds (or 0 to turn it off)");
+    }
+    let base = a.spec.spec(Encoding::Relative, Loss::L1, a.seed);
+    base.validate()?;
+    let root = resolve_dataroot(a.data.dataroot.as_deref())?;
+    let train_logs = load_split(&root, &a.data.version, "train")?;
+    let val_logs = load_split(&root, &a.data.version, "val")?;
+    let names = |logs: &[crate::data::types::DrivingLog]| {
+        logs.iter()
+            .map(|l| l.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let opts = CompareOptions {
+        base,
+        encodings: a.encodings.clone(),
+        losses: a.losses.clone(),
+        seeds: a.seeds,
+        cv_folds: a.cv,
+        bootstrap: a.bootstrap,
+        threads: a.threads,
+        data_label: format!(
+            "nuScenes {} ({} train scenes: {}; {} val scenes: {})",
+            a.data.version,
+            train_logs.len(),
+            names(&train_logs),
+            val_logs.len(),
+            names(&val_logs)
+        ),
+        version: a.data.version.clone(),
+    };
+    let started = std::time::Instant::now();
+    let report = run_compare(&opts, &train_logs, &val_logs)?;
+    let command = format!("sim-eval compare --seeds {} --cv {}", a.seeds, a.cv);
+    let md = render_markdown(&report, &command);
+    let json_path = a.report.with_extension("json");
+    write_json(&json_path, &report).with_context(|| format!("writing {}", json_path.display()))?;
+    write_atomic(&a.report, md.as_bytes())?;
+    print!("{md}");
+    eprintln!(
+        "compare took {:.1} s; wrote {} and {}",
+        started.elapsed().as_secs_f64(),
+        a.report.display(),
+        json_path.display()
+    );
+    Ok(())
+}
+
+pub fn list() -> Result<()> {
+    for (name, desc) in scenario::list()? {
+        println!("{name:<36} {desc}");
+    }
+    Ok(())
+}
+
+pub fn run(a: RunArgs, python_env: Option<PathBuf>) -> Result<()> {
+    let sc = scenario::load(&a.scenario)?;
+    let ctx = a.common.context(python_env);
+    let started = std::time::Instant::now();
+    let out = run_scenario(&ctx, &sc)?;
+    let elapsed = started.elapsed().as_secs_f64();
+    let json = a.reports.join(format!("{}.json", sc.name));
+    let png = a.reports.join(format!("{}.png", sc.name));
+    crate::output::plot::plot_drift(&out.report, &png)?;
+    write_report(&json, &out.report)?;
+    print!("{}", render_table(&out.report));
+    eprintln!(
+        "{} in {elapsed:.2} s; wrote {} and {}",
+        sc.name,
+        json.display(),
+        png.display()
+    );
+    if let Some(rrd) = a.rrd {
+        let path = if rrd.as_os_str().is_empty() {
+            PathBuf::from("artifacts").join(format!("{}.rrd", sc.name))
+        } else {
+            rrd
+        };
+        record(&sc, &out, &path)?;
+    }
+    Ok(())
+}
+
+fn record(sc: &LoadedScenario, out: &RunOutput, path: &Path) -> Result<()> {
+    let opts = RecordOptions {
+        max_episodes: sc.scenario.record.max_episodes,
+    };
+    let n = record_run(path, &format!("sim-eval/{}", sc.name), out, &opts)?;
+    let size = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    eprintln!(
+        "recorded {n} episode(s) of {} into {} ({:.2} MB)",
+        sc.name,
+        path.display(),
+        size as f64 / 1e6
+    );
+    Ok(())
+}
+
+pub fn record_artifacts(a: RecordArtifactsArgs, python_env: Option<PathBuf>) -> Result<()> {
+    let names = if a.scenarios.is_empty() {
+        scenario::list()?.into_iter().map(|(n, _)| n).collect()
+    } else {
+        a.scenarios.clone()
+    };
+    let ctx = a.common.context(python_env);
+    for name in names {
+        let sc = scenario::load(&name)?;
+        let out = run_scenario(&ctx, &sc)?;
+        record(&sc, &out, &a.out.join(format!("{}.rrd", sc.name)))?;
+    }
+    Ok(())
+}
+
+/// Run the benchmark binary `sim-eval-bench` that is built beside this one.
+pub fn bench(a: BenchArgs, python_env: Option<PathBuf>) -> Result<()> {
+    let exe = std::env::current_exe().context("cannot locate the sim-eval binary")?;
+    let bench = exe.with_file_name(format!("sim-eval-bench{}", std::env::consts::EXE_SUFFIX));
+    if !bench.is_file() {
+        bail!(
+            "the benchmark binary {} is not built; build it with `cargo build --release --bin sim-eval-bench`",
+            bench.display()
+        );
+    }
+    let mut cmd = std::process::Command::new(&bench);
+    cmd.args(&a.args);
+    if let Some(p) = python_env {
+        cmd.arg("--python-env").arg(p);
+    }
+    let status = cmd
+        .status()
+        .with_context(|| format!("cannot run {}", bench.display()))?;
+    if !status.success() {
+        bail!("{} failed ({status})", bench.display());
+    }
+    Ok(())
+}
+
+/// `check`: `Ok(true)` when every metric passes, `Ok(false)` on a regression.
+pub fn check(a: CheckArgs, python_env: Option<PathBuf>) -> Result<bool> {
+    let mut ctx: RunContext = a.common.context(python_env);
+    ctx.progress = a.format == CheckFormat::Table;
+    let opts = CheckOptions {
+        scenarios: a.scenarios.clone(),
+        all: a.all,
+        update: a.update,
+        baselines_dir: a.baselines.clone(),
+    };
+    let outcome: CheckOutcome = run_check(&ctx, &opts)?;
+    match a.format {
+        CheckFormat::Table => print!("{}", crate::eval::check::render_table(&outcome)),
+        CheckFormat::Json => println!("{}", crate::eval::check::render_json(&outcome)),
+    }
+    if let Some(path) = &a.summary {
+        write_atomic(
+            path,
+            crate::eval::check::render_markdown_summary(&outcome).as_bytes(),
+        )?;
+    }
+    if outcome.failed {
+        eprintln!(
+            "drift regression: {} metric(s) failed their tolerance",
+            outcome
+                .rows
+                .iter()
+                .filter(|r| r.status == Status::Fail)
+                .count()
+        );
+    }
+    Ok(!outcome.failed)
+}

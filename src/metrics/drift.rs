@@ -1,0 +1,121 @@
+//! Drift: how far the simulated ego is from the reference (log) at each 0.1 s step.
+//!
+//! - d(τ) = ‖xy_sim(τ) − xy_log(τ)‖; `d_mean` is its mean over the steps τ > 0 (closed-loop
+//!   ADE), `d_final` = d(H), `d_max` its maximum; `d_at_s[k]` = d(k+1 s).
+//! - heading error |wrap(ψ_sim − ψ_log)| (mean, final, max).
+//! - time-to-divergence: the first τ with d(τ) > 2 m, or H if never.
+//! - `ol_*`: the same d(τ) for the open-loop counterpart; `gap_at_s` = d − d_ol per second.
+
+use serde::{Deserialize, Serialize};
+
+use crate::data::types::wrap_angle;
+use crate::sim::trace::{EpisodeTrace, SIM_DT};
+
+/// d(τ) above this counts as divergence, metres.
+pub const DIVERGENCE_M: f64 = 2.0;
+
+/// The drift family of one episode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Drift {
+    pub d_at_s: Vec<f64>,
+    pub d_mean: f64,
+    pub d_final: f64,
+    pub d_max: f64,
+    pub heading_err_mean: f64,
+    pub heading_err_final: f64,
+    pub heading_err_max: f64,
+    pub time_to_divergence_s: f64,
+    pub ol_d_at_s: Vec<f64>,
+    pub ol_d_mean: f64,
+    pub ol_d_final: f64,
+    pub gap_at_s: Vec<f64>,
+}
+
+pub(crate) fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// Mean over the steps after the first (τ > 0); 0 for a one-step trace.
+pub(crate) fn mean_after0(v: &[f64]) -> f64 {
+    let n = v.len().saturating_sub(1);
+    if n == 0 {
+        0.0
+    } else {
+        v[1..].iter().sum::<f64>() / n as f64
+    }
+}
+
+/// Values at 1, 2, … s (every 10th step).
+fn at_seconds(v: &[f64]) -> Vec<f64> {
+    let per_s = (1.0 / SIM_DT).round() as usize;
+    let n = v.len().saturating_sub(1);
+    (1..=n / per_s).map(|k| v[k * per_s]).collect()
+}
+
+/// Drift of one trace (see the module docs).
+pub fn drift(tr: &EpisodeTrace) -> Drift {
+    let steps = &tr.steps;
+    let n = steps.len().saturating_sub(1);
+    let d: Vec<f64> = steps
+        .iter()
+        .map(|s| dist(s.sim.pose.xy(), s.log.xy()))
+        .collect();
+    let d_ol: Vec<f64> = steps
+        .iter()
+        .map(|s| dist(s.open_loop.xy(), s.log.xy()))
+        .collect();
+    let he: Vec<f64> = steps
+        .iter()
+        .map(|s| wrap_angle(s.sim.pose.yaw - s.log.yaw).abs())
+        .collect();
+    let ttd = d
+        .iter()
+        .position(|&x| x > DIVERGENCE_M)
+        .map_or(n as f64 * SIM_DT, |i| i as f64 * SIM_DT);
+    let d_at_s = at_seconds(&d);
+    let ol_d_at_s = at_seconds(&d_ol);
+    let gap_at_s = d_at_s.iter().zip(&ol_d_at_s).map(|(a, b)| a - b).collect();
+    Drift {
+        d_mean: mean_after0(&d),
+        d_final: d[n],
+        d_max: d.iter().cloned().fold(0.0, f64::max),
+        heading_err_mean: mean_after0(&he),
+        heading_err_final: he[n],
+        heading_err_max: he.iter().cloned().fold(0.0, f64::max),
+        time_to_divergence_s: ttd,
+        ol_d_mean: mean_after0(&d_ol),
+        ol_d_final: d_ol[n],
+        d_at_s,
+        ol_d_at_s,
+        gap_at_s,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metrics::testing::{offset_drive, straight_drive};
+
+    #[test]
+    fn on_the_log_nothing_drifts() {
+        let d = drift(&straight_drive(5.0, 8.0));
+        assert_eq!((d.d_mean, d.d_final, d.d_max), (0.0, 0.0, 0.0));
+        assert_eq!(d.time_to_divergence_s, 8.0);
+        assert_eq!(d.d_at_s.len(), 8);
+        assert_eq!(d.heading_err_max, 0.0);
+    }
+
+    #[test]
+    fn a_lateral_offset_growing_linearly() {
+        // Offset 0.5 m per second to the left: d(τ) = 0.5 τ, diverges after 4 s.
+        let d = drift(&offset_drive(5.0, 8.0, |t| 0.5 * t));
+        assert!((d.d_final - 4.0).abs() < 1e-9, "{}", d.d_final);
+        assert!((d.d_at_s[1] - 1.0).abs() < 1e-9);
+        // Mean over τ = 0.1 … 8.0 of 0.5 τ = 0.5 · 4.05.
+        assert!((d.d_mean - 2.025).abs() < 1e-9, "{}", d.d_mean);
+        assert!((d.time_to_divergence_s - 4.1).abs() < 1e-9);
+        // The open-loop counterpart sits on the log here: the gap is the whole drift.
+        assert_eq!(d.ol_d_mean, 0.0);
+        assert!((d.gap_at_s[7] - 4.0).abs() < 1e-9);
+    }
+}
