@@ -33,6 +33,9 @@ use std::path::Path;
 
 /// Default grid cell size, metres.
 pub const DEFAULT_CELL_SIZE: f64 = 10.0;
+/// Largest accepted |coordinate| of a GeoJSON position, metres: a city map spans kilometres,
+/// so anything beyond ±10⁷ m is a broken file (and would make the grid degenerate).
+pub const MAX_ABS_COORDINATE_M: f64 = 1e7;
 /// Search radius of [`DrivableArea::outside_by`], metres; farther points report +∞.
 pub const OUTSIDE_SEARCH_RADIUS: f64 = 50.0;
 /// Upper bound on the number of grid cells; the cell size doubles until the grid fits.
@@ -161,7 +164,11 @@ impl DrivableArea {
 
     /// Parse GeoJSON text; `origin_name` (a file path or label) is used in error messages and
     /// returned by [`DrivableArea::name`].
+    ///
+    /// A leading UTF-8 byte-order mark is skipped (line and column numbers then count from
+    /// after it, as editors show them).
     pub fn from_geojson_str(s: &str, origin_name: &str) -> Result<Self> {
+        let s = s.strip_prefix('\u{feff}').unwrap_or(s);
         let value: Value = serde_json::from_str(s).map_err(|e| json_error(s, origin_name, e))?;
         let mut polygons = Vec::new();
         parse_geometry(&value, "$", origin_name, &mut polygons)?;
@@ -736,6 +743,12 @@ fn parse_polygon(v: &Value, path: &str, origin: &str) -> Result<Polygon> {
             let y = arr[1].as_f64().ok_or_else(bad)?;
             if !x.is_finite() || !y.is_finite() {
                 bail!("{origin}: {rp}[{k}]: non-finite coordinate [{x}, {y}]");
+            }
+            if x.abs() > MAX_ABS_COORDINATE_M || y.abs() > MAX_ABS_COORDINATE_M {
+                bail!(
+                    "{origin}: {rp}[{k}]: coordinate [{x:?}, {y:?}] is outside the physical range: \
+                     positions must lie within ±{MAX_ABS_COORDINATE_M:e} m"
+                );
             }
             verts.push([x, y]);
         }

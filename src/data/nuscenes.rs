@@ -8,10 +8,42 @@
 //! radar and lidar sweep), so each table is parsed in one streaming pass into typed rows that
 //! borrow from the file's bytes; only the fields used here are read, unknown fields are
 //! ignored, and only the rows that are needed are kept. Every lookup goes through a hash map,
-//! so the whole load is linear in the size of the tables.
+//! so the whole load is linear in the size of the tables. A UTF-8 byte-order mark at the start
+//! of a table is skipped (line and column numbers then count from after it, as editors show
+//! them); a UTF-16 one is an error.
 //!
 //! Bad input gives an error that names the file and, where possible, the row token, the
 //! missing token, or the line and column of the problem.
+//!
+//! # Cross-checks between the tables
+//!
+//! The tables are checked against each other for the selected scenes (rows of other scenes
+//! are only looked up, not checked), and each failure names the table, the token(s) and both
+//! values:
+//!
+//! * **Sample chain.** From the scene's `first_sample_token`, the `next` links visit every
+//!   sample of the scene (and no other), each `prev` points back, the times strictly increase,
+//!   and the chain ends at `last_sample_token` (when the scene row has one).
+//! * **Samples against ego poses.** Every sample has exactly one `LIDAR_TOP` key frame on the
+//!   scene's lidar chain, and the timestamp of that key frame's ego pose is within
+//!   [`MAX_SAMPLE_EGO_OFFSET_US`] (50 ms) of the sample's timestamp.
+//! * **Ego track.** Ego-pose times strictly increase along the lidar chain.
+//! * **Annotations.** `sample_annotation` rows carry no timestamp of their own: an annotation's
+//!   time *is* its sample's time, so what can be checked is that this time is consistent. The
+//!   `next` link of an annotation leads to an annotation of the same instance, in the same
+//!   scene, at a strictly later sample, whose `prev` points back (and `prev` links likewise);
+//!   an instance has at most one annotation per sample; and all annotations of an instance
+//!   (in any scene) lie in one scene.
+//! * **Time arithmetic** is checked (`checked_sub`, no wrapping casts). Every timestamp used
+//!   must lie within ±[`MAX_ABS_TIMESTAMP_US`] (2⁶¹ µs, about 73 000 years around 1970), so no
+//!   difference of two of them can overflow in later code either.
+//!
+//! # Physical ranges
+//!
+//! Finite but impossible values of the rows that are used are refused with the file, token,
+//! field and value: coordinates (`translation`) outside ±[`MAX_ABS_COORDINATE_M`] (10⁷ m),
+//! rotations that are not unit quaternions within [`UNIT_QUATERNION_TOLERANCE`]
+//! (`| |q| − 1 | ≤ 10⁻³`), and box sizes outside (0, [`MAX_BOX_SIZE_M`]) (50 m).
 
 use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
@@ -31,6 +63,16 @@ use crate::map::DrivableArea;
 
 /// The sensor channel whose `sample_data` chain gives the ego track.
 pub const EGO_CHANNEL: &str = "LIDAR_TOP";
+/// Largest accepted |coordinate| of a `translation`, metres (the GeoJSON maps use the same).
+pub const MAX_ABS_COORDINATE_M: f64 = crate::map::MAX_ABS_COORDINATE_M;
+/// Largest accepted `| |q| − 1 |` of a rotation quaternion.
+pub const UNIT_QUATERNION_TOLERANCE: f64 = 1e-3;
+/// Box sizes must be positive and below this, metres.
+pub const MAX_BOX_SIZE_M: f64 = 50.0;
+/// Largest accepted |sample time − time of the ego pose of its LIDAR_TOP key frame|, µs.
+pub const MAX_SAMPLE_EGO_OFFSET_US: i64 = 50_000;
+/// Largest accepted |timestamp|, µs (2⁶¹): any difference of two fits an `i64` with room.
+pub const MAX_ABS_TIMESTAMP_US: i64 = 1 << 61;
 
 /// What [`load_nuscenes`] reads.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -64,6 +106,8 @@ struct SceneRow {
     name: String,
     log_token: String,
     first_sample_token: String,
+    #[serde(default)]
+    last_sample_token: String,
 }
 
 #[derive(Deserialize)]
@@ -87,6 +131,10 @@ struct SampleRow<'a> {
     timestamp: i64,
     #[serde(borrow)]
     scene_token: Cow<'a, str>,
+    #[serde(borrow)]
+    prev: Cow<'a, str>,
+    #[serde(borrow)]
+    next: Cow<'a, str>,
 }
 
 #[derive(Deserialize)]
@@ -138,6 +186,10 @@ struct AnnotationRow<'a> {
     translation: [f64; 3],
     size: [f64; 3],
     rotation: [f64; 4],
+    #[serde(borrow)]
+    prev: Cow<'a, str>,
+    #[serde(borrow)]
+    next: Cow<'a, str>,
 }
 
 #[derive(Deserialize)]
@@ -152,11 +204,20 @@ struct CategoryRow {
     name: String,
 }
 
+/// A sample: its time, scene (index into the scene list) and chain links.
+struct Sample {
+    t_us: i64,
+    scene: usize,
+    prev: String,
+    next: String,
+}
+
 /// A kept LIDAR_TOP `sample_data` row.
 struct LidarRow {
     token: String,
     /// Index into the full scene list of the scene of this row's sample.
     scene: usize,
+    sample: String,
     ego_pose_token: String,
     is_key_frame: bool,
     prev: String,
@@ -169,8 +230,16 @@ struct EgoPose {
     rotation: [f64; 4],
 }
 
-/// Annotations of one instance in one scene: (sample time, pose, size).
-type AnnotationAcc = Vec<(i64, Pose2, [f64; 3])>;
+/// One annotation of an instance in a scene.
+struct Annotation {
+    token: String,
+    t_us: i64,
+    pose: Pose2,
+    size: [f64; 3],
+}
+
+/// Annotations of one scene by instance token.
+type SceneAnnotations = HashMap<String, Vec<Annotation>>;
 
 // ---------------------------------------------------------------------------------------------
 // Reading tables.
@@ -242,6 +311,7 @@ where
         }
     }
 
+    let bytes = strip_bom(path, bytes)?;
     let mut failed = None;
     let mut de = serde_json::Deserializer::from_slice(bytes);
     let res = (&mut de)
@@ -414,6 +484,79 @@ fn file_name(path: &Path) -> Cow<'_, str> {
         .map_or_else(|| path.to_string_lossy(), |n| n.to_string_lossy())
 }
 
+/// A table's bytes without a leading UTF-8 byte-order mark; a UTF-16 mark is an error.
+fn strip_bom<'a>(path: &Path, bytes: &'a [u8]) -> Result<&'a [u8]> {
+    if let Some(rest) = bytes.strip_prefix(b"\xEF\xBB\xBF") {
+        return Ok(rest);
+    }
+    if bytes.starts_with(b"\xFF\xFE") || bytes.starts_with(b"\xFE\xFF") {
+        bail!(
+            "{} starts with a UTF-16 byte-order mark: nuScenes tables must be UTF-8 JSON",
+            path.display()
+        );
+    }
+    Ok(bytes)
+}
+
+/// Reject coordinates outside ±[`MAX_ABS_COORDINATE_M`].
+fn check_coordinates(path: &Path, token: &str, field: &str, values: &[f64]) -> Result<()> {
+    if values.iter().any(|v| v.abs() > MAX_ABS_COORDINATE_M) {
+        bail!(
+            "{}: row {token:?} field `{field}` = {values:?} is outside the physical range: \
+             coordinates must lie within ±{MAX_ABS_COORDINATE_M:e} m",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// Reject a rotation that is not a unit quaternion within [`UNIT_QUATERNION_TOLERANCE`].
+fn check_rotation(path: &Path, token: &str, field: &str, q: &[f64; 4]) -> Result<()> {
+    let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if !((norm - 1.0).abs() <= UNIT_QUATERNION_TOLERANCE) {
+        bail!(
+            "{}: row {token:?} field `{field}` = {q:?} is not a unit quaternion (norm {norm}; \
+             | |q| - 1 | must be at most {UNIT_QUATERNION_TOLERANCE:e})",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// Reject box sizes that are not in (0, [`MAX_BOX_SIZE_M`]).
+fn check_size(path: &Path, token: &str, field: &str, size: &[f64; 3]) -> Result<()> {
+    if size.iter().any(|&v| !(v > 0.0 && v < MAX_BOX_SIZE_M)) {
+        bail!(
+            "{}: row {token:?} field `{field}` = {size:?} is outside the physical range: box \
+             sizes must be > 0 and < {MAX_BOX_SIZE_M} m",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// Reject timestamps outside ±[`MAX_ABS_TIMESTAMP_US`].
+fn check_timestamp(path: &Path, token: &str, field: &str, t_us: i64) -> Result<()> {
+    if t_us.checked_abs().is_none_or(|a| a > MAX_ABS_TIMESTAMP_US) {
+        bail!(
+            "{}: row {token:?} field `{field}` = {t_us} is outside the accepted range of \
+             ±{MAX_ABS_TIMESTAMP_US} µs (2^61)",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// `a − b` in µs, or an error saying which difference overflows.
+fn time_diff(a: i64, b: i64, what: impl FnOnce() -> String) -> Result<i64> {
+    a.checked_sub(b).ok_or_else(|| {
+        anyhow!(
+            "time difference overflows an i64 ({a} - {b} µs): {}",
+            what()
+        )
+    })
+}
+
 // ---------------------------------------------------------------------------------------------
 // Loading.
 
@@ -430,9 +573,60 @@ fn file_name(path: &Path) -> Cow<'_, str> {
 ///   the location's GeoJSON drivable area exists (loaded once per location, shared).
 ///
 /// Errors name the file and the offending row, token, or line and column: a missing data root,
-/// version folder or table file, malformed JSON, non-finite numbers, dangling tokens, and
-/// unknown scene names in [`LoadOptions::scenes`].
+/// version folder or table file, malformed JSON, non-finite numbers, values outside the
+/// physical ranges, tables that disagree with each other (see the module docs), dangling or
+/// duplicate tokens, and unknown scene names in [`LoadOptions::scenes`].
 pub fn load_nuscenes(dataroot: &Path, opts: &LoadOptions) -> Result<Vec<DrivingLog>> {
+    let tables = open_tables(dataroot, opts)?;
+    let scenes = read_scenes(&tables, opts)?;
+    let locations = read_locations(&tables)?;
+    let samples = read_samples(&tables, &scenes)?;
+    let sample_chains = scenes
+        .selected
+        .iter()
+        .map(|&si| sample_chain(&scenes, si, &samples))
+        .collect::<Result<Vec<_>>>()?;
+    let lidar = read_lidar(&tables, &scenes, &samples)?;
+    let ego_poses = read_ego_poses(&tables, &lidar)?;
+    let instances = read_instances(&tables)?;
+    let mut annotations = read_annotations(&tables, &scenes, &samples, &instances)?;
+    let map_files = if opts.load_maps {
+        map_files_by_log(&tables)?
+    } else {
+        HashMap::new()
+    };
+
+    let mut maps: HashMap<String, Option<Arc<DrivableArea>>> = HashMap::new();
+    let mut out = Vec::with_capacity(scenes.selected.len());
+    for (k, &si) in scenes.selected.iter().enumerate() {
+        let scene = &scenes.rows[si];
+        let location = locations.of(scene, &scenes.path)?;
+        let (ego, keyframes) =
+            ego_track(si, &scenes, &samples, &sample_chains[k], &lidar, &ego_poses)?;
+        let agents = agent_tracks(std::mem::take(&mut annotations[k]), &instances)?;
+        let map = if opts.load_maps {
+            let from_map_json = map_files.get(&scene.log_token).map(String::as_str);
+            scene_map(dataroot, location, from_map_json, &mut maps)?
+        } else {
+            None
+        };
+        out.push(DrivingLog {
+            name: scene.name.clone(),
+            token: scene.token.clone(),
+            location: location.to_owned(),
+            ego,
+            keyframes,
+            agents,
+            map,
+            lanes: None,
+        });
+    }
+    out.sort_by(|a, b| a.name.cmp(&b.name));
+    Ok(out)
+}
+
+/// The table folder, after checking the data root and version folder.
+fn open_tables(dataroot: &Path, opts: &LoadOptions) -> Result<Tables> {
     if !dataroot.is_dir() {
         bail!(
             "nuScenes data root {} does not exist or is not a directory",
@@ -449,31 +643,55 @@ pub fn load_nuscenes(dataroot: &Path, opts: &LoadOptions) -> Result<Vec<DrivingL
             available_versions(dataroot).join(", ")
         );
     }
-    let tables = Tables { dir };
+    Ok(Tables { dir })
+}
 
-    // --- scenes and the selection.
-    let (scene_path, scenes) = tables.owned::<SceneRow>("scene.json")?;
-    let scene_index: HashMap<&str, usize> = scenes
-        .iter()
-        .enumerate()
-        .map(|(i, s)| (s.token.as_str(), i))
-        .collect();
+// --- scenes and logs.
+
+/// `scene.json` and the selection.
+struct Scenes {
+    path: PathBuf,
+    rows: Vec<SceneRow>,
+    index: HashMap<String, usize>,
+    /// Indices into `rows` of the selected scenes, in selection order.
+    selected: Vec<usize>,
+    /// Position in `selected` of each scene, by index into `rows`.
+    sel_of: Vec<Option<usize>>,
+}
+
+fn read_scenes(tables: &Tables, opts: &LoadOptions) -> Result<Scenes> {
+    let (path, rows) = tables.owned::<SceneRow>("scene.json")?;
+    let mut index = HashMap::with_capacity(rows.len());
+    let mut by_name: HashMap<&str, usize> = HashMap::with_capacity(rows.len());
+    for (i, s) in rows.iter().enumerate() {
+        if index.insert(s.token.clone(), i).is_some() {
+            bail!(
+                "{}: token {:?} appears in two rows",
+                path.display(),
+                s.token
+            );
+        }
+        if let Some(j) = by_name.insert(s.name.as_str(), i) {
+            bail!(
+                "{}: rows {:?} and {:?} have the same name {:?}",
+                path.display(),
+                rows[j].token,
+                s.token,
+                s.name
+            );
+        }
+    }
     let selected: Vec<usize> = match &opts.scenes {
-        None => (0..scenes.len()).collect(),
+        None => (0..rows.len()).collect(),
         Some(names) => {
-            let by_name: HashMap<&str, usize> = scenes
-                .iter()
-                .enumerate()
-                .map(|(i, s)| (s.name.as_str(), i))
-                .collect();
             let mut seen = HashSet::new();
             let mut out = Vec::new();
             for name in names {
                 let &i = by_name.get(name.as_str()).ok_or_else(|| {
                     anyhow!(
                         "unknown scene name {name:?}: not in {} ({} scenes in {})",
-                        scene_path.display(),
-                        scenes.len(),
+                        path.display(),
+                        rows.len(),
                         opts.version
                     )
                 })?;
@@ -484,39 +702,201 @@ pub fn load_nuscenes(dataroot: &Path, opts: &LoadOptions) -> Result<Vec<DrivingL
             out
         }
     };
-    // Selected position of each scene, by index into `scenes`.
-    let mut sel_of: Vec<Option<usize>> = vec![None; scenes.len()];
+    let mut sel_of = vec![None; rows.len()];
     for (k, &i) in selected.iter().enumerate() {
         sel_of[i] = Some(k);
     }
+    Ok(Scenes {
+        path,
+        rows,
+        index,
+        selected,
+        sel_of,
+    })
+}
 
-    // --- logs.
-    let (log_path, logs) = tables.owned::<LogRow>("log.json")?;
-    let location_of: HashMap<&str, &str> = logs
-        .iter()
-        .map(|l| (l.token.as_str(), l.location.as_str()))
-        .collect();
+/// `log.json`: the location of each log.
+struct Locations {
+    path: PathBuf,
+    of: HashMap<String, String>,
+}
 
-    // --- samples: time and scene of every sample.
-    let mut samples: HashMap<String, (i64, usize)> = HashMap::new();
-    {
-        let (path, bytes) = tables.read("sample.json")?;
-        parse_rows(&path, &bytes, |r: SampleRow<'_>| {
-            let &scene = scene_index.get(r.scene_token.as_ref()).ok_or_else(|| {
+fn read_locations(tables: &Tables) -> Result<Locations> {
+    let (path, logs) = tables.owned::<LogRow>("log.json")?;
+    let of = logs.into_iter().map(|l| (l.token, l.location)).collect();
+    Ok(Locations { path, of })
+}
+
+impl Locations {
+    fn of(&self, scene: &SceneRow, scene_path: &Path) -> Result<&str> {
+        self.of
+            .get(&scene.log_token)
+            .map(String::as_str)
+            .ok_or_else(|| {
                 anyhow!(
-                    "{} row {:?}: scene_token {:?} is not in {}",
-                    path.display(),
-                    r.token,
-                    r.scene_token,
-                    file_name(&scene_path)
+                    "{} row {:?} ({}): log_token {:?} is not in {}",
+                    scene_path.display(),
+                    scene.token,
+                    scene.name,
+                    scene.log_token,
+                    file_name(&self.path)
                 )
-            })?;
-            samples.insert(r.token.into_owned(), (r.timestamp, scene));
-            Ok(())
-        })?;
+            })
     }
+}
 
-    // --- sensors: the calibrated sensors of the LIDAR_TOP channel.
+// --- samples.
+
+/// `sample.json`: every sample, and the number of samples of each scene.
+struct Samples {
+    path: PathBuf,
+    rows: HashMap<String, Sample>,
+    per_scene: Vec<usize>,
+}
+
+fn read_samples(tables: &Tables, scenes: &Scenes) -> Result<Samples> {
+    let (path, bytes) = tables.read("sample.json")?;
+    let mut rows: HashMap<String, Sample> = HashMap::new();
+    let mut per_scene = vec![0; scenes.rows.len()];
+    parse_rows(&path, &bytes, |r: SampleRow<'_>| {
+        let &scene = scenes.index.get(r.scene_token.as_ref()).ok_or_else(|| {
+            anyhow!(
+                "{} row {:?}: scene_token {:?} is not in {}",
+                path.display(),
+                r.token,
+                r.scene_token,
+                file_name(&scenes.path)
+            )
+        })?;
+        if scenes.sel_of[scene].is_some() {
+            check_timestamp(&path, &r.token, "timestamp", r.timestamp)?;
+        }
+        per_scene[scene] += 1;
+        let sample = Sample {
+            t_us: r.timestamp,
+            scene,
+            prev: r.prev.into_owned(),
+            next: r.next.into_owned(),
+        };
+        if rows.insert(r.token.to_string(), sample).is_some() {
+            bail!(
+                "{}: token {:?} appears in two rows",
+                path.display(),
+                r.token
+            );
+        }
+        Ok(())
+    })?;
+    Ok(Samples {
+        path,
+        rows,
+        per_scene,
+    })
+}
+
+/// The samples of scene `si` in chain order (`first_sample_token` → `next` …), checked as the
+/// module docs say.
+fn sample_chain(scenes: &Scenes, si: usize, samples: &Samples) -> Result<Vec<String>> {
+    let scene = &scenes.rows[si];
+    let (sp, name) = (samples.path.display(), &scene.name);
+    let first = &scene.first_sample_token;
+    let mut cur_s = match samples.rows.get(first) {
+        None => bail!(
+            "{} row {:?} ({name}): first_sample_token {first:?} is not in {}",
+            scenes.path.display(),
+            scene.token,
+            file_name(&samples.path)
+        ),
+        Some(s) if s.scene != si => bail!(
+            "{} row {:?} ({name}): first_sample_token {first:?} belongs to another scene",
+            scenes.path.display(),
+            scene.token
+        ),
+        Some(s) if !s.prev.is_empty() => bail!(
+            "{sp} row {first:?}: the first sample of scene {name} has prev {:?} (should be empty)",
+            s.prev
+        ),
+        Some(s) => s,
+    };
+    let mut chain = vec![first.clone()];
+    while !cur_s.next.is_empty() {
+        let (cur, next) = (chain.last().unwrap_or(first), &cur_s.next);
+        let Some(n) = samples.rows.get(next) else {
+            bail!(
+                "{sp} row {cur:?}: next {next:?} is not in {}",
+                file_name(&samples.path)
+            );
+        };
+        if n.scene != si {
+            bail!(
+                "{sp} row {cur:?}: next {next:?} belongs to scene {}, not to scene {name}",
+                scenes.rows[n.scene].name
+            );
+        }
+        // Strictly increasing times also rule out cycles.
+        if n.t_us <= cur_s.t_us {
+            bail!(
+                "{sp}: on the sample chain of scene {name}, row {next:?} (timestamp {}) follows \
+                 row {cur:?} (timestamp {}) but is not later; sample times must strictly increase \
+                 along first_sample_token -> next",
+                n.t_us,
+                cur_s.t_us
+            );
+        }
+        if n.prev != *cur {
+            bail!(
+                "{sp} row {next:?}: prev is {:?}, but the row is the next of {cur:?}",
+                n.prev
+            );
+        }
+        chain.push(next.clone());
+        cur_s = n;
+    }
+    let last = chain.last().unwrap_or(first);
+    if !scene.last_sample_token.is_empty() && scene.last_sample_token != *last {
+        bail!(
+            "{} row {:?} ({name}): last_sample_token is {:?}, but the sample chain from \
+             first_sample_token ends at {last:?} in {}",
+            scenes.path.display(),
+            scene.token,
+            scene.last_sample_token,
+            file_name(&samples.path)
+        );
+    }
+    if chain.len() != samples.per_scene[si] {
+        let on: HashSet<&str> = chain.iter().map(String::as_str).collect();
+        let off = samples
+            .rows
+            .iter()
+            .filter(|(t, s)| s.scene == si && !on.contains(t.as_str()))
+            .map(|(t, _)| t.as_str())
+            .min()
+            .unwrap_or("?");
+        bail!(
+            "{sp} row {off:?} belongs to scene {name} but is not on its sample chain \
+             (first_sample_token -> next visits {} of its {} samples)",
+            chain.len(),
+            samples.per_scene[si]
+        );
+    }
+    Ok(chain)
+}
+
+// --- sensors, sample_data and ego poses.
+
+/// The kept LIDAR_TOP `sample_data` rows.
+struct Lidar {
+    path: PathBuf,
+    rows: Vec<LidarRow>,
+    index: HashMap<String, usize>,
+    /// Tokens of LIDAR_TOP rows outside the selection, to tell them from dangling tokens.
+    other: HashSet<String>,
+    /// The first LIDAR_TOP key-frame row of each sample of the selection.
+    keyframe_of_sample: HashMap<String, usize>,
+}
+
+/// Whether each calibrated sensor is a LIDAR_TOP one, with the path of its table.
+fn lidar_calibrations(tables: &Tables) -> Result<(PathBuf, HashMap<String, bool>)> {
     let (sensor_path, sensors) = tables.owned::<SensorRow>("sensor.json")?;
     let channel_of: HashMap<&str, &str> = sensors
         .iter()
@@ -529,8 +909,8 @@ pub fn load_nuscenes(dataroot: &Path, opts: &LoadOptions) -> Result<Vec<DrivingL
         );
     }
     let (calib_path, calibs) = tables.owned::<CalibratedSensorRow>("calibrated_sensor.json")?;
-    let mut is_lidar_calib: HashMap<&str, bool> = HashMap::with_capacity(calibs.len());
-    for c in &calibs {
+    let mut is_lidar = HashMap::with_capacity(calibs.len());
+    for c in calibs {
         let channel = channel_of.get(c.sensor_token.as_str()).ok_or_else(|| {
             anyhow!(
                 "{} row {:?}: sensor_token {:?} is not in {}",
@@ -540,302 +920,248 @@ pub fn load_nuscenes(dataroot: &Path, opts: &LoadOptions) -> Result<Vec<DrivingL
                 file_name(&sensor_path)
             )
         })?;
-        is_lidar_calib.insert(c.token.as_str(), *channel == EGO_CHANNEL);
+        is_lidar.insert(c.token, *channel == EGO_CHANNEL);
     }
-
-    // --- sample_data: keep the LIDAR_TOP rows of the selected scenes.
-    let mut lidar: Vec<LidarRow> = Vec::new();
-    let mut lidar_index: HashMap<String, usize> = HashMap::new();
-    // Tokens of LIDAR_TOP rows outside the selection, to tell them from dangling tokens.
-    let mut other_lidar: HashSet<String> = HashSet::new();
-    // The first LIDAR_TOP key-frame row of each sample of the selection.
-    let mut keyframe_of_sample: HashMap<String, usize> = HashMap::new();
-    let sd_path = tables.path("sample_data.json");
-    {
-        let (path, bytes) = tables.read("sample_data.json")?;
-        parse_rows(&path, &bytes, |r: SampleDataRow<'_>| {
-            let &lidar_row = is_lidar_calib
-                .get(r.calibrated_sensor_token.as_ref())
-                .ok_or_else(|| {
-                    anyhow!(
-                        "{} row {:?}: calibrated_sensor_token {:?} is not in {}",
-                        path.display(),
-                        r.token,
-                        r.calibrated_sensor_token,
-                        file_name(&calib_path)
-                    )
-                })?;
-            if !lidar_row {
-                return Ok(());
-            }
-            let &(_, scene) = samples.get(r.sample_token.as_ref()).ok_or_else(|| {
-                anyhow!(
-                    "{} row {:?}: sample_token {:?} is not in sample.json",
-                    path.display(),
-                    r.token,
-                    r.sample_token
-                )
-            })?;
-            if sel_of[scene].is_none() {
-                other_lidar.insert(r.token.into_owned());
-                return Ok(());
-            }
-            if r.is_key_frame && !keyframe_of_sample.contains_key(r.sample_token.as_ref()) {
-                keyframe_of_sample.insert(r.sample_token.into_owned(), lidar.len());
-            }
-            lidar_index.insert(r.token.to_string(), lidar.len());
-            lidar.push(LidarRow {
-                token: r.token.into_owned(),
-                scene,
-                ego_pose_token: r.ego_pose_token.into_owned(),
-                is_key_frame: r.is_key_frame,
-                prev: r.prev.into_owned(),
-                next: r.next.into_owned(),
-            });
-            Ok(())
-        })?;
-    }
-
-    // --- ego poses referenced by the kept rows.
-    let needed: HashSet<&str> = lidar.iter().map(|r| r.ego_pose_token.as_str()).collect();
-    let mut ego_poses: HashMap<String, EgoPose> = HashMap::with_capacity(needed.len());
-    let ep_path = tables.path("ego_pose.json");
-    {
-        let (path, bytes) = tables.read("ego_pose.json")?;
-        parse_rows(&path, &bytes, |r: EgoPoseRow<'_>| {
-            if !needed.contains(r.token.as_ref()) {
-                return Ok(());
-            }
-            check_finite(&path, &r.token, "translation", &r.translation)?;
-            check_finite(&path, &r.token, "rotation", &r.rotation)?;
-            ego_poses.insert(
-                r.token.into_owned(),
-                EgoPose {
-                    t_us: r.timestamp,
-                    translation: r.translation,
-                    rotation: r.rotation,
-                },
-            );
-            Ok(())
-        })?;
-    }
-
-    // --- instances and categories.
-    let (cat_path, categories) = tables.owned::<CategoryRow>("category.json")?;
-    let category_name: HashMap<&str, &str> = categories
-        .iter()
-        .map(|c| (c.token.as_str(), c.name.as_str()))
-        .collect();
-    let (inst_path, instances) = tables.owned::<InstanceRow>("instance.json")?;
-    let instance_category: HashMap<&str, &str> = instances
-        .iter()
-        .map(|i| (i.token.as_str(), i.category_token.as_str()))
-        .collect();
-
-    // --- annotations of the selected scenes, grouped per scene and instance.
-    let mut annotations: Vec<HashMap<String, AnnotationAcc>> =
-        (0..selected.len()).map(|_| HashMap::new()).collect();
-    {
-        let (path, bytes) = tables.read("sample_annotation.json")?;
-        parse_rows(&path, &bytes, |r: AnnotationRow<'_>| {
-            let &(t_us, scene) = samples.get(r.sample_token.as_ref()).ok_or_else(|| {
-                anyhow!(
-                    "{} row {:?}: sample_token {:?} is not in sample.json",
-                    path.display(),
-                    r.token,
-                    r.sample_token
-                )
-            })?;
-            let Some(k) = sel_of[scene] else {
-                return Ok(());
-            };
-            if !instance_category.contains_key(r.instance_token.as_ref()) {
-                bail!(
-                    "{} row {:?}: instance_token {:?} is not in {}",
-                    path.display(),
-                    r.token,
-                    r.instance_token,
-                    file_name(&inst_path)
-                );
-            }
-            check_finite(&path, &r.token, "translation", &r.translation)?;
-            check_finite(&path, &r.token, "size", &r.size)?;
-            check_finite(&path, &r.token, "rotation", &r.rotation)?;
-            let pose = Pose2::new(
-                r.translation[0],
-                r.translation[1],
-                quaternion_yaw(r.rotation),
-            );
-            let entry = (t_us, pose, r.size);
-            match annotations[k].get_mut(r.instance_token.as_ref()) {
-                Some(v) => v.push(entry),
-                None => {
-                    annotations[k].insert(r.instance_token.into_owned(), vec![entry]);
-                }
-            }
-            Ok(())
-        })?;
-    }
-
-    // --- maps.
-    let mut maps: HashMap<String, Option<Arc<DrivableArea>>> = HashMap::new();
-    let map_files: HashMap<String, String> = if opts.load_maps {
-        map_files_by_log(&tables)?
-    } else {
-        HashMap::new()
-    };
-
-    // --- build the logs.
-    let mut out = Vec::with_capacity(selected.len());
-    for (k, &si) in selected.iter().enumerate() {
-        let scene = &scenes[si];
-        let location = *location_of.get(scene.log_token.as_str()).ok_or_else(|| {
-            anyhow!(
-                "{} row {:?} ({}): log_token {:?} is not in {}",
-                scene_path.display(),
-                scene.token,
-                scene.name,
-                scene.log_token,
-                file_name(&log_path)
-            )
-        })?;
-        let ego_rows = scene_chain(
-            scene,
-            si,
-            &scene_path,
-            &sd_path,
-            &samples,
-            &keyframe_of_sample,
-            &lidar,
-            &lidar_index,
-            &other_lidar,
-        )?;
-
-        let mut track = Vec::with_capacity(ego_rows.len());
-        let mut keyframes = Vec::new();
-        for (j, &ri) in ego_rows.iter().enumerate() {
-            let row = &lidar[ri];
-            let ep = ego_poses.get(row.ego_pose_token.as_str()).ok_or_else(|| {
-                anyhow!(
-                    "{} row {:?}: ego_pose_token {:?} is not in {}",
-                    sd_path.display(),
-                    row.token,
-                    row.ego_pose_token,
-                    file_name(&ep_path)
-                )
-            })?;
-            if let Some(&(t_prev, _)) = track.last()
-                && ep.t_us <= t_prev
-            {
-                bail!(
-                    "{} row {:?} of scene {}: ego pose {:?} has timestamp {} which does not \
-                     follow the previous one ({t_prev}) along the {EGO_CHANNEL} chain",
-                    sd_path.display(),
-                    row.token,
-                    scene.name,
-                    row.ego_pose_token,
-                    ep.t_us
-                );
-            }
-            let yaw = quaternion_yaw(ep.rotation);
-            track.push((
-                ep.t_us,
-                Pose2::new(ep.translation[0], ep.translation[1], yaw),
-            ));
-            if row.is_key_frame {
-                keyframes.push(j);
-            }
-        }
-        let ego = derive_ego_states(&track);
-
-        let mut agents = Vec::with_capacity(annotations[k].len());
-        for (id, mut anns) in std::mem::take(&mut annotations[k]) {
-            anns.sort_by_key(|a| a.0);
-            let cat_token = instance_category[id.as_str()];
-            let category = *category_name.get(cat_token).ok_or_else(|| {
-                anyhow!(
-                    "{} row {id:?}: category_token {cat_token:?} is not in {}",
-                    inst_path.display(),
-                    file_name(&cat_path)
-                )
-            })?;
-            agents.push(AgentTrack {
-                class: AgentClass::from_nuscenes_category(category),
-                category: category.to_owned(),
-                size: anns[0].2,
-                poses: anns
-                    .iter()
-                    .map(|&(t_us, pose, _)| AgentPose { t_us, pose })
-                    .collect(),
-                id,
-            });
-        }
-        agents.sort_by(|a, b| a.id.cmp(&b.id));
-
-        let map = if opts.load_maps {
-            match maps.get(location) {
-                Some(m) => m.clone(),
-                None => {
-                    let m = load_map(
-                        dataroot,
-                        location,
-                        map_files.get(&scene.log_token).map(String::as_str),
-                    )?;
-                    maps.insert(location.to_owned(), m.clone());
-                    m
-                }
-            }
-        } else {
-            None
-        };
-
-        out.push(DrivingLog {
-            name: scene.name.clone(),
-            token: scene.token.clone(),
-            location: location.to_owned(),
-            ego,
-            keyframes,
-            agents,
-            map,
-            lanes: None,
-        });
-    }
-    out.sort_by(|a, b| a.name.cmp(&b.name));
-    Ok(out)
+    Ok((calib_path, is_lidar))
 }
 
-/// Rows (indices into `lidar`) of a scene's LIDAR_TOP chain: from the scene's first key frame
-/// walk `prev` back to the start of the chain, then `next` forward, staying inside the scene.
-#[allow(clippy::too_many_arguments)]
-fn scene_chain(
-    scene: &SceneRow,
-    scene_idx: usize,
-    scene_path: &Path,
-    sd_path: &Path,
-    samples: &HashMap<String, (i64, usize)>,
-    keyframe_of_sample: &HashMap<String, usize>,
-    lidar: &[LidarRow],
-    lidar_index: &HashMap<String, usize>,
-    other_lidar: &HashSet<String>,
-) -> Result<Vec<usize>> {
-    match samples.get(scene.first_sample_token.as_str()) {
-        None => bail!(
-            "{} row {:?} ({}): first_sample_token {:?} is not in sample.json",
-            scene_path.display(),
-            scene.token,
-            scene.name,
-            scene.first_sample_token
-        ),
-        Some(&(_, s)) if s != scene_idx => bail!(
-            "{} row {:?} ({}): first_sample_token {:?} belongs to another scene",
-            scene_path.display(),
-            scene.token,
-            scene.name,
-            scene.first_sample_token
-        ),
-        Some(_) => {}
+fn read_lidar(tables: &Tables, scenes: &Scenes, samples: &Samples) -> Result<Lidar> {
+    let (calib_path, is_lidar) = lidar_calibrations(tables)?;
+    let (path, bytes) = tables.read("sample_data.json")?;
+    let mut l = Lidar {
+        path: path.clone(),
+        rows: Vec::new(),
+        index: HashMap::new(),
+        other: HashSet::new(),
+        keyframe_of_sample: HashMap::new(),
+    };
+    parse_rows(&path, &bytes, |r: SampleDataRow<'_>| {
+        let &lidar_row = is_lidar
+            .get(r.calibrated_sensor_token.as_ref())
+            .ok_or_else(|| {
+                anyhow!(
+                    "{} row {:?}: calibrated_sensor_token {:?} is not in {}",
+                    path.display(),
+                    r.token,
+                    r.calibrated_sensor_token,
+                    file_name(&calib_path)
+                )
+            })?;
+        if !lidar_row {
+            return Ok(());
+        }
+        let scene = samples
+            .rows
+            .get(r.sample_token.as_ref())
+            .map(|s| s.scene)
+            .ok_or_else(|| {
+                anyhow!(
+                    "{} row {:?}: sample_token {:?} is not in {}",
+                    path.display(),
+                    r.token,
+                    r.sample_token,
+                    file_name(&samples.path)
+                )
+            })?;
+        if scenes.sel_of[scene].is_none() {
+            l.other.insert(r.token.into_owned());
+            return Ok(());
+        }
+        if r.is_key_frame && !l.keyframe_of_sample.contains_key(r.sample_token.as_ref()) {
+            l.keyframe_of_sample
+                .insert(r.sample_token.to_string(), l.rows.len());
+        }
+        if l.index.insert(r.token.to_string(), l.rows.len()).is_some() {
+            bail!(
+                "{}: token {:?} appears in two rows",
+                path.display(),
+                r.token
+            );
+        }
+        l.rows.push(LidarRow {
+            token: r.token.into_owned(),
+            scene,
+            sample: r.sample_token.into_owned(),
+            ego_pose_token: r.ego_pose_token.into_owned(),
+            is_key_frame: r.is_key_frame,
+            prev: r.prev.into_owned(),
+            next: r.next.into_owned(),
+        });
+        Ok(())
+    })?;
+    Ok(l)
+}
+
+/// The ego poses referenced by the kept LIDAR_TOP rows.
+struct EgoPoses {
+    path: PathBuf,
+    rows: HashMap<String, EgoPose>,
+}
+
+fn read_ego_poses(tables: &Tables, lidar: &Lidar) -> Result<EgoPoses> {
+    let needed: HashSet<&str> = lidar
+        .rows
+        .iter()
+        .map(|r| r.ego_pose_token.as_str())
+        .collect();
+    let mut rows: HashMap<String, EgoPose> = HashMap::with_capacity(needed.len());
+    let (path, bytes) = tables.read("ego_pose.json")?;
+    parse_rows(&path, &bytes, |r: EgoPoseRow<'_>| {
+        if !needed.contains(r.token.as_ref()) {
+            return Ok(());
+        }
+        check_finite(&path, &r.token, "translation", &r.translation)?;
+        check_finite(&path, &r.token, "rotation", &r.rotation)?;
+        check_coordinates(&path, &r.token, "translation", &r.translation)?;
+        check_rotation(&path, &r.token, "rotation", &r.rotation)?;
+        check_timestamp(&path, &r.token, "timestamp", r.timestamp)?;
+        let pose = EgoPose {
+            t_us: r.timestamp,
+            translation: r.translation,
+            rotation: r.rotation,
+        };
+        if rows.insert(r.token.to_string(), pose).is_some() {
+            bail!(
+                "{}: token {:?} appears in two rows",
+                path.display(),
+                r.token
+            );
+        }
+        Ok(())
+    })?;
+    Ok(EgoPoses { path, rows })
+}
+
+impl EgoPoses {
+    /// The ego pose of a LIDAR_TOP row; a dangling token names both tables.
+    fn of(&self, row: &LidarRow, sd_path: &Path) -> Result<&EgoPose> {
+        self.rows.get(&row.ego_pose_token).ok_or_else(|| {
+            anyhow!(
+                "{} row {:?}: ego_pose_token {:?} is not in {}",
+                sd_path.display(),
+                row.token,
+                row.ego_pose_token,
+                file_name(&self.path)
+            )
+        })
     }
-    let Some(&first) = keyframe_of_sample.get(scene.first_sample_token.as_str()) else {
+}
+
+/// The ego track and key-frame indices of scene `si`, with the checks of the module docs
+/// (ego times increase along the chain; each sample of `sample_chain` has exactly one key frame
+/// on the chain, with an ego pose within 50 ms of the sample's time).
+fn ego_track(
+    si: usize,
+    scenes: &Scenes,
+    samples: &Samples,
+    sample_chain: &[String],
+    lidar: &Lidar,
+    ego_poses: &EgoPoses,
+) -> Result<(Vec<crate::datatypes::EgoState>, Vec<usize>)> {
+    let scene = &scenes.rows[si];
+    let sd = lidar.path.display();
+    let rows = lidar_chain(scene, si, lidar)?;
+    let mut track: Vec<(i64, Pose2)> = Vec::with_capacity(rows.len());
+    let mut keyframes = Vec::new();
+    for (j, &ri) in rows.iter().enumerate() {
+        let row = &lidar.rows[ri];
+        let ep = ego_poses.of(row, &lidar.path)?;
+        if let Some(&(t_prev, _)) = track.last()
+            && ep.t_us <= t_prev
+        {
+            bail!(
+                "{sd} row {:?} of scene {}: ego pose {:?} has timestamp {} which does not \
+                 follow the previous one ({t_prev}) along the {EGO_CHANNEL} chain",
+                row.token,
+                scene.name,
+                row.ego_pose_token,
+                ep.t_us
+            );
+        }
+        track.push((
+            ep.t_us,
+            Pose2::new(
+                ep.translation[0],
+                ep.translation[1],
+                quaternion_yaw(ep.rotation),
+            ),
+        ));
+        if row.is_key_frame {
+            let first = lidar.keyframe_of_sample.get(&row.sample).copied();
+            if first != Some(ri) {
+                bail!(
+                    "{sd} row {:?} of scene {}: a second {EGO_CHANNEL} key frame of sample {:?} \
+                     (the first is {:?})",
+                    row.token,
+                    scene.name,
+                    row.sample,
+                    first.map_or("?", |f| lidar.rows[f].token.as_str())
+                );
+            }
+            keyframes.push(j);
+        }
+    }
+    let on_chain: HashSet<usize> = keyframes.iter().map(|&j| rows[j]).collect();
+    for s in sample_chain {
+        check_sample_keyframe(s, &scene.name, samples, lidar, &on_chain, ego_poses)?;
+    }
+    Ok((derive_ego_states(&track), keyframes))
+}
+
+/// Sample `s` has its LIDAR_TOP key frame on the scene's chain, and the ego pose of that key
+/// frame is within [`MAX_SAMPLE_EGO_OFFSET_US`] of the sample's time.
+fn check_sample_keyframe(
+    s: &str,
+    scene_name: &str,
+    samples: &Samples,
+    lidar: &Lidar,
+    on_chain: &HashSet<usize>,
+    ego_poses: &EgoPoses,
+) -> Result<()> {
+    let sd = lidar.path.display();
+    let Some(&kf) = lidar.keyframe_of_sample.get(s) else {
+        bail!("{sd}: no {EGO_CHANNEL} key frame for sample {s:?} of scene {scene_name}");
+    };
+    let row = &lidar.rows[kf];
+    if !on_chain.contains(&kf) {
+        bail!(
+            "{sd} row {:?}: the {EGO_CHANNEL} key frame of sample {s:?} is not on the \
+             {EGO_CHANNEL} prev/next chain of scene {scene_name}",
+            row.token
+        );
+    }
+    let ep = ego_poses.of(row, &lidar.path)?;
+    let t_s = samples.rows[s].t_us;
+    let d = time_diff(t_s, ep.t_us, || {
+        format!("sample {s:?} against ego pose {:?}", row.ego_pose_token)
+    })?;
+    if d.unsigned_abs() > MAX_SAMPLE_EGO_OFFSET_US.unsigned_abs() {
+        bail!(
+            "{} row {s:?} (timestamp {t_s}) and {} row {:?} (timestamp {}), the ego pose of its \
+             {EGO_CHANNEL} key frame {:?} in {}, are {} µs apart: a sample must be within \
+             {} ms of its key frame's ego pose",
+            samples.path.display(),
+            ego_poses.path.display(),
+            row.ego_pose_token,
+            ep.t_us,
+            row.token,
+            file_name(&lidar.path),
+            d.unsigned_abs(),
+            MAX_SAMPLE_EGO_OFFSET_US / 1000
+        );
+    }
+    Ok(())
+}
+
+/// Rows (indices into `lidar.rows`) of a scene's LIDAR_TOP chain: from the key frame of the
+/// scene's first sample (checked by [`sample_chain`]) walk `prev` back to the start of the
+/// chain, then `next` forward, staying inside the scene.
+fn lidar_chain(scene: &SceneRow, scene_idx: usize, lidar: &Lidar) -> Result<Vec<usize>> {
+    let sd_path = &lidar.path;
+    let Some(&first) = lidar
+        .keyframe_of_sample
+        .get(scene.first_sample_token.as_str())
+    else {
         bail!(
             "{}: no {EGO_CHANNEL} key frame for sample {:?}, the first sample of scene {} \
              (token {:?})",
@@ -850,19 +1176,19 @@ fn scene_chain(
         if link.is_empty() {
             return Ok(None);
         }
-        match lidar_index.get(link) {
-            Some(&i) if lidar[i].scene == scene_idx => Ok(Some(i)),
+        match lidar.index.get(link) {
+            Some(&i) if lidar.rows[i].scene == scene_idx => Ok(Some(i)),
             Some(_) => Ok(None),
-            None if other_lidar.contains(link) => Ok(None),
+            None if lidar.other.contains(link) => Ok(None),
             None => bail!(
                 "{} row {:?}: {which} {link:?} is not in {} ({EGO_CHANNEL} rows)",
                 sd_path.display(),
-                lidar[from].token,
+                lidar.rows[from].token,
                 file_name(sd_path)
             ),
         }
     };
-    let limit = lidar.len();
+    let limit = lidar.rows.len();
     let mut start = first;
     for steps in 0.. {
         if steps > limit {
@@ -870,29 +1196,290 @@ fn scene_chain(
                 "{}: prev links of scene {} form a cycle at row {:?}",
                 sd_path.display(),
                 scene.name,
-                lidar[start].token
+                lidar.rows[start].token
             );
         }
-        match follow(start, &lidar[start].prev, "prev")? {
+        match follow(start, &lidar.rows[start].prev, "prev")? {
             Some(p) => start = p,
             None => break,
         }
     }
     let mut chain = vec![start];
     let mut cur = start;
-    while let Some(n) = follow(cur, &lidar[cur].next, "next")? {
+    while let Some(n) = follow(cur, &lidar.rows[cur].next, "next")? {
         if chain.len() > limit {
             bail!(
                 "{}: next links of scene {} form a cycle at row {:?}",
                 sd_path.display(),
                 scene.name,
-                lidar[n].token
+                lidar.rows[n].token
             );
         }
         chain.push(n);
         cur = n;
     }
     Ok(chain)
+}
+
+// --- instances, categories and annotations.
+
+/// `instance.json` and `category.json`: the category token of each instance, and the name of
+/// each category.
+struct Instances {
+    path: PathBuf,
+    category_path: PathBuf,
+    category_of: HashMap<String, String>,
+    category_name: HashMap<String, String>,
+}
+
+fn read_instances(tables: &Tables) -> Result<Instances> {
+    let (category_path, categories) = tables.owned::<CategoryRow>("category.json")?;
+    let (path, instances) = tables.owned::<InstanceRow>("instance.json")?;
+    Ok(Instances {
+        path,
+        category_path,
+        category_of: instances
+            .into_iter()
+            .map(|i| (i.token, i.category_token))
+            .collect(),
+        category_name: categories.into_iter().map(|c| (c.token, c.name)).collect(),
+    })
+}
+
+/// A kept annotation row (of a selected scene) and its sample's time.
+struct KeptAnnotation<'a> {
+    row: AnnotationRow<'a>,
+    /// Position of the scene in the selection.
+    k: usize,
+    t_us: i64,
+}
+
+/// The annotations of the selected scenes, grouped per scene (by selection position) and
+/// instance, each instance's sorted by time; with the checks of the module docs.
+fn read_annotations(
+    tables: &Tables,
+    scenes: &Scenes,
+    samples: &Samples,
+    instances: &Instances,
+) -> Result<Vec<SceneAnnotations>> {
+    let (path, bytes) = tables.read("sample_annotation.json")?;
+    let mut kept: Vec<KeptAnnotation<'_>> = Vec::new();
+    // Scene and first annotation of every instance, over all rows.
+    let mut scene_of_instance: HashMap<Cow<'_, str>, (usize, Cow<'_, str>)> = HashMap::new();
+    parse_rows(&path, &bytes, |r: AnnotationRow<'_>| {
+        let sample = samples.rows.get(r.sample_token.as_ref()).ok_or_else(|| {
+            anyhow!(
+                "{} row {:?}: sample_token {:?} is not in {}",
+                path.display(),
+                r.token,
+                r.sample_token,
+                file_name(&samples.path)
+            )
+        })?;
+        match scene_of_instance.get(&r.instance_token) {
+            Some((s, first)) if *s != sample.scene => bail!(
+                "{} row {:?}: instance {:?} is annotated in scene {} (row {first:?}) and in \
+                 scene {}; an instance belongs to one scene",
+                path.display(),
+                r.token,
+                r.instance_token,
+                scenes.rows[*s].name,
+                scenes.rows[sample.scene].name
+            ),
+            Some(_) => {}
+            None => {
+                scene_of_instance.insert(r.instance_token.clone(), (sample.scene, r.token.clone()));
+            }
+        }
+        let Some(k) = scenes.sel_of[sample.scene] else {
+            return Ok(());
+        };
+        if !instances
+            .category_of
+            .contains_key(r.instance_token.as_ref())
+        {
+            bail!(
+                "{} row {:?}: instance_token {:?} is not in {}",
+                path.display(),
+                r.token,
+                r.instance_token,
+                file_name(&instances.path)
+            );
+        }
+        check_annotation_values(&path, &r)?;
+        kept.push(KeptAnnotation {
+            row: r,
+            k,
+            t_us: sample.t_us,
+        });
+        Ok(())
+    })?;
+    check_annotation_links(&path, &kept, scenes)?;
+
+    let mut out: Vec<SceneAnnotations> =
+        (0..scenes.selected.len()).map(|_| HashMap::new()).collect();
+    for a in kept {
+        let entry = Annotation {
+            token: a.row.token.into_owned(),
+            t_us: a.t_us,
+            pose: Pose2::new(
+                a.row.translation[0],
+                a.row.translation[1],
+                quaternion_yaw(a.row.rotation),
+            ),
+            size: a.row.size,
+        };
+        out[a.k]
+            .entry(a.row.instance_token.into_owned())
+            .or_default()
+            .push(entry);
+    }
+    for scene in &mut out {
+        let mut by_instance: Vec<_> = scene.iter_mut().collect();
+        by_instance.sort_by(|a, b| a.0.cmp(b.0));
+        for (instance, anns) in by_instance {
+            anns.sort_by_key(|a| a.t_us);
+            if let Some(w) = anns.windows(2).find(|w| w[0].t_us == w[1].t_us) {
+                bail!(
+                    "{}: rows {:?} and {:?} both annotate instance {instance:?} at time {} (the \
+                     same sample); an instance has at most one annotation per sample",
+                    path.display(),
+                    w[0].token,
+                    w[1].token,
+                    w[0].t_us
+                );
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Finite values in the physical ranges.
+fn check_annotation_values(path: &Path, r: &AnnotationRow<'_>) -> Result<()> {
+    check_finite(path, &r.token, "translation", &r.translation)?;
+    check_finite(path, &r.token, "size", &r.size)?;
+    check_finite(path, &r.token, "rotation", &r.rotation)?;
+    check_coordinates(path, &r.token, "translation", &r.translation)?;
+    check_size(path, &r.token, "size", &r.size)?;
+    check_rotation(path, &r.token, "rotation", &r.rotation)
+}
+
+/// The `prev`/`next` links of the kept annotations: same instance, same scene, strictly later
+/// sample for `next`, and each link answered by the other row's opposite link.
+fn check_annotation_links(path: &Path, kept: &[KeptAnnotation<'_>], scenes: &Scenes) -> Result<()> {
+    let file = path.display();
+    let mut index: HashMap<&str, usize> = HashMap::with_capacity(kept.len());
+    for (i, a) in kept.iter().enumerate() {
+        if index.insert(a.row.token.as_ref(), i).is_some() {
+            bail!("{file}: token {:?} appears in two rows", a.row.token);
+        }
+    }
+    for a in kept {
+        let (tok, scene) = (&a.row.token, &scenes.rows[scenes.selected[a.k]].name);
+        for (which, link, back) in [("next", &a.row.next, "prev"), ("prev", &a.row.prev, "next")] {
+            if link.is_empty() {
+                continue;
+            }
+            let Some(&j) = index.get(link.as_ref()) else {
+                bail!(
+                    "{file} row {tok:?}: {which} {link:?} is not an annotation of scene {scene} \
+                     (it is not in {} or belongs to another scene)",
+                    file_name(path)
+                );
+            };
+            let b = &kept[j];
+            if b.k != a.k {
+                bail!(
+                    "{file} row {tok:?} (scene {scene}): {which} {link:?} belongs to scene {}",
+                    scenes.rows[scenes.selected[b.k]].name
+                );
+            }
+            if b.row.instance_token != a.row.instance_token {
+                bail!(
+                    "{file} row {tok:?} (instance {:?}): {which} {link:?} annotates another \
+                     instance ({:?})",
+                    a.row.instance_token,
+                    b.row.instance_token
+                );
+            }
+            let (later, earlier) = if which == "next" { (b, a) } else { (a, b) };
+            if later.t_us <= earlier.t_us {
+                bail!(
+                    "{file}: row {:?} (sample {:?}, timestamp {}) is the next of row {:?} \
+                     (sample {:?}, timestamp {}) but not later: an instance's annotations must \
+                     follow increasing sample times",
+                    later.row.token,
+                    later.row.sample_token,
+                    later.t_us,
+                    earlier.row.token,
+                    earlier.row.sample_token,
+                    earlier.t_us
+                );
+            }
+            let answer = if back == "prev" {
+                &b.row.prev
+            } else {
+                &b.row.next
+            };
+            if answer != tok {
+                bail!(
+                    "{file} row {tok:?}: {which} is {link:?}, but that row's {back} is {answer:?}"
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+/// One track per instance of a scene, sorted by instance token.
+fn agent_tracks(annotations: SceneAnnotations, instances: &Instances) -> Result<Vec<AgentTrack>> {
+    let mut by_id: Vec<(String, Vec<Annotation>)> = annotations.into_iter().collect();
+    by_id.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut agents = Vec::with_capacity(by_id.len());
+    for (id, anns) in by_id {
+        let cat_token = instances
+            .category_of
+            .get(&id)
+            .ok_or_else(|| anyhow!("{} has no row {id:?}", instances.path.display()))?;
+        let category = instances.category_name.get(cat_token).ok_or_else(|| {
+            anyhow!(
+                "{} row {id:?}: category_token {cat_token:?} is not in {}",
+                instances.path.display(),
+                file_name(&instances.category_path)
+            )
+        })?;
+        agents.push(AgentTrack {
+            class: AgentClass::from_nuscenes_category(category),
+            category: category.clone(),
+            size: anns[0].size,
+            poses: anns
+                .iter()
+                .map(|a| AgentPose {
+                    t_us: a.t_us,
+                    pose: a.pose,
+                })
+                .collect(),
+            id,
+        });
+    }
+    Ok(agents)
+}
+
+// --- maps.
+
+/// The drivable area of a scene's location, loaded once per location.
+fn scene_map(
+    dataroot: &Path,
+    location: &str,
+    from_map_json: Option<&str>,
+    cache: &mut HashMap<String, Option<Arc<DrivableArea>>>,
+) -> Result<Option<Arc<DrivableArea>>> {
+    if let Some(m) = cache.get(location) {
+        return Ok(m.clone());
+    }
+    let m = load_map(dataroot, location, from_map_json)?;
+    cache.insert(location.to_owned(), m.clone());
+    Ok(m)
 }
 
 /// `map.json`: the GeoJSON file named for each log, when the row's filename is a GeoJSON.
