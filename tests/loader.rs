@@ -264,6 +264,7 @@ fn mini_scene_selection() {
     }
 }
 
+/// Prints the load time (no wall-clock assertion: the figure depends on the machine).
 #[test]
 fn mini_load_time() {
     let root = dataroot();
@@ -271,7 +272,7 @@ fn mini_load_time() {
     let logs = load_nuscenes(&root, &no_maps()).unwrap();
     let s = t.elapsed().as_secs_f64();
     eprintln!("loaded {} mini scenes in {:.3} s", logs.len(), s);
-    assert!(s < 3.0, "loading the mini tables took {s} s");
+    assert_eq!(logs.len(), 10);
 }
 
 #[test]
