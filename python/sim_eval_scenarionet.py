@@ -182,13 +182,32 @@ def _track(tid, track, n_steps):
     }
 
 
-def _width(feature):
+def _width(fid, feature):
+    """A lane's ``width`` in each layout ScenarioNet writes, as ``(width, width_lr)``.
+
+    ``(N, 2)`` (the Waymo conversion: per point, the distances from the centre line to the left
+    and to the right boundary) gives ``width_lr``, a list of ``[left, right]``; ``(N,)`` or
+    ``(N, 1)`` (one full width per point) and a scalar (one full width) give ``width``, a list of
+    full widths; no ``width`` gives ``(None, None)``. The Rust side checks the values and reduces
+    them to one width per lane.
+    """
     w = feature.get("width")
     if w is None:
-        return None
-    a = np.asarray(w, dtype=np.float64).ravel()
-    a = a[np.isfinite(a) & (a > 0)]
-    return float(np.median(a)) if len(a) else None
+        return None, None
+    try:
+        a = np.asarray(w, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ScenarioNetError(f"map feature {fid!r}: width is {_kind(w)}, expected numbers") from None
+    if a.ndim == 0:
+        return [float(a)], None
+    if a.ndim == 1 or (a.ndim == 2 and a.shape[1] == 1):
+        return a.reshape(-1).tolist(), None
+    if a.ndim == 2 and a.shape[1] == 2:
+        return None, a.tolist()
+    raise ScenarioNetError(
+        f"map feature {fid!r}: width has shape {a.shape}, expected a scalar, (N,), (N, 1) or "
+        f"(N, 2) (distances to the left and right boundary)"
+    )
 
 
 def _polyline(fid, feature):
@@ -266,7 +285,10 @@ def load_scenario(path):
         if t.startswith("LANE"):
             pts = _polyline(fid, f)
             if pts:
-                lanes.append({"id": str(fid), "type": t, "polyline": pts, "width": _width(f)})
+                width, width_lr = _width(fid, f)
+                lanes.append({
+                    "id": str(fid), "type": t, "polyline": pts, "width": width, "width_lr": width_lr,
+                })
         elif _is_road_line(t):
             pts = _polyline(fid, f)
             if pts:
@@ -277,7 +299,7 @@ def load_scenario(path):
         "id": "" if sid is None else str(sid),
         "token": str(meta.get("scenario_token") or sid or ""),
         "location": str(meta.get("map") or meta.get("map_name") or meta.get("city") or ""),
-        "dataset": str(meta.get("dataset", "")),
+        "dataset": "" if meta.get("dataset") is None else str(meta["dataset"]),
         "ts": ts.tolist(),
         "sample_rate": sample_rate,
         "sdc_id": str(sdc),

@@ -14,8 +14,11 @@
 //! ```
 //!
 //! and off the road otherwise. The width is the lane's own when the map feature has one, else
-//! [`DEFAULT_LANE_WIDTH`] (3.6 m, a typical urban lane; ScenarioNet's nuScenes, Waymo and
-//! Argoverse conversions store no lane width). With one width for all lanes this is exactly
+//! [`DEFAULT_LANE_WIDTH`] (3.6 m, a typical urban lane). Of ScenarioNet's conversions, nuScenes
+//! stores no lane width and Argoverse 2 stores only zeros (none known), while Waymo stores an
+//! (N, 2) array of the distances from each centre-line point to the left and right boundary,
+//! which [`crate::data::scenarionet`] reads as a per-point width left + right and reduces to
+//! the median over the lane. With one width for all lanes this is exactly
 //! "the distance to the nearest lane centre line is more than half a lane width + 0.3 m";
 //! with per-lane widths a point inside a wide lane is not declared off-road because a narrower
 //! lane's centre line happens to be nearer. Distances are to the polyline (segments), so a

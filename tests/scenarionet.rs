@@ -19,7 +19,9 @@ use sim_eval::data::scenarionet::{
     SCENARIONET_ENV, ScenarioNetLog, load_scenarionet, load_scenarionet_detailed,
 };
 use sim_eval::data::{DATAROOT_ENV, LoadOptions, load_nuscenes};
-use sim_eval::datatypes::{DrivingLog, EGO_LENGTH, EGO_WIDTH, Pose2, wrap_angle};
+use sim_eval::datatypes::{
+    DrivingLog, EGO_LENGTH, EGO_WIDTH, NUSCENES_ATTRIBUTION, Pose2, wrap_angle,
+};
 use sim_eval::python::{PythonEnv, resolve_python_env};
 
 const CHILD_ENV: &str = "SIM_EVAL_SCENARIONET_TEST_CHILD";
@@ -140,6 +142,7 @@ fn ego_poses_agree_with_the_nuscenes_tables() {
         assert_eq!(l.token, n.token, "{}: scenario token = scene token", l.name);
         assert_eq!(l.location, n.location, "{}", l.name);
         assert_eq!(s.dataset, "nuscenes");
+        assert_eq!(s.attribution, NUSCENES_ATTRIBUTION, "{}", l.name);
         assert!(
             (s.step_s - 0.1).abs() < 1e-9,
             "{}: step {}",
@@ -448,6 +451,132 @@ fn lane_maps_of_the_real_scenes() {
         "the expert's centre is off-road at {centre_off} of {samples} samples"
     );
     assert!(per < 20e-6, "offroad() takes {per} s");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Synthetic scenarios: every lane-width layout, and the dataset named in the metadata.
+
+/// Write a small ScenarioNet scenario (one ego track, one lane per width layout) to `argv[1]`:
+/// `argv[2]` is `metadata.dataset` (`-` leaves it out), `argv[3]` a lane-width case.
+const WRITE_SYNTHETIC: &str = r#"
+import pickle, sys
+import numpy as np
+out, dataset, case = sys.argv[1], sys.argv[2], sys.argv[3]
+T, N = 11, 30
+state = {
+    "position": np.stack([np.arange(T) * 1.0, np.zeros(T), np.zeros(T)], 1),
+    "heading": np.zeros(T), "velocity": np.zeros((T, 2)), "valid": np.ones(T, dtype=bool),
+    "length": np.full((T, 1), 4.5), "width": np.full((T, 1), 1.9), "height": np.full((T, 1), 1.6),
+}
+pl = np.stack([np.arange(N) * 1.0, np.zeros(N), np.zeros(N)], 1).astype(np.float32)
+def lane(**kw):
+    return dict(type="LANE_SURFACE_STREET", polyline=pl, **kw)
+feats = {
+    "pairs": lane(width=np.tile([[1.5, 1.75]], (N, 1)).astype(np.float32)),  # Waymo: 3.25
+    "one_side": lane(width=np.tile([[0.0, 1.875]], (N, 1)).astype(np.float32)),  # mirrored: 3.75
+    "per_point": lane(width=np.array([2.0] * 10 + [3.0] * 11 + [4.0] * 9)),  # median 3.0
+    "per_point_col": lane(width=np.full((N, 1), 2.5)),
+    "scalar": lane(width=np.float64(4.0)),
+    "zeros": lane(width=np.zeros((N, 2), dtype=np.float32)),  # Argoverse 2: none known
+    "none": lane(),
+}
+if case == "bad_shape":
+    feats["bad"] = lane(width=np.ones((N, 3)))
+elif case == "negative":
+    w = np.ones((N, 2)); w[4, 1] = -0.5
+    feats["neg"] = lane(width=w)
+meta = {"sdc_id": "ego", "ts": np.arange(T) * 0.1, "map": "synthetic", "scenario_token": "syn"}
+if dataset != "-":
+    meta["dataset"] = dataset
+d = {"id": "syn-" + dataset, "length": T, "metadata": meta,
+     "tracks": {"ego": {"type": "VEHICLE", "state": state, "metadata": {"type": "VEHICLE"}}},
+     "map_features": feats}
+pickle.dump(d, open(out, "wb"))
+"#;
+
+fn write_synthetic(dir: &Path, dataset: &str, case: &str) -> PathBuf {
+    let out = dir.join(format!("syn-{dataset}-{case}.pkl"));
+    run_python(
+        WRITE_SYNTHETIC,
+        &[&out, Path::new(dataset), Path::new(case)],
+    );
+    out
+}
+
+#[test]
+fn lane_widths_of_every_layout() {
+    let tmp = tempfile::tempdir().unwrap();
+    let f = write_synthetic(tmp.path(), "waymo", "ok");
+    let logs = load_scenarionet_detailed(&f, &venv()).unwrap();
+    let lanes = logs[0].log.lanes.as_ref().expect("a lane map");
+    let widths: BTreeMap<&str, Option<f64>> = lanes
+        .lanes()
+        .iter()
+        .map(|l| (l.id.as_str(), l.width))
+        .collect();
+    let expected: BTreeMap<&str, Option<f64>> = [
+        ("pairs", Some(3.25)),
+        ("one_side", Some(3.75)),
+        ("per_point", Some(3.0)),
+        ("per_point_col", Some(2.5)),
+        ("scalar", Some(4.0)),
+        ("zeros", None),
+        ("none", None),
+    ]
+    .into_iter()
+    .collect();
+    assert_eq!(widths, expected);
+
+    let f = write_synthetic(tmp.path(), "waymo", "bad_shape");
+    assert_contains(
+        &load_err(&f),
+        &[
+            &f.display().to_string(),
+            "map feature 'bad'",
+            "width has shape (30, 3)",
+            "(N, 2)",
+        ],
+    );
+    let f = write_synthetic(tmp.path(), "waymo", "negative");
+    assert_contains(
+        &load_err(&f),
+        &[
+            &f.display().to_string(),
+            "map feature \"neg\"",
+            "width[4, 1 (right)] = -0.5",
+        ],
+    );
+}
+
+#[test]
+fn attribution_comes_from_the_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cases = [
+        (
+            "waymo",
+            "Waymo Open Dataset, Waymo LLC, Waymo Dataset License Agreement for Non-Commercial Use"
+                .to_owned(),
+        ),
+        ("nuscenes", NUSCENES_ATTRIBUTION.to_owned()),
+        ("nuplan", "nuPlan, Motional, CC BY-NC-SA 4.0".to_owned()),
+        ("av2", "Argoverse 2, Argo AI, CC BY-NC-SA 4.0".to_owned()),
+        (
+            "kitti",
+            "unknown dataset \"kitti\" (licence unknown: check it before sharing outputs)"
+                .to_owned(),
+        ),
+        (
+            "-",
+            "unknown dataset \"\" (licence unknown: check it before sharing outputs)".to_owned(),
+        ),
+    ];
+    for (dataset, line) in cases {
+        let f = write_synthetic(tmp.path(), dataset, "ok");
+        let logs = load_scenarionet_detailed(&f, &venv()).unwrap();
+        let expected_name = if dataset == "-" { "" } else { dataset };
+        assert_eq!(logs[0].dataset, expected_name);
+        assert_eq!(logs[0].attribution, line, "{dataset}");
+    }
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -33,6 +33,22 @@
 //!   lines of `map_features` as a [`LaneMap`] (its off-road rule: farther than half a lane
 //!   width + 0.3 m from every lane centre line, width 3.6 m unless the feature has one);
 //!   `None` when there are no lanes. `map` (drivable area) is always `None`.
+//! * Lane widths: ScenarioNet stores a lane's `width` in one of several layouts, all read:
+//!   `(N, 2)` (its Waymo conversion) holds, per centre-line point, the distances to the left
+//!   and to the right boundary, so the full width there is left + right (a side stored as 0
+//!   has no boundary found and mirrors the other side, as ScenarioNet's converter itself
+//!   fills it; a point with both 0 has no width); `(N,)` or `(N, 1)` is one full width per
+//!   point; a scalar is the full width; no `width` means none. The lane's width is the median
+//!   of its per-point full widths (the [`LaneMap`] keeps one per lane); a negative or
+//!   non-finite entry is an error naming the feature.
+//! * Attribution: `metadata.dataset` names the source (ScenarioNet writes `nuscenes`,
+//!   `waymo`, `nuplan`, `av2`, …) and [`attribution_for_dataset`] gives its licence line,
+//!   kept in [`ScenarioNetLog::attribution`]. A name it does not know (or a missing one) is
+//!   not an error for loading: the attribution is then the explicit line
+//!   `unknown dataset "<name>" (licence unknown: check it before sharing outputs)`, with a
+//!   warning on stderr, so nothing silently claims to be nuScenes while converted data from
+//!   other sources still loads; [`attribution_for_dataset`] itself is strict (an error), for
+//!   callers that must refuse such data.
 //!
 //! ScenarioNet's nuScenes conversion swaps the ego's `length` and `width`; an ego whose length
 //! is smaller than its width is swapped back, with one warning per file on stderr. The fixed
@@ -45,7 +61,9 @@
 //! lists (under the sub-folders of `dataset_mapping.pkl`), else every `*.pkl` in the folder.
 //! Errors name the file: a missing path, a pickle that is not a ScenarioNet scenario, a
 //! missing `sdc_id`, state arrays of mismatched lengths, non-finite values at valid steps,
-//! and a venv without numpy (with the install command).
+//! positions (of tracks, lanes and lines) outside ±10⁷ m, times more than 2⁶¹ µs from the
+//! ego's first step, lane widths of an unknown layout or with negative or non-finite
+//! entries, and a venv without numpy (with the install command).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -54,7 +72,9 @@ use std::sync::Arc;
 use anyhow::{Context, Result, anyhow, bail};
 use pyo3::prelude::*;
 
-use crate::datatypes::{AgentClass, AgentPose, AgentTrack, DrivingLog, Pose2, derive_ego_states};
+use crate::datatypes::{
+    AgentClass, AgentPose, AgentTrack, DrivingLog, NUSCENES_ATTRIBUTION, Pose2, derive_ego_states,
+};
 use crate::lanes::{Lane, LaneMap, RoadLine};
 use crate::python::{PythonEnv, import};
 
@@ -64,6 +84,40 @@ pub const SCENARIONET_ENV: &str = "SCENARIONET_PATH";
 pub const PY_MODULE: &str = "sim_eval_scenarionet";
 /// Keyframe spacing, µs (nuScenes samples are at 2 Hz).
 pub const KEYFRAME_SPACING_US: i64 = 500_000;
+/// Largest accepted |coordinate| of a track position or map point, metres.
+pub const MAX_ABS_COORDINATE_M: f64 = crate::map::MAX_ABS_COORDINATE_M;
+/// Largest accepted |time − time of the ego's first step|, µs (2⁶¹, so differences of two
+/// times cannot overflow an `i64`).
+pub const MAX_ABS_TIME_US: i64 = 1 << 61;
+
+/// The licence line of the data set that ScenarioNet's `metadata.dataset` names
+/// (case-insensitive): `nuscenes`, `waymo`, `nuplan`, `av2` (or `argoverse2`), `lyft` (or
+/// `l5`). Any other name, or an empty one, is an error that names it.
+pub fn attribution_for_dataset(name: &str) -> Result<String> {
+    let line = match name.trim().to_ascii_lowercase().as_str() {
+        "nuscenes" => NUSCENES_ATTRIBUTION,
+        "waymo" => {
+            "Waymo Open Dataset, Waymo LLC, Waymo Dataset License Agreement for Non-Commercial Use"
+        }
+        "nuplan" => "nuPlan, Motional, CC BY-NC-SA 4.0",
+        "av2" | "argoverse2" => "Argoverse 2, Argo AI, CC BY-NC-SA 4.0",
+        "lyft" | "l5" => "Lyft Level 5, Lyft, CC BY-NC-SA 4.0",
+        "" => bail!(
+            "no dataset name (ScenarioNet metadata.dataset is missing or empty): the source of \
+             the data and its licence are unknown"
+        ),
+        _ => bail!(
+            "unknown dataset {name:?} in ScenarioNet metadata.dataset (known: nuscenes, waymo, \
+             nuplan, av2, lyft): its licence is unknown"
+        ),
+    };
+    Ok(line.to_owned())
+}
+
+/// The attribution line of a scenario whose dataset [`attribution_for_dataset`] does not know.
+fn unknown_dataset_attribution(name: &str) -> String {
+    format!("unknown dataset {name:?} (licence unknown: check it before sharing outputs)")
+}
 
 /// A loaded scenario with what the [`DrivingLog`] has no field for.
 #[derive(Clone, Debug)]
@@ -73,6 +127,9 @@ pub struct ScenarioNetLog {
     pub file: PathBuf,
     /// `metadata.dataset`, e.g. `nuscenes`, `waymo` (empty when absent).
     pub dataset: String,
+    /// The licence line of `dataset` ([`attribution_for_dataset`]), or the explicit
+    /// "unknown dataset … (licence unknown: check it before sharing outputs)" line.
+    pub attribution: String,
     /// Median step of the scenario's times, seconds.
     pub step_s: f64,
     /// The ego box `[width, length, height]`, metres, after the length/width fix.
@@ -122,7 +179,10 @@ struct RawLane {
     #[pyo3(item("type"))]
     kind: String,
     polyline: Vec<[f64; 2]>,
-    width: Option<f64>,
+    /// Full widths: one per point (`(N,)` / `(N, 1)`), or one for the lane (a scalar).
+    width: Option<Vec<f64>>,
+    /// Distances to the left and right boundary per point (`(N, 2)`).
+    width_lr: Option<Vec<[f64; 2]>>,
 }
 
 #[derive(FromPyObject, Debug, Clone)]
@@ -199,6 +259,15 @@ pub fn load_scenarionet_detailed(path: &Path, py_env: &PythonEnv) -> Result<Vec<
     for (file, raw) in raws {
         let s = build(raw, &file)
             .with_context(|| format!("in ScenarioNet scenario {}", file.display()))?;
+        if attribution_for_dataset(&s.dataset).is_err() {
+            eprintln!(
+                "warning: {}: metadata.dataset {:?} is not a known dataset; its outputs are \
+                 attributed as \"{}\"",
+                file.display(),
+                s.dataset,
+                s.attribution
+            );
+        }
         if s.ego_size_swapped {
             eprintln!(
                 "warning: {}: the ego track's length ({:.3} m) is smaller than its width ({:.3} m); \
@@ -298,6 +367,13 @@ fn poses_of(tr: &RawTrack, times: &[i64]) -> Result<Vec<(i64, Pose2)>> {
                 tr.id
             );
         }
+        if x.abs() > MAX_ABS_COORDINATE_M || y.abs() > MAX_ABS_COORDINATE_M {
+            bail!(
+                "track {:?}: position ({x:?}, {y:?}) at valid step {s} is outside the physical \
+                 range: positions must lie within ±{MAX_ABS_COORDINATE_M:e} m",
+                tr.id
+            );
+        }
         if let Some(&(tp, _)) = out.last()
             && t <= tp
         {
@@ -309,6 +385,120 @@ fn poses_of(tr: &RawTrack, times: &[i64]) -> Result<Vec<(i64, Pose2)>> {
         out.push((t, Pose2::new(x, y, h)));
     }
     Ok(out)
+}
+
+/// Step times in µs relative to `base` (s), each checked to be within ±[`MAX_ABS_TIME_US`]
+/// before the conversion to an integer (so no cast saturates silently).
+fn relative_times_us(ts: &[f64], base: f64) -> Result<Vec<i64>> {
+    let mut out = Vec::with_capacity(ts.len());
+    for (i, &t) in ts.iter().enumerate() {
+        let us = ((t - base) * 1e6).round();
+        if !(us.abs() <= MAX_ABS_TIME_US as f64) {
+            bail!(
+                "metadata.ts[{i}] = {t:?} s is {:?} s from the ego's first step ({base:?} s): more \
+                 than the accepted 2^61 µs",
+                t - base
+            );
+        }
+        out.push(us as i64);
+    }
+    Ok(out)
+}
+
+/// Reject a map polyline with a point outside ±[`MAX_ABS_COORDINATE_M`].
+fn check_polyline(what: &str, id: &str, points: &[[f64; 2]]) -> Result<()> {
+    if let Some((i, p)) = points
+        .iter()
+        .enumerate()
+        .find(|(_, p)| p.iter().any(|v| !(v.abs() <= MAX_ABS_COORDINATE_M)))
+    {
+        bail!(
+            "map feature {id:?} ({what}): polyline point {i} = {p:?} is outside the physical \
+             range: positions must lie within ±{MAX_ABS_COORDINATE_M:e} m"
+        );
+    }
+    Ok(())
+}
+
+/// A lane's width from the layouts of the module docs: the median of the per-point full
+/// widths, `None` when there are none.
+fn lane_width(
+    id: &str,
+    width: Option<&[f64]>,
+    width_lr: Option<&[[f64; 2]]>,
+) -> Result<Option<f64>> {
+    let bad = |what: String, v: f64| -> anyhow::Error {
+        anyhow!(
+            "map feature {id:?}: {what} = {v:?} (a lane width must be finite and not negative; 0 \
+             means no boundary found)"
+        )
+    };
+    let mut full: Vec<f64> = Vec::new();
+    if let Some(w) = width {
+        for (i, &v) in w.iter().enumerate() {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(format!("width[{i}]"), v));
+            }
+            if v > 0.0 {
+                full.push(v);
+            }
+        }
+    }
+    if let Some(lr) = width_lr {
+        for (i, &[l, r]) in lr.iter().enumerate() {
+            for (side, v) in [("0 (left)", l), ("1 (right)", r)] {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(bad(format!("width[{i}, {side}]"), v));
+                }
+            }
+            match (l > 0.0, r > 0.0) {
+                (true, true) => full.push(l + r),
+                (true, false) => full.push(2.0 * l),
+                (false, true) => full.push(2.0 * r),
+                (false, false) => {}
+            }
+        }
+    }
+    if full.is_empty() {
+        return Ok(None);
+    }
+    full.sort_by(f64::total_cmp);
+    let n = full.len();
+    Ok(Some(if n % 2 == 1 {
+        full[n / 2]
+    } else {
+        0.5 * (full[n / 2 - 1] + full[n / 2])
+    }))
+}
+
+/// The lane map of a scenario's lanes and road lines (`None` without lanes), with the checks
+/// of the module docs.
+fn lane_map(raw_lanes: Vec<RawLane>, raw_lines: Vec<RawLine>) -> Result<Option<Arc<LaneMap>>> {
+    let mut lanes: Vec<Lane> = Vec::with_capacity(raw_lanes.len());
+    for l in raw_lanes {
+        check_polyline("lane", &l.id, &l.polyline)?;
+        lanes.push(Lane {
+            width: lane_width(&l.id, l.width.as_deref(), l.width_lr.as_deref())?,
+            id: l.id,
+            kind: l.kind,
+            centreline: l.polyline,
+        });
+    }
+    let mut lines: Vec<RoadLine> = Vec::with_capacity(raw_lines.len());
+    for r in raw_lines {
+        check_polyline("road line", &r.id, &r.polyline)?;
+        lines.push(RoadLine {
+            id: r.id,
+            kind: r.kind,
+            points: r.polyline,
+        });
+    }
+    if lanes.is_empty() {
+        return Ok(None);
+    }
+    Ok(Some(Arc::new(
+        LaneMap::from_lanes(lanes, lines).context("map_features")?,
+    )))
 }
 
 /// Turn one scenario's plain values into a log (`file` only for messages).
@@ -336,11 +526,7 @@ fn build(raw: RawScenario, file: &Path) -> Result<ScenarioNetLog> {
             raw.ts.len()
         );
     };
-    let times: Vec<i64> = raw
-        .ts
-        .iter()
-        .map(|&t| ((t - base) * 1e6).round() as i64)
-        .collect();
+    let times = relative_times_us(&raw.ts, base)?;
     if let Some(w) = times.windows(2).position(|w| w[1] <= w[0]) {
         bail!(
             "metadata.ts is not strictly increasing at step {} ({} s then {} s)",
@@ -387,32 +573,7 @@ fn build(raw: RawScenario, file: &Path) -> Result<ScenarioNetLog> {
     }
     agents.sort_by(|a, b| a.id.cmp(&b.id));
 
-    let lanes: Vec<Lane> = raw
-        .lanes
-        .into_iter()
-        .map(|l| Lane {
-            id: l.id,
-            kind: l.kind,
-            centreline: l.polyline,
-            width: l.width,
-        })
-        .collect();
-    let lines: Vec<RoadLine> = raw
-        .road_lines
-        .into_iter()
-        .map(|r| RoadLine {
-            id: r.id,
-            kind: r.kind,
-            points: r.polyline,
-        })
-        .collect();
-    let lanes = if lanes.is_empty() {
-        None
-    } else {
-        Some(Arc::new(
-            LaneMap::from_lanes(lanes, lines).context("map_features")?,
-        ))
-    };
+    let lanes = lane_map(raw.lanes, raw.road_lines)?;
 
     let step_s = median_step_us(&times).map_or(raw.sample_rate.unwrap_or(0.0), |d| d as f64 / 1e6);
     Ok(ScenarioNetLog {
@@ -427,6 +588,8 @@ fn build(raw: RawScenario, file: &Path) -> Result<ScenarioNetLog> {
             lanes,
         },
         file: file.to_path_buf(),
+        attribution: attribution_for_dataset(&raw.dataset)
+            .unwrap_or_else(|_| unknown_dataset_attribution(&raw.dataset)),
         dataset: raw.dataset,
         step_s,
         ego_size,
@@ -473,6 +636,7 @@ mod tests {
                 kind: "LANE_SURFACE_STREET".into(),
                 polyline: vec![[0.0, 0.0], [30.0, 0.0]],
                 width: None,
+                width_lr: None,
             }],
             road_lines: vec![],
         }
@@ -674,6 +838,142 @@ mod tests {
         let s = build(s, Path::new("x.pkl")).unwrap();
         assert!(s.log.lanes.is_none() && !s.ego_size_swapped);
         assert_eq!(s.ego_size, [1.9, 4.8, 1.5]);
+    }
+
+    #[test]
+    fn lane_width_reads_every_layout() {
+        // (N, 2): left + right per point; a zero side mirrors the other; both zero is skipped.
+        let lr = [
+            [1.5, 1.75],
+            [1.5, 1.5],
+            [0.0, 1.875],
+            [0.0, 0.0],
+            [2.0, 2.0],
+        ];
+        // full widths 3.25, 3.0, 3.75, 4.0 -> median of four = (3.25 + 3.75) / 2
+        assert_eq!(lane_width("l", None, Some(&lr)).unwrap(), Some(3.5));
+        // (N,) / (N, 1): one full width per point; zeros (no boundary) skipped.
+        assert_eq!(
+            lane_width("l", Some(&[3.0, 0.0, 3.5, 4.0]), None).unwrap(),
+            Some(3.5)
+        );
+        // Scalar.
+        assert_eq!(lane_width("l", Some(&[2.75]), None).unwrap(), Some(2.75));
+        // None, or nothing known.
+        assert_eq!(lane_width("l", None, None).unwrap(), None);
+        assert_eq!(lane_width("l", Some(&[0.0, 0.0]), None).unwrap(), None);
+        assert_eq!(lane_width("l", None, Some(&[])).unwrap(), None);
+        // Corrupt entries name the feature, the index and the value.
+        let e = lane_width("lane-7", None, Some(&[[1.0, 1.0], [1.0, -0.5]]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("\"lane-7\"") && e.contains("width[1, 1 (right)] = -0.5"),
+            "{e}"
+        );
+        let e = lane_width("lane-8", Some(&[3.0, f64::NAN]), None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("\"lane-8\"") && e.contains("width[1] = NaN"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn attribution_follows_the_dataset() {
+        assert_eq!(
+            attribution_for_dataset("nuscenes").unwrap(),
+            "nuScenes, Motional, CC BY-NC-SA 4.0"
+        );
+        let waymo = attribution_for_dataset("Waymo").unwrap();
+        assert!(
+            waymo.contains("Waymo Open Dataset") && waymo.contains("Non-Commercial"),
+            "{waymo}"
+        );
+        for (name, part) in [
+            ("nuplan", "nuPlan"),
+            ("av2", "Argoverse 2"),
+            ("argoverse2", "Argoverse 2"),
+            ("lyft", "Lyft Level 5"),
+        ] {
+            let a = attribution_for_dataset(name).unwrap();
+            assert!(a.contains(part) && !a.contains("nuScenes"), "{name}: {a}");
+        }
+        let e = attribution_for_dataset("kitti").unwrap_err().to_string();
+        assert!(e.contains("unknown dataset \"kitti\""), "{e}");
+        let e = attribution_for_dataset("").unwrap_err().to_string();
+        assert!(e.contains("metadata.dataset is missing"), "{e}");
+
+        // The loader keeps an explicit line instead of defaulting to nuScenes.
+        let tracks = || {
+            vec![track(
+                "ego",
+                "VEHICLE",
+                None,
+                (0..5).collect(),
+                [1.7, 4.0, 1.5],
+            )]
+        };
+        let mut raw = scenario(steps_ts(5, 0.1), tracks());
+        raw.dataset = "waymo".into();
+        let s = build(raw, Path::new("x.pkl")).unwrap();
+        assert_eq!(s.attribution, waymo);
+        for name in ["", "somewhere-else"] {
+            let mut raw = scenario(steps_ts(5, 0.1), tracks());
+            raw.dataset = name.into();
+            let s = build(raw, Path::new("x.pkl")).unwrap();
+            assert_eq!(
+                s.attribution,
+                format!(
+                    "unknown dataset {name:?} (licence unknown: check it before sharing outputs)"
+                )
+            );
+        }
+    }
+
+    #[test]
+    fn nonsense_times_and_positions_are_refused() {
+        let tracks = || {
+            vec![track(
+                "ego",
+                "VEHICLE",
+                None,
+                (0..3).collect(),
+                [1.7, 4.0, 1.5],
+            )]
+        };
+        let e = format!(
+            "{:#}",
+            build(
+                scenario(vec![0.0, 0.1, 1e300], tracks()),
+                Path::new("x.pkl")
+            )
+            .unwrap_err()
+        );
+        assert!(
+            e.contains("metadata.ts[2] = 1e300 s") && e.contains("2^61"),
+            "{e}"
+        );
+
+        let mut far = tracks();
+        far[0].y[1] = 1e300;
+        let e = format!(
+            "{:#}",
+            build(scenario(steps_ts(3, 0.1), far), Path::new("x.pkl")).unwrap_err()
+        );
+        assert!(
+            e.contains("track \"ego\"") && e.contains("(1.0, 1e300)") && e.contains("±1e7 m"),
+            "{e}"
+        );
+
+        let mut raw = scenario(steps_ts(3, 0.1), tracks());
+        raw.lanes[0].polyline[1] = [-2e7, 0.0];
+        let e = format!("{:#}", build(raw, Path::new("x.pkl")).unwrap_err());
+        assert!(
+            e.contains("map feature \"l\" (lane): polyline point 1"),
+            "{e}"
+        );
     }
 
     #[test]
