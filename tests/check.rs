@@ -5,6 +5,9 @@
 //! The nuScenes mini tables are read from the folder named by `NUSCENES_DATAROOT` (the
 //! folder holding `v1.0-mini/` and `maps/`); the tests panic when it is not set.
 
+mod common;
+use common::{dataroot};
+
 use std::path::PathBuf;
 
 use serde_json::Value;
@@ -12,19 +15,10 @@ use sim_eval::eval::check::{
     BASELINE_FORMAT, CheckOptions, CheckOutcome, MetricCheck, Status, baseline_path, render_json,
     render_markdown_summary, render_table, run_check,
 };
-use sim_eval::data::DATAROOT_ENV;
-use sim_eval::eval::run::RunContext;
+use sim_eval::eval::RunContext;
 use sim_eval::eval::scenario;
 use tempfile::TempDir;
 
-fn dataroot() -> PathBuf {
-    match std::env::var_os(DATAROOT_ENV) {
-        Some(v) if !v.is_empty() => PathBuf::from(v),
-        _ => panic!(
-            "these tests need the nuScenes mini data: set {DATAROOT_ENV} to the folder that holds v1.0-mini/ and maps/"
-        ),
-    }
-}
 
 /// Expert replay: no training, fast.
 const EXPERT: &str = r#"description = "check test: expert replay"
@@ -79,6 +73,7 @@ impl Ws {
             cache_dir: self.dir.path().join(cache),
             threads: 2,
             progress: false,
+            python_env: None,
         }
     }
     /// A context whose data root does not exist: any attempt to run a scenario fails, so a
@@ -89,6 +84,7 @@ impl Ws {
             cache_dir: self.dir.path().join("cache"),
             threads: 2,
             progress: false,
+            python_env: None,
         }
     }
     fn baselines(&self) -> PathBuf {

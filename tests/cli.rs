@@ -1,14 +1,12 @@
 //! End-to-end tests of the `sim-eval` binary on the real nuScenes mini data (data root from
 //! NUSCENES_DATAROOT): outputs, determinism, and clear errors with a non-zero exit.
 
-use std::path::{Path, PathBuf};
+mod common;
+use common::{dataroot};
+
+use std::path::Path;
 use std::process::{Command, Output};
 
-fn dataroot() -> PathBuf {
-    std::env::var_os("NUSCENES_DATAROOT")
-        .map(PathBuf::from)
-        .expect("set NUSCENES_DATAROOT to the nuScenes data root (the folder holding v1.0-mini/ and maps/)")
-}
 
 fn sim_eval(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_sim-eval"))

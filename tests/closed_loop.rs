@@ -1,31 +1,15 @@
 //! Closed-loop pipeline tests on the real nuScenes mini data (data root from
 //! NUSCENES_DATAROOT; run from the crate root so `scenarios/` resolves).
 
-use std::path::{Path, PathBuf};
+mod common;
+use common::{ctx, write_scenario};
 
-use sim_eval::eval::run::{RunContext, run_scenario};
+
+use sim_eval::eval::run::run_scenario;
 use sim_eval::eval::scenario;
 
-fn dataroot() -> PathBuf {
-    std::env::var_os("NUSCENES_DATAROOT")
-        .map(PathBuf::from)
-        .expect("set NUSCENES_DATAROOT to the nuScenes data root (the folder holding v1.0-mini/ and maps/)")
-}
 
-fn ctx(cache: &Path) -> RunContext {
-    RunContext {
-        dataroot: dataroot(),
-        cache_dir: cache.to_path_buf(),
-        threads: 2,
-        progress: false,
-    }
-}
 
-fn write_scenario(dir: &Path, name: &str, body: &str) -> String {
-    let p = dir.join(format!("{name}.toml"));
-    std::fs::write(&p, body).unwrap();
-    p.to_string_lossy().into_owned()
-}
 
 const SMALL_TRAIN: &str = r#"
 [planner.train]
@@ -99,12 +83,12 @@ fn rapier_and_kinematic_agree_on_the_expert_replay() {
     let (k, r) = (&reports[0].planners[0], &reports[1].planners[0]);
     for (a, b) in k.episodes.iter().zip(&r.episodes) {
         assert!(
-            (a.d_mean - b.d_mean).abs() < 0.3,
+            (a.drift.d_mean - b.drift.d_mean).abs() < 0.3,
             "{} {}: kinematic {} vs rapier {}",
             a.scene,
             a.t0_us,
-            a.d_mean,
-            b.d_mean
+            a.drift.d_mean,
+            b.drift.d_mean
         );
     }
     assert!(

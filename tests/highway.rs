@@ -2,6 +2,9 @@
 //! requirements: CI sets `VIRTUAL_ENV`; without it they fail (never skip) with a message
 //! saying so.
 
+mod common;
+use common::{venv};
+
 use std::path::Path;
 use std::process::Command;
 
@@ -9,26 +12,12 @@ use sim_eval::sim::control::ControllerParams;
 use sim_eval::sim::highway::{HighwayConfig, bench_bridge, collect_demos, run_episode};
 use sim_eval::metrics::episode_metrics;
 use sim_eval::planner::{ConstantVelocity, LinearRegression};
-use sim_eval::util::python::{PythonEnv, resolve_python_env};
+use sim_eval::util::python::resolve_python_env;
 use sim_eval::observation::{Frame, Normalizer, WindowOptions, build_windows};
 
 /// The embedded interpreter runs one thread at a time anyway (the GIL); holding this lock
 /// keeps the tests from interleaving, so the throughput test measures an idle interpreter.
-static PYTHON: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
-fn venv() -> (std::sync::MutexGuard<'static, ()>, PythonEnv) {
-    let guard = PYTHON.lock().unwrap_or_else(|e| e.into_inner());
-    if std::env::var_os("VIRTUAL_ENV").is_none_or(|v| v.is_empty()) {
-        panic!(
-            "the highway-env tests need VIRTUAL_ENV set to a venv with python/requirements.txt installed \
-             (e.g. VIRTUAL_ENV=$PWD/.venv; create it with: python3.11 -m venv .venv && .venv/bin/pip install -r python/requirements.txt)"
-        );
-    }
-    (
-        guard,
-        resolve_python_env(None).expect("VIRTUAL_ENV is set but is not a usable venv"),
-    )
-}
 
 /// highway-fast-v0, few vehicles, 10 s.
 fn small() -> HighwayConfig {
@@ -91,14 +80,14 @@ fn highway_seeded_episode_is_deterministic() {
         "seed 3: {} steps, d_mean {:.2} m, d_final {:.2} m, ttd {:.1} s, ol_d_mean {:.2} m, collision {}, offroad {:?}, \
          progress {:.2}, speed err {:.2} m/s, lane offset {:.2} m, lane heading err {:.3} rad",
         steps.len(),
-        m.d_mean,
-        m.d_final,
-        m.time_to_divergence_s,
-        m.ol_d_mean,
-        m.collision,
-        m.offroad,
-        m.progress_ratio,
-        m.speed_err_mean,
+        m.drift.d_mean,
+        m.drift.d_final,
+        m.drift.time_to_divergence_s,
+        m.drift.ol_d_mean,
+        m.safety.collision,
+        m.safety.offroad,
+        m.progress.progress_ratio,
+        m.progress.speed_err_mean,
         a.lane_offset_mean,
         a.lane_heading_err_mean
     );
@@ -161,12 +150,12 @@ fn highway_collect_demos_gives_plausible_logs_that_train() {
     println!(
         "linear regression on 3 demos, seed 3: {} steps, d_mean {:.2} m, collision {}, progress {:.2}, lane offset {:.2} m",
         ep.trace.steps.len(),
-        m.d_mean,
-        m.collision,
-        m.progress_ratio,
+        m.drift.d_mean,
+        m.safety.collision,
+        m.progress.progress_ratio,
         ep.lane_offset_mean
     );
-    assert!(m.d_mean.is_finite() && m.progress_ratio.is_finite());
+    assert!(m.drift.d_mean.is_finite() && m.progress.progress_ratio.is_finite());
 }
 
 /// Set for the child process of the missing-highway-env test.
@@ -386,7 +375,7 @@ fn highway_following_the_expert_path_stays_on_it() {
                 .map(|s| sim_eval::util::geometry::to_local(&s.log, s.sim.pose.xy())[1].abs())
                 .fold(0.0, f64::max);
             assert!(
-                !m.collision && m.d_mean < 0.5 && m.d_max < 2.0 && lat_max < 1.5,
+                !m.safety.collision && m.drift.d_mean < 0.5 && m.drift.d_max < 2.0 && lat_max < 1.5,
                 "{} seed {seed}: {m:?}",
                 cfg.env_id
             );
@@ -395,15 +384,15 @@ fn highway_following_the_expert_path_stays_on_it() {
                  lane offset {:.2} m, heading err {:.3} rad, comfortable {} {:?}",
                 cfg.env_id,
                 ep.trace.steps.len(),
-                m.d_mean,
-                m.d_max,
+                m.drift.d_mean,
+                m.drift.d_max,
                 lat_max,
-                m.ol_d_mean,
-                m.collision,
+                m.drift.ol_d_mean,
+                m.safety.collision,
                 ep.lane_offset_mean,
                 ep.lane_heading_err_mean,
-                m.comfortable,
-                m.comfort_violations
+                m.comfort.comfortable,
+                m.comfort.comfort_violations
             );
         }
     }
@@ -440,18 +429,18 @@ fn highway_a_crash_ends_the_episode() {
         println!(
             "{f} Hz: crash after {} steps, first_collision_s {:?}, partner {:?}, d_final {:.1} m, progress {:.2}",
             steps.len(),
-            m.first_collision_s,
+            m.safety.first_collision_s,
             steps.last().unwrap().collided_with,
-            m.d_final,
-            m.progress_ratio
+            m.drift.d_final,
+            m.progress.progress_ratio
         );
         assert!(steps.len() < 301, "no crash in 30 s at 40 m/s");
         assert!(
             steps.last().unwrap().collision
                 && steps[..steps.len() - 1].iter().all(|s| !s.collision)
         );
-        assert_eq!(m.first_collision_s, Some((steps.len() - 1) as f64 * 0.1));
-        assert!(m.collision && m.d_final.is_finite());
+        assert_eq!(m.safety.first_collision_s, Some((steps.len() - 1) as f64 * 0.1));
+        assert!(m.safety.collision && m.drift.d_final.is_finite());
         assert_eq!(steps.last().unwrap().collided_with.len(), 1);
         assert!(
             steps

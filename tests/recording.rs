@@ -5,12 +5,16 @@
 //! When the `rerun` CLI (rerun-sdk 0.36.3) is found on `PATH` or in `./.venv/bin`, the
 //! recording is also checked with `rerun rrd verify` and `rerun rrd stats`.
 
+mod common;
+use common::{dataroot};
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-use sim_eval::data::DATAROOT_ENV;
-use sim_eval::eval::run::{RunContext, RunOutput, run_scenario};
+use sim_eval::eval::RunContext;
+use sim_eval::eval::run::run_scenario;
+use sim_eval::output::report::RunOutput;
 use sim_eval::output::recording::{
     RecordOptions, check_rrd_file, episode_root, expected_entity_paths, record_run,
     selected_episodes,
@@ -32,15 +36,6 @@ max_starts_per_scene = 1
 expert = true
 "#;
 
-fn dataroot() -> PathBuf {
-    match std::env::var_os(DATAROOT_ENV) {
-        Some(v) if !v.is_empty() => PathBuf::from(v),
-        _ => panic!(
-            "set {DATAROOT_ENV} to the nuScenes data root (the folder that holds v1.0-mini/ and maps/) \
-             to run the recording tests"
-        ),
-    }
-}
 
 /// The expert run, computed once for all tests.
 fn run() -> &'static RunOutput {
@@ -56,6 +51,7 @@ fn run() -> &'static RunOutput {
             cache_dir: dir.path().join("cache"),
             threads: 2,
             progress: false,
+            python_env: None,
         };
         run_scenario(&ctx, &sc).expect("run the expert scenario")
     })

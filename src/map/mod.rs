@@ -4,5 +4,5 @@
 pub mod drivable;
 pub mod lanes;
 
-pub use drivable::DrivableArea;
+pub use drivable::{DrivableArea, MAX_ABS_COORDINATE_M};
 pub use lanes::LaneMap;

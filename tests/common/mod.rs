@@ -1,0 +1,65 @@
+//! Helpers shared by the integration tests: the data root, a run context, the Python venv,
+//! and writing scenario files. Each test binary compiles its own copy (`mod common;`), so
+//! not every helper is used by every binary.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, MutexGuard};
+
+use sim_eval::data::DATAROOT_ENV;
+use sim_eval::eval::RunContext;
+use sim_eval::util::python::{PythonEnv, resolve_python_env};
+
+/// The nuScenes data root (`$NUSCENES_DATAROOT`): the folder that holds v1.0-mini/ and maps/.
+pub fn dataroot() -> PathBuf {
+    match std::env::var_os(DATAROOT_ENV) {
+        Some(v) if !v.is_empty() => PathBuf::from(v),
+        _ => panic!(
+            "these tests need the nuScenes mini data: set {DATAROOT_ENV} to the folder that holds \
+             v1.0-mini/ and maps/"
+        ),
+    }
+}
+
+/// A run context on the mini data with the planner cache in `cache` (2 threads, no progress
+/// bars, the venv from `$VIRTUAL_ENV`).
+pub fn ctx(cache: &Path) -> RunContext {
+    RunContext {
+        dataroot: dataroot(),
+        cache_dir: cache.to_path_buf(),
+        threads: 2,
+        progress: false,
+        python_env: None,
+    }
+}
+
+/// Write `dir/NAME.toml` and return its path.
+pub fn write_scenario(dir: &Path, name: &str, body: &str) -> String {
+    let p = dir.join(format!("{name}.toml"));
+    std::fs::write(&p, body).unwrap();
+    p.to_string_lossy().into_owned()
+}
+
+static PYTHON: Mutex<()> = Mutex::new(());
+
+/// The venv from `$VIRTUAL_ENV` (highway-env, numpy), with a lock that serialises the tests
+/// of one binary that use the embedded interpreter.
+pub fn venv() -> (MutexGuard<'static, ()>, PythonEnv) {
+    let guard = PYTHON.lock().unwrap_or_else(|e| e.into_inner());
+    if std::env::var_os("VIRTUAL_ENV").is_none_or(|v| v.is_empty()) {
+        panic!(
+            "these tests need VIRTUAL_ENV set to a venv with python/requirements.txt installed \
+             (e.g. VIRTUAL_ENV=$PWD/.venv; create it with: python3.11 -m venv .venv && \
+             .venv/bin/pip install -r python/requirements.txt)"
+        );
+    }
+    (
+        guard,
+        resolve_python_env(None).expect("VIRTUAL_ENV is set but is not a usable venv"),
+    )
+}
+
+/// Path of the built `sim-eval` binary.
+pub fn sim_eval_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_sim-eval"))
+}
