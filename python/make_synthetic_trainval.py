@@ -292,9 +292,9 @@ def load_mini(mini_root: Path) -> tuple[list[BaseScene], dict[str, str]]:
             raise GenError(f"{p['map']}: no map row for location {loc!r} (scene {name})")
         ts = []
         tok = need(p["scene"], s, "first_sample_token", str)
+        from_path, from_row, from_key = p["scene"], s, "first_sample_token"  # who links to `tok`
         while tok:
-            r = lookup(samples, tok, p["scene"] if not ts else p["sample"], s if not ts else samples[prev],
-                       "first_sample_token" if not ts else "next", "sample.json")
+            r = lookup(samples, tok, from_path, from_row, from_key, "sample.json")
             if tok in sample_index:
                 raise GenError(f"{p['sample']} row {tok!r}: sample chain of scene {name} loops")
             if need(p["sample"], r, "scene_token", str) != s["token"]:
@@ -304,7 +304,7 @@ def load_mini(mini_root: Path) -> tuple[list[BaseScene], dict[str, str]]:
             if ts and t <= ts[-1]:
                 raise GenError(f"{p['sample']} row {tok!r}: timestamp {t} is not after the previous sample")
             ts.append(t)
-            prev = tok
+            from_path, from_row, from_key = p["sample"], r, "next"
             tok = need(p["sample"], r, "next", str)
         if len(ts) < 2:
             raise GenError(f"{p['scene']} row {s['token']!r} ({name}): fewer than 2 samples")
