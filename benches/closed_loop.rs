@@ -1,5 +1,6 @@
 //! Criterion benchmarks: one closed-loop episode (kinematic, rapier2d) with a learned planner
-//! replanning at 2 Hz, and one training step of the default MLP (batch 256).
+//! replanning at 2 Hz, one dynamics step of each backend (rapier2d with 0 and 20 agent
+//! boxes), and one training step of the default MLP (batch 256).
 //!
 //!     NUSCENES_DATAROOT=/path/to/nuscenes-mini cargo bench --bench closed_loop
 //!
@@ -19,9 +20,11 @@ use sim_eval::data::{DATAROOT_ENV, LoadOptions, load_nuscenes, split_scenes};
 use sim_eval::data::types::DrivingLog;
 use sim_eval::sim::dynamics::DynamicsKind;
 use sim_eval::planner::encoding::{Encoding, Loss};
-use sim_eval::sim::env::{LoopConfig, Policy, episode_starts, run_episode};
+use sim_eval::data::types::Pose2;
+use sim_eval::sim::dynamics::{Actuation, AgentBox, Limits, VehicleState, make_dynamics};
+use sim_eval::sim::log_replay::{LoopConfig, drive_log, episode_starts};
 use sim_eval::learn::model::{OptimConfig, Trainer};
-use sim_eval::planner::{LearnedPlanner, Planner};
+use sim_eval::planner::LearnedPlanner;
 use sim_eval::observation::{N_FEATURES, N_OUT};
 use sim_eval::learn::train::{DataSpec, TrainSpec, train};
 
@@ -85,7 +88,6 @@ fn closed_loop_episode(c: &mut Criterion) {
                 .map(|&t| (l, t))
         })
         .expect("mini_val has an 8 s episode");
-    let policy = Policy::Planner(&planner as &dyn Planner);
     let mut group = c.benchmark_group("closed_loop_episode_8s");
     group
         .sample_size(10)
@@ -94,7 +96,7 @@ fn closed_loop_episode(c: &mut Criterion) {
     for kind in DynamicsKind::ALL {
         let cfg = loop_config(kind);
         group.bench_function(kind.as_str(), |b| {
-            b.iter(|| black_box(run_episode(log, t0, &policy, &cfg).expect("episode runs")))
+            b.iter(|| black_box(drive_log(log, t0, &planner, &cfg).expect("episode runs")))
         });
     }
     group.finish();
@@ -132,9 +134,45 @@ fn training_step(c: &mut Criterion) {
     group.finish();
 }
 
+/// One 0.1 s step of each backend on a weaving path (rapier2d also with 20 agent boxes).
+fn dynamics_step(c: &mut Criterion) {
+    let mut group = c.benchmark_group("dynamics_step");
+    group
+        .sample_size(20)
+        .warm_up_time(Duration::from_secs(1))
+        .measurement_time(Duration::from_secs(2));
+    for kind in DynamicsKind::ALL {
+        for n_agents in [0usize, 20] {
+            if kind == DynamicsKind::Kinematic && n_agents > 0 {
+                continue; // the kinematic bicycle ignores agents
+            }
+            let mut d = make_dynamics(kind, Limits::default());
+            d.reset(VehicleState::new(Pose2::new(100.0, 200.0, 0.0), 10.0));
+            let mut i = 0u64;
+            group.bench_function(format!("{}_{n_agents}_agents", kind.as_str()), |b| {
+                b.iter(|| {
+                    i += 1;
+                    let x0 = d.state().pose.x;
+                    let agents: Vec<AgentBox> = (0..n_agents)
+                        .map(|j| AgentBox {
+                            id: j,
+                            pose: Pose2::new(x0 + 6.0 * (j as f64 - 10.0), 204.0 + (j % 3) as f64 * 4.0, 0.0),
+                            length: 4.5,
+                            width: 1.9,
+                        })
+                        .collect();
+                    let steer = if (i / 50) % 2 == 0 { 0.05 } else { -0.05 };
+                    black_box(d.step(Actuation { accel: 0.0, steer }, 0.1, &agents))
+                })
+            });
+        }
+    }
+    group.finish();
+}
+
 criterion_group! {
     name = benches;
     config = Criterion::default().without_plots();
-    targets = training_step, closed_loop_episode
+    targets = training_step, closed_loop_episode, dynamics_step
 }
 criterion_main!(benches);

@@ -31,6 +31,9 @@ use anyhow::{Context, Result, anyhow, bail};
 use serde_json::Value;
 use std::path::Path;
 
+use super::grid::{CellLists, Grid};
+use crate::util::geometry::seg_dist2;
+
 /// Default grid cell size, metres.
 pub const DEFAULT_CELL_SIZE: f64 = 10.0;
 /// Largest accepted |coordinate| of a GeoJSON position, metres: a city map spans kilometres,
@@ -38,8 +41,6 @@ pub const DEFAULT_CELL_SIZE: f64 = 10.0;
 pub const MAX_ABS_COORDINATE_M: f64 = 1e7;
 /// Search radius of [`DrivableArea::outside_by`], metres; farther points report +∞.
 pub const OUTSIDE_SEARCH_RADIUS: f64 = 50.0;
-/// Upper bound on the number of grid cells; the cell size doubles until the grid fits.
-const MAX_CELLS: usize = 1 << 22;
 /// Edges are registered in every cell they come within this distance of (metres), so that
 /// edges not in a cell are far enough for their crossing tests to be decided robustly.
 const CELL_MARGIN: f64 = 1e-6;
@@ -78,15 +79,9 @@ pub struct DrivableArea {
     edges: Vec<[[f64; 2]; 2]>,
     bounds_min: [f64; 2],
     bounds_max: [f64; 2],
-    /// Grid: lower-left corner, cell size (m), its inverse, and cell counts.
-    origin: [f64; 2],
-    cell: f64,
-    inv_cell: f64,
-    nx: usize,
-    ny: usize,
-    /// Cell `k = j * nx + i` owns `segs[cell_start[k]..cell_start[k + 1]]`.
-    cell_start: Vec<u32>,
-    segs: Vec<CellSeg>,
+    grid: Grid,
+    /// The edges registered in each cell.
+    cells: CellLists<CellSeg>,
     /// Bit `l` set: the cell centre is inside the cell's local polygon `l`.
     cell_mask: Vec<u64>,
     cell_kind: Vec<u8>,
@@ -120,17 +115,6 @@ fn up_of(a: [f64; 2], b: [f64; 2], p: [f64; 2]) -> bool {
     }
     let c = cross(a, b, p);
     if b[0] > a[0] { c < 0.0 } else { c > 0.0 }
-}
-
-/// Squared distance from `p` to segment `a b` (of non-zero length).
-#[inline(always)]
-fn seg_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
-    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-    let (px, py) = (p[0] - a[0], p[1] - a[1]);
-    let len2 = dx * dx + dy * dy;
-    let t = ((px * dx + py * dy) / len2).clamp(0.0, 1.0);
-    let (ex, ey) = (px - t * dx, py - t * dy);
-    ex * ex + ey * ey
 }
 
 /// Whether segment `a b` intersects the closed axis-aligned box `[lo, hi]` (separating axes:
@@ -186,226 +170,21 @@ impl DrivableArea {
     }
 
     fn build(mut polygons: Vec<Polygon>, name: &str, cell_size: f64) -> Result<Self> {
-        if polygons.is_empty() {
-            bail!("{name}: no polygons");
-        }
-        if polygons.len() > u32::MAX as usize {
-            bail!("{name}: too many polygons");
-        }
-        let mut edges: Vec<[[f64; 2]; 2]> = Vec::new();
-        let mut edge_poly: Vec<u32> = Vec::new();
-        let mut lo = [f64::INFINITY; 2];
-        let mut hi = [f64::NEG_INFINITY; 2];
-        for (pi, poly) in polygons.iter_mut().enumerate() {
-            if poly.is_empty() {
-                bail!("{name}: polygon {pi} has no rings");
-            }
-            for (ri, ring) in poly.iter_mut().enumerate() {
-                for (vi, v) in ring.iter().enumerate() {
-                    if !v[0].is_finite() || !v[1].is_finite() {
-                        bail!(
-                            "{name}: polygon {pi} ring {ri} vertex {vi} has a non-finite coordinate {v:?}"
-                        );
-                    }
-                    for k in 0..2 {
-                        lo[k] = lo[k].min(v[k]);
-                        hi[k] = hi[k].max(v[k]);
-                    }
-                }
-                if ring.len() >= 2 && ring.first() != ring.last() {
-                    let first = ring[0];
-                    ring.push(first);
-                }
-                let mut distinct: Vec<[f64; 2]> = ring.clone();
-                distinct.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
-                distinct.dedup();
-                if distinct.len() < 3 {
-                    bail!("{name}: polygon {pi} ring {ri} has fewer than 3 distinct vertices");
-                }
-                for w in ring.windows(2) {
-                    if w[0] != w[1] {
-                        edges.push([w[0], w[1]]);
-                        edge_poly.push(pi as u32);
-                    }
-                }
-            }
-        }
-        if edges.len() >= u32::MAX as usize {
-            bail!("{name}: too many edges");
-        }
-
+        let (edges, edge_poly, lo, hi) = collect_edges(&mut polygons, name)?;
         // Grid covering the bounds with one spare cell on each side.
-        let mut cell = cell_size;
-        let dims = |cell: f64| {
-            let nx = ((hi[0] - lo[0]) / cell).floor() as usize + 3;
-            let ny = ((hi[1] - lo[1]) / cell).floor() as usize + 3;
-            (nx, ny)
-        };
-        while {
-            let (nx, ny) = dims(cell);
-            nx.saturating_mul(ny) > MAX_CELLS
-        } {
-            cell *= 2.0;
-        }
-        let (nx, ny) = dims(cell);
-        let origin = [lo[0] - cell, lo[1] - cell];
-        let inv_cell = 1.0 / cell;
-        let n_cells = nx * ny;
-        let cell_lo =
-            |i: usize, j: usize| [origin[0] + i as f64 * cell, origin[1] + j as f64 * cell];
-        let center = |i: usize, j: usize| {
-            [
-                origin[0] + (i as f64 + 0.5) * cell,
-                origin[1] + (j as f64 + 0.5) * cell,
-            ]
-        };
-
-        // Register edges in the cells they touch (within CELL_MARGIN).
-        let mut pairs: Vec<(u32, u32)> = Vec::new(); // (cell, edge)
-        let clamp_idx = |v: f64, n: usize| -> usize { (v.floor().max(0.0) as usize).min(n - 1) };
-        for (e, &[a, b]) in edges.iter().enumerate() {
-            let i0 = clamp_idx((a[0].min(b[0]) - CELL_MARGIN - origin[0]) * inv_cell, nx);
-            let i1 = clamp_idx((a[0].max(b[0]) + CELL_MARGIN - origin[0]) * inv_cell, nx);
-            let j0 = clamp_idx((a[1].min(b[1]) - CELL_MARGIN - origin[1]) * inv_cell, ny);
-            let j1 = clamp_idx((a[1].max(b[1]) + CELL_MARGIN - origin[1]) * inv_cell, ny);
-            for j in j0..=j1 {
-                for i in i0..=i1 {
-                    let l = cell_lo(i, j);
-                    let blo = [l[0] - CELL_MARGIN, l[1] - CELL_MARGIN];
-                    let bhi = [l[0] + cell + CELL_MARGIN, l[1] + cell + CELL_MARGIN];
-                    if seg_intersects_box(a, b, blo, bhi) {
-                        pairs.push(((j * nx + i) as u32, e as u32));
-                    }
-                }
-            }
-        }
-        if pairs.len() >= u32::MAX as usize {
-            bail!("{name}: grid index too large");
-        }
-        pairs.sort_unstable();
-        let mut cell_start = vec![0u32; n_cells + 1];
-        for &(c, _) in &pairs {
-            cell_start[c as usize + 1] += 1;
-        }
-        for k in 0..n_cells {
-            cell_start[k + 1] += cell_start[k];
-        }
-
-        // Local polygon numbering per cell, and the centre's +y-ray crossing per entry.
-        let mut segs: Vec<CellSeg> = Vec::with_capacity(pairs.len());
-        let mut local_of = vec![u32::MAX; polygons.len()];
-        let mut local_count = vec![0u32; n_cells];
-        for k in 0..n_cells {
-            let (i, j) = (k % nx, k / nx);
-            let c = center(i, j);
-            let range = cell_start[k] as usize..cell_start[k + 1] as usize;
-            let mut used: Vec<u32> = Vec::new();
-            for &(_, e) in &pairs[range.clone()] {
-                let p = edge_poly[e as usize];
-                if local_of[p as usize] == u32::MAX {
-                    local_of[p as usize] = used.len() as u32;
-                    used.push(p);
-                }
-                let [a, b] = edges[e as usize];
-                segs.push(CellSeg {
-                    a,
-                    b,
-                    id: e,
-                    local: local_of[p as usize],
-                    center_up: up_of(a, b, c),
-                });
-            }
-            local_count[k] = used.len() as u32;
-            for p in used {
-                local_of[p as usize] = u32::MAX;
-            }
-        }
-
-        // Per-polygon parity of each cell centre, by +y rays, one grid column at a time.
-        let mut cell_mask = vec![0u64; n_cells];
-        let mut cell_kind = vec![KIND_NORMAL; n_cells];
-        let mut overflow: Vec<(u32, Vec<u32>)> = Vec::new();
-        let mut parity = vec![false; polygons.len()];
-        let mut column: Vec<u32> = Vec::new();
-        for i in 0..nx {
-            let cx = center(i, 0)[0];
-            column.clear();
-            column.extend(
-                edges
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, [a, b])| (a[0] > cx) != (b[0] > cx))
-                    .map(|(e, _)| e as u32),
-            );
-            for j in 0..ny {
-                let k = j * nx + i;
-                let c = center(i, j);
-                let mut odd: Vec<u32> = Vec::new();
-                for &e in &column {
-                    let [a, b] = edges[e as usize];
-                    if up_of(a, b, c) {
-                        let p = edge_poly[e as usize] as usize;
-                        parity[p] = !parity[p];
-                        odd.push(p as u32);
-                    }
-                }
-                // `odd` lists toggled polygons (with repeats); keep those with odd parity.
-                odd.retain(|&p| {
-                    let keep = parity[p as usize];
-                    parity[p as usize] = false;
-                    keep
-                });
-                if odd.is_empty() {
-                    continue;
-                }
-                let range = cell_start[k] as usize..cell_start[k + 1] as usize;
-                for s in &segs[range.clone()] {
-                    local_of[edge_poly[s.id as usize] as usize] = s.local;
-                }
-                let mut full = false;
-                let mut refs: Vec<u32> = Vec::new();
-                for &p in &odd {
-                    match local_of[p as usize] {
-                        u32::MAX => full = true,
-                        l => refs.push(l),
-                    }
-                }
-                for s in &segs[range] {
-                    local_of[edge_poly[s.id as usize] as usize] = u32::MAX;
-                }
-                if full {
-                    cell_kind[k] = KIND_FULL;
-                } else if local_count[k] as usize > MASK_BITS {
-                    cell_kind[k] = KIND_OVERFLOW;
-                    refs.sort_unstable();
-                    overflow.push((k as u32, refs));
-                } else {
-                    cell_mask[k] = refs.iter().fold(0u64, |m, &l| m | (1u64 << l));
-                }
-            }
-        }
-        // Overflow cells whose centre is outside every local polygon still need the slow path.
-        for k in 0..n_cells {
-            if cell_kind[k] == KIND_NORMAL && local_count[k] as usize > MASK_BITS {
-                cell_kind[k] = KIND_OVERFLOW;
-                overflow.push((k as u32, Vec::new()));
-            }
-        }
-        overflow.sort_unstable_by_key(|(k, _)| *k);
-
+        let grid = Grid::covering(lo, hi, cell_size, 1);
+        let edge_cells = register_edges(&grid, &edges, name)?;
+        let (cells, local_count) = local_segments(&grid, &edge_cells, &edges, &edge_poly, polygons.len());
+        let (cell_mask, cell_kind, overflow) =
+            centre_parity(&grid, &cells, &edges, &edge_poly, &local_count, polygons.len());
         Ok(DrivableArea {
             name: name.to_string(),
             polygons,
             edges,
             bounds_min: lo,
             bounds_max: hi,
-            origin,
-            cell,
-            inv_cell,
-            nx,
-            ny,
-            cell_start,
-            segs,
+            grid,
+            cells,
             cell_mask,
             cell_kind,
             overflow,
@@ -429,7 +208,7 @@ impl DrivableArea {
 
     /// Grid cell size of the index, metres.
     pub fn cell_size(&self) -> f64 {
-        self.cell
+        self.grid.cell
     }
 
     /// Axis-aligned bounds `(min, max)` of all vertices, metres.
@@ -437,32 +216,20 @@ impl DrivableArea {
         (self.bounds_min, self.bounds_max)
     }
 
-    /// Cell index of `p`, `None` outside the grid (or for NaN).
-    #[inline(always)]
-    fn cell_of(&self, p: [f64; 2]) -> Option<(usize, usize)> {
-        let fx = (p[0] - self.origin[0]) * self.inv_cell;
-        let fy = (p[1] - self.origin[1]) * self.inv_cell;
-        if fx >= 0.0 && fy >= 0.0 && fx < self.nx as f64 && fy < self.ny as f64 {
-            Some((fx as usize, fy as usize))
-        } else {
-            None
-        }
-    }
-
     /// Whether `p` (world, m) is inside the drivable area (union of polygons, holes
     /// excluded). Points outside the bounds and NaN points are outside. O(edges in one cell).
     #[inline]
     pub fn contains(&self, p: [f64; 2]) -> bool {
-        let Some((i, j)) = self.cell_of(p) else {
+        let Some((i, j)) = self.grid.cell_of(p) else {
             return false;
         };
-        let k = j * self.nx + i;
+        let k = self.grid.index(i, j);
         let kind = self.cell_kind[k];
         if kind == KIND_FULL {
             return true;
         }
-        let segs = &self.segs[self.cell_start[k] as usize..self.cell_start[k + 1] as usize];
-        let cx = self.origin[0] + (i as f64 + 0.5) * self.cell;
+        let segs = self.cells.get(k);
+        let cx = self.grid.origin[0] + (i as f64 + 0.5) * self.grid.cell;
         if kind == KIND_OVERFLOW {
             return self.contains_overflow(k, segs, p, cx);
         }
@@ -501,59 +268,25 @@ impl DrivableArea {
         if max_radius.is_nan() || max_radius < 0.0 || !p[0].is_finite() || !p[1].is_finite() {
             return None;
         }
-        let gx1 = self.origin[0] + self.nx as f64 * self.cell;
-        let gy1 = self.origin[1] + self.ny as f64 * self.cell;
-        let ddx = (self.origin[0] - p[0]).max(p[0] - gx1).max(0.0);
-        let ddy = (self.origin[1] - p[1]).max(p[1] - gy1).max(0.0);
+        let g = &self.grid;
+        let gx1 = g.origin[0] + g.nx as f64 * g.cell;
+        let gy1 = g.origin[1] + g.ny as f64 * g.cell;
+        let ddx = (g.origin[0] - p[0]).max(p[0] - gx1).max(0.0);
+        let ddy = (g.origin[1] - p[1]).max(p[1] - gy1).max(0.0);
         if ddx.hypot(ddy) > max_radius {
             return None;
         }
-        // Possibly virtual (outside the grid) cell of p.
-        let pi = ((p[0] - self.origin[0]) * self.inv_cell).floor() as i64;
-        let pj = ((p[1] - self.origin[1]) * self.inv_cell).floor() as i64;
-        let (nx, ny) = (self.nx as i64, self.ny as i64);
-        let r0 = 0.max(-pi).max(pi - (nx - 1)).max(-pj).max(pj - (ny - 1));
-        let r_far = (pi.abs().max((pi - (nx - 1)).abs())).max(pj.abs().max((pj - (ny - 1)).abs()));
         let mut best2 = f64::INFINITY;
-        let visit = |i: i64, j: i64, best2: &mut f64| {
-            if i < 0 || j < 0 || i >= nx || j >= ny {
-                return;
-            }
-            let k = (j * nx + i) as usize;
-            for s in &self.segs[self.cell_start[k] as usize..self.cell_start[k + 1] as usize] {
-                let d2 = seg_dist2(p, s.a, s.b);
-                if d2 < *best2 {
-                    *best2 = d2;
-                }
-            }
-        };
-        let mut r = r0;
-        while r <= r_far {
-            let lb = (r - 1).max(0) as f64 * self.cell;
+        for ring in g.rings(p) {
+            let lb = ring.lower_bound;
             if lb > max_radius || lb * lb > best2 {
                 break;
             }
-            if r == 0 {
-                visit(pi, pj, &mut best2);
-            } else {
-                let (ja, jb) = ((pj - r).max(0), (pj + r).min(ny - 1));
-                let (ia, ib) = ((pi - r).max(0), (pi + r).min(nx - 1));
-                if pj - r >= 0 {
-                    for i in ia..=ib {
-                        visit(i, pj - r, &mut best2);
-                    }
+            ring.for_each_cell(|k| {
+                for s in self.cells.get(k) {
+                    best2 = best2.min(seg_dist2(p, s.a, s.b));
                 }
-                if pj + r < ny {
-                    for i in ia..=ib {
-                        visit(i, pj + r, &mut best2);
-                    }
-                }
-                for j in ja.max(pj - r + 1)..=jb.min(pj + r - 1) {
-                    visit(pi - r, j, &mut best2);
-                    visit(pi + r, j, &mut best2);
-                }
-            }
-            r += 1;
+            });
         }
         let d = best2.sqrt();
         (d <= max_radius).then_some(d)
@@ -577,22 +310,19 @@ impl DrivableArea {
         if !(min[0] <= max[0] && min[1] <= max[1]) {
             return Vec::new();
         }
+        let g = &self.grid;
         let to_idx = |v: f64, o: f64, n: usize| -> i64 {
-            (((v - o) * self.inv_cell).floor() as i64).clamp(-1, n as i64)
+            (((v - o) * g.inv_cell).floor() as i64).clamp(-1, n as i64)
         };
-        let i0 = to_idx(min[0], self.origin[0], self.nx).max(0);
-        let i1 = to_idx(max[0], self.origin[0], self.nx).min(self.nx as i64 - 1);
-        let j0 = to_idx(min[1], self.origin[1], self.ny).max(0);
-        let j1 = to_idx(max[1], self.origin[1], self.ny).min(self.ny as i64 - 1);
+        let i0 = to_idx(min[0], g.origin[0], g.nx).max(0);
+        let i1 = to_idx(max[0], g.origin[0], g.nx).min(g.nx as i64 - 1);
+        let j0 = to_idx(min[1], g.origin[1], g.ny).max(0);
+        let j1 = to_idx(max[1], g.origin[1], g.ny).min(g.ny as i64 - 1);
         let mut ids: Vec<u32> = Vec::new();
         for j in j0..=j1 {
             for i in i0..=i1 {
-                let k = j as usize * self.nx + i as usize;
-                ids.extend(
-                    self.segs[self.cell_start[k] as usize..self.cell_start[k + 1] as usize]
-                        .iter()
-                        .map(|s| s.id),
-                );
+                let k = g.index(i as usize, j as usize);
+                ids.extend(self.cells.get(k).iter().map(|s| s.id));
             }
         }
         ids.sort_unstable();
@@ -602,6 +332,216 @@ impl DrivableArea {
             .filter(|&[a, b]| seg_intersects_box(a, b, min, max))
             .collect()
     }
+}
+
+/// Every ring edge (zero-length edges dropped) with its polygon, and the bounds; rings are
+/// closed in place. Errors: no polygons, an empty polygon, a non-finite vertex, a ring with
+/// fewer than 3 distinct vertices.
+#[allow(clippy::type_complexity)]
+fn collect_edges(
+    polygons: &mut [Polygon],
+    name: &str,
+) -> Result<(Vec<[[f64; 2]; 2]>, Vec<u32>, [f64; 2], [f64; 2])> {
+    if polygons.is_empty() {
+        bail!("{name}: no polygons");
+    }
+    if polygons.len() > u32::MAX as usize {
+        bail!("{name}: too many polygons");
+    }
+    let mut edges: Vec<[[f64; 2]; 2]> = Vec::new();
+    let mut edge_poly: Vec<u32> = Vec::new();
+    let mut lo = [f64::INFINITY; 2];
+    let mut hi = [f64::NEG_INFINITY; 2];
+    for (pi, poly) in polygons.iter_mut().enumerate() {
+        if poly.is_empty() {
+            bail!("{name}: polygon {pi} has no rings");
+        }
+        for (ri, ring) in poly.iter_mut().enumerate() {
+            for (vi, v) in ring.iter().enumerate() {
+                if !v[0].is_finite() || !v[1].is_finite() {
+                    bail!(
+                        "{name}: polygon {pi} ring {ri} vertex {vi} has a non-finite coordinate {v:?}"
+                    );
+                }
+                for k in 0..2 {
+                    lo[k] = lo[k].min(v[k]);
+                    hi[k] = hi[k].max(v[k]);
+                }
+            }
+            if ring.len() >= 2 && ring.first() != ring.last() {
+                let first = ring[0];
+                ring.push(first);
+            }
+            let mut distinct: Vec<[f64; 2]> = ring.clone();
+            distinct.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+            distinct.dedup();
+            if distinct.len() < 3 {
+                bail!("{name}: polygon {pi} ring {ri} has fewer than 3 distinct vertices");
+            }
+            for w in ring.windows(2) {
+                if w[0] != w[1] {
+                    edges.push([w[0], w[1]]);
+                    edge_poly.push(pi as u32);
+                }
+            }
+        }
+    }
+    if edges.len() >= u32::MAX as usize {
+        bail!("{name}: too many edges");
+    }
+    Ok((edges, edge_poly, lo, hi))
+}
+
+/// The edges registered in every cell they touch (within [`CELL_MARGIN`]), in edge order.
+fn register_edges(grid: &Grid, edges: &[[[f64; 2]; 2]], name: &str) -> Result<CellLists<u32>> {
+    let mut pairs: Vec<(u32, u32)> = Vec::new(); // (cell, edge)
+    let m = [CELL_MARGIN, CELL_MARGIN];
+    for (e, &[a, b]) in edges.iter().enumerate() {
+        let lo = [a[0].min(b[0]) - m[0], a[1].min(b[1]) - m[1]];
+        let hi = [a[0].max(b[0]) + m[0], a[1].max(b[1]) + m[1]];
+        let (i0, j0) = grid.cell_clamped(lo);
+        let (i1, j1) = grid.cell_clamped(hi);
+        for j in j0..=j1 {
+            for i in i0..=i1 {
+                let l = grid.cell_min(i, j);
+                let blo = [l[0] - CELL_MARGIN, l[1] - CELL_MARGIN];
+                let bhi = [l[0] + grid.cell + CELL_MARGIN, l[1] + grid.cell + CELL_MARGIN];
+                if seg_intersects_box(a, b, blo, bhi) {
+                    pairs.push((grid.index(i, j) as u32, e as u32));
+                }
+            }
+        }
+    }
+    if pairs.len() >= u32::MAX as usize {
+        bail!("{name}: grid index too large");
+    }
+    Ok(CellLists::from_pairs(grid.n_cells(), pairs))
+}
+
+/// Each cell's edges as [`CellSeg`]s: the local numbering of their polygons within the
+/// cell and the cell centre's +y-ray crossing; plus the number of local polygons per cell.
+fn local_segments(
+    grid: &Grid,
+    edge_cells: &CellLists<u32>,
+    edges: &[[[f64; 2]; 2]],
+    edge_poly: &[u32],
+    n_polygons: usize,
+) -> (CellLists<CellSeg>, Vec<u32>) {
+    let mut local_of = vec![u32::MAX; n_polygons];
+    let mut local_count = vec![0u32; grid.n_cells()];
+    let cells = edge_cells.map_cells(|k, ids| {
+        let c = grid.cell_center(k % grid.nx, k / grid.nx);
+        let mut used: Vec<u32> = Vec::new();
+        let segs = ids
+            .iter()
+            .map(|&e| {
+                let p = edge_poly[e as usize];
+                if local_of[p as usize] == u32::MAX {
+                    local_of[p as usize] = used.len() as u32;
+                    used.push(p);
+                }
+                let [a, b] = edges[e as usize];
+                CellSeg {
+                    a,
+                    b,
+                    id: e,
+                    local: local_of[p as usize],
+                    center_up: up_of(a, b, c),
+                }
+            })
+            .collect();
+        local_count[k] = used.len() as u32;
+        for p in used {
+            local_of[p as usize] = u32::MAX;
+        }
+        segs
+    });
+    (cells, local_count)
+}
+
+/// Per-cell state of the cell centre: the bit mask of local polygons containing it, the
+/// cell kind, and the overflow cells' reference sets; by +y rays, one grid column at a time.
+#[allow(clippy::type_complexity)]
+fn centre_parity(
+    grid: &Grid,
+    cells: &CellLists<CellSeg>,
+    edges: &[[[f64; 2]; 2]],
+    edge_poly: &[u32],
+    local_count: &[u32],
+    n_polygons: usize,
+) -> (Vec<u64>, Vec<u8>, Vec<(u32, Vec<u32>)>) {
+    let n_cells = grid.n_cells();
+    let mut cell_mask = vec![0u64; n_cells];
+    let mut cell_kind = vec![KIND_NORMAL; n_cells];
+    let mut overflow: Vec<(u32, Vec<u32>)> = Vec::new();
+    let mut parity = vec![false; n_polygons];
+    let mut local_of = vec![u32::MAX; n_polygons];
+    let mut column: Vec<u32> = Vec::new();
+    for i in 0..grid.nx {
+        let cx = grid.cell_center(i, 0)[0];
+        column.clear();
+        column.extend(
+            edges
+                .iter()
+                .enumerate()
+                .filter(|(_, [a, b])| (a[0] > cx) != (b[0] > cx))
+                .map(|(e, _)| e as u32),
+        );
+        for j in 0..grid.ny {
+            let k = grid.index(i, j);
+            let c = grid.cell_center(i, j);
+            let mut odd: Vec<u32> = Vec::new();
+            for &e in &column {
+                let [a, b] = edges[e as usize];
+                if up_of(a, b, c) {
+                    let p = edge_poly[e as usize] as usize;
+                    parity[p] = !parity[p];
+                    odd.push(p as u32);
+                }
+            }
+            // `odd` lists toggled polygons (with repeats); keep those with odd parity.
+            odd.retain(|&p| {
+                let keep = parity[p as usize];
+                parity[p as usize] = false;
+                keep
+            });
+            if odd.is_empty() {
+                continue;
+            }
+            for s in cells.get(k) {
+                local_of[edge_poly[s.id as usize] as usize] = s.local;
+            }
+            let mut full = false;
+            let mut refs: Vec<u32> = Vec::new();
+            for &p in &odd {
+                match local_of[p as usize] {
+                    u32::MAX => full = true,
+                    l => refs.push(l),
+                }
+            }
+            for s in cells.get(k) {
+                local_of[edge_poly[s.id as usize] as usize] = u32::MAX;
+            }
+            if full {
+                cell_kind[k] = KIND_FULL;
+            } else if local_count[k] as usize > MASK_BITS {
+                cell_kind[k] = KIND_OVERFLOW;
+                refs.sort_unstable();
+                overflow.push((k as u32, refs));
+            } else {
+                cell_mask[k] = refs.iter().fold(0u64, |m, &l| m | (1u64 << l));
+            }
+        }
+    }
+    // Overflow cells whose centre is outside every local polygon still need the slow path.
+    for k in 0..n_cells {
+        if cell_kind[k] == KIND_NORMAL && local_count[k] as usize > MASK_BITS {
+            cell_kind[k] = KIND_OVERFLOW;
+            overflow.push((k as u32, Vec::new()));
+        }
+    }
+    overflow.sort_unstable_by_key(|(k, _)| *k);
+    (cell_mask, cell_kind, overflow)
 }
 
 /// Whether edge `s` flips its polygon's parity between the cell centre and `p`, along
@@ -788,8 +728,7 @@ mod tests {
     use super::*;
     use rand::rngs::StdRng;
     use rand::{RngExt, SeedableRng};
-    use std::time::Instant;
-
+    
     /// Brute force: inside any polygon, even-odd over its rings, classic crossing formula.
     fn brute_contains(polys: &[Polygon], p: [f64; 2]) -> bool {
         polys.iter().any(|poly| {
@@ -1204,13 +1143,10 @@ mod tests {
     }
 
     #[test]
-    fn real_maps_contains_and_timing() {
+    fn real_maps_agree_with_brute_force() {
         for city in CITIES {
-            let t0 = Instant::now();
             let area = load_city(city);
-            let load_ms = t0.elapsed().as_secs_f64() * 1e3;
             let polys = area.polygons().to_vec();
-            // Agreement on a smaller sample for the other cities.
             for p in sample_points(&area, 400, 5) {
                 assert_eq!(
                     area.contains(p),
@@ -1218,48 +1154,7 @@ mod tests {
                     "{city} at {p:?}"
                 );
             }
-            let pts = sample_points(&area, 200_000, 6);
-            let t = Instant::now();
-            let mut n_in = 0usize;
-            for _ in 0..5 {
-                for &p in &pts {
-                    n_in += std::hint::black_box(area.contains(std::hint::black_box(p))) as usize;
-                }
-            }
-            let contains_ns = t.elapsed().as_secs_f64() * 1e9 / (5 * pts.len()) as f64;
-            let t = Instant::now();
-            let mut acc = 0.0;
-            for &p in &pts {
-                let v = area.outside_by(std::hint::black_box(p));
-                if v.is_finite() {
-                    acc += v;
-                }
-            }
-            let outside_ns = t.elapsed().as_secs_f64() * 1e9 / pts.len() as f64;
-            let t = Instant::now();
-            for &p in &pts {
-                if let Some(d) = area.distance_to_boundary(std::hint::black_box(p), 10.0) {
-                    acc += d;
-                }
-            }
-            let dist_ns = t.elapsed().as_secs_f64() * 1e9 / pts.len() as f64;
-            let n_cells = area.nx * area.ny;
-            let max_seg = (0..n_cells)
-                .map(|k| area.cell_start[k + 1] - area.cell_start[k])
-                .max()
-                .unwrap_or(0);
-            println!(
-                "{city}: {} edges, {}x{} cells of {} m ({} entries, max {max_seg}/cell, {} overflow), load {load_ms:.1} ms; \
-                 contains {contains_ns:.0} ns, outside_by {outside_ns:.0} ns, distance_to_boundary(10 m) {dist_ns:.0} ns \
-                 (half uniform in bounds, half within 1 m of vertices; inside {:.0}%) [{acc:.1}]",
-                area.num_edges(),
-                area.nx,
-                area.ny,
-                area.cell,
-                area.segs.len(),
-                area.overflow.len(),
-                100.0 * n_in as f64 / (5 * pts.len()) as f64,
-            );
+            assert!(area.num_edges() > 1000, "{city}: {} edges", area.num_edges());
         }
     }
 }

@@ -36,14 +36,15 @@
 
 use anyhow::{Result, bail};
 
+use super::grid::{CellLists, Grid};
+use crate::util::geometry::seg_dist2;
+
 /// Lane width used when a lane has none of its own, metres.
 pub const DEFAULT_LANE_WIDTH: f64 = 3.6;
 /// Tolerance added to the half lane width before a point counts as off-road, metres.
 pub const OFFROAD_MARGIN: f64 = 0.3;
 /// Default grid cell size of the index, metres.
 pub const DEFAULT_CELL_SIZE: f64 = 5.0;
-/// Upper bound on the number of grid cells; the cell size doubles until the grid fits.
-const MAX_CELLS: usize = 1 << 22;
 /// Segments are registered in every cell they come within their reach plus this distance of
 /// (metres), so that rounding at cell borders never loses a segment.
 const CELL_MARGIN: f64 = 1e-6;
@@ -105,30 +106,11 @@ pub struct LaneMap {
     lane_boxes: Vec<([f64; 2], [f64; 2])>,
     line_boxes: Vec<([f64; 2], [f64; 2])>,
     num_segments: usize,
-    /// Grid: lower-left corner, cell size, its inverse, cell counts.
-    origin: [f64; 2],
-    cell: f64,
-    inv_cell: f64,
-    nx: usize,
-    ny: usize,
-    /// Cell `k = j * nx + i` owns `segs[cell_start[k]..cell_start[k + 1]]`.
-    cell_start: Vec<u32>,
-    segs: Vec<CellSeg>,
-}
-
-/// Squared distance from `p` to segment `a b` (a point when `a == b`).
-#[inline(always)]
-fn seg_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
-    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-    let (px, py) = (p[0] - a[0], p[1] - a[1]);
-    let len2 = dx * dx + dy * dy;
-    let t = if len2 > 0.0 {
-        ((px * dx + py * dy) / len2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    let (ex, ey) = (px - t * dx, py - t * dy);
-    ex * ex + ey * ey
+    grid: Grid,
+    /// The centre-line segments registered in each cell (within their lane's reach).
+    cells: CellLists<CellSeg>,
+    /// The cell size asked for (the grid may double it to stay small).
+    cell_size: f64,
 }
 
 /// Squared distance between segment `a b` and the closed box `[lo, hi]` (0 when they meet).
@@ -241,42 +223,31 @@ impl LaneMap {
             road_lines,
             lane_boxes,
             line_boxes,
-            cell: cell_size,
-            inv_cell: 1.0 / cell_size,
+            cell_size,
             ..Default::default()
         };
         if map.lanes.is_empty() {
             return Ok(map);
         }
+        map.index_segments();
+        Ok(map)
+    }
 
-        // Grid over the lanes' boxes grown by their reach.
+    /// Grid over the lanes' boxes grown by their reach, and every centre-line segment in the
+    /// cells it comes within its lane's reach of.
+    fn index_segments(&mut self) {
         let mut lo = [f64::INFINITY; 2];
         let mut hi = [f64::NEG_INFINITY; 2];
-        for (l, b) in map.lanes.iter().zip(&map.lane_boxes) {
+        for (l, b) in self.lanes.iter().zip(&self.lane_boxes) {
             let r = l.reach();
             for k in 0..2 {
                 lo[k] = lo[k].min(b.0[k] - r);
                 hi[k] = hi[k].max(b.1[k] + r);
             }
         }
-        let mut cell = cell_size;
-        let (nx, ny) = loop {
-            let nx = (((hi[0] - lo[0]) / cell).floor() as usize + 1).max(1);
-            let ny = (((hi[1] - lo[1]) / cell).floor() as usize + 1).max(1);
-            if nx.saturating_mul(ny) <= MAX_CELLS {
-                break (nx, ny);
-            }
-            cell *= 2.0;
-        };
-        map.origin = lo;
-        map.cell = cell;
-        map.inv_cell = 1.0 / cell;
-        map.nx = nx;
-        map.ny = ny;
-
-        // (cell, segment) pairs, then a counting sort by cell.
+        let grid = Grid::covering(lo, hi, self.cell_size, 0);
         let mut pairs: Vec<(u32, CellSeg)> = Vec::new();
-        for (li, l) in map.lanes.iter().enumerate() {
+        for (li, l) in self.lanes.iter().enumerate() {
             let r = l.reach();
             let pts = &l.centreline;
             let segs: Vec<([f64; 2], [f64; 2])> = if pts.len() == 1 {
@@ -285,69 +256,28 @@ impl LaneMap {
                 pts.windows(2).map(|w| (w[0], w[1])).collect()
             };
             for (a, b) in segs {
-                map.num_segments += 1;
+                self.num_segments += 1;
                 let seg = CellSeg {
                     a,
                     b,
                     reach2: r * r,
                     lane: li as u32,
                 };
-                let (i0, j0) = map.cell_clamped([a[0].min(b[0]) - r, a[1].min(b[1]) - r]);
-                let (i1, j1) = map.cell_clamped([a[0].max(b[0]) + r, a[1].max(b[1]) + r]);
+                let (i0, j0) = grid.cell_clamped([a[0].min(b[0]) - r, a[1].min(b[1]) - r]);
+                let (i1, j1) = grid.cell_clamped([a[0].max(b[0]) + r, a[1].max(b[1]) + r]);
                 for j in j0..=j1 {
                     for i in i0..=i1 {
-                        let clo = [
-                            map.origin[0] + i as f64 * cell,
-                            map.origin[1] + j as f64 * cell,
-                        ];
-                        let chi = [clo[0] + cell, clo[1] + cell];
+                        let clo = grid.cell_min(i, j);
+                        let chi = [clo[0] + grid.cell, clo[1] + grid.cell];
                         if seg_box_dist2(a, b, clo, chi) <= (r + CELL_MARGIN) * (r + CELL_MARGIN) {
-                            pairs.push(((j * nx + i) as u32, seg));
+                            pairs.push((grid.index(i, j) as u32, seg));
                         }
                     }
                 }
             }
         }
-        let n_cells = nx * ny;
-        let mut cell_start = vec![0u32; n_cells + 1];
-        for (k, _) in &pairs {
-            cell_start[*k as usize + 1] += 1;
-        }
-        for k in 0..n_cells {
-            cell_start[k + 1] += cell_start[k];
-        }
-        let mut fill = cell_start.clone();
-        let mut segs = vec![
-            CellSeg {
-                a: [0.0; 2],
-                b: [0.0; 2],
-                reach2: 0.0,
-                lane: 0
-            };
-            pairs.len()
-        ];
-        for (k, s) in pairs {
-            segs[fill[k as usize] as usize] = s;
-            fill[k as usize] += 1;
-        }
-        map.cell_start = cell_start;
-        map.segs = segs;
-        Ok(map)
-    }
-
-    /// Cell of `p`, clamped to the grid.
-    fn cell_clamped(&self, p: [f64; 2]) -> (usize, usize) {
-        let fx = ((p[0] - self.origin[0]) * self.inv_cell).floor();
-        let fy = ((p[1] - self.origin[1]) * self.inv_cell).floor();
-        (
-            fx.clamp(0.0, (self.nx - 1) as f64) as usize,
-            fy.clamp(0.0, (self.ny - 1) as f64) as usize,
-        )
-    }
-
-    #[inline(always)]
-    fn cell_segs(&self, k: usize) -> &[CellSeg] {
-        &self.segs[self.cell_start[k] as usize..self.cell_start[k + 1] as usize]
+        self.cells = CellLists::from_pairs(grid.n_cells(), pairs);
+        self.grid = grid;
     }
 
     /// The lanes, in input order.
@@ -372,7 +302,11 @@ impl LaneMap {
 
     /// Grid cell size of the index, metres.
     pub fn cell_size(&self) -> f64 {
-        self.cell
+        if self.lanes.is_empty() {
+            self.cell_size
+        } else {
+            self.grid.cell
+        }
     }
 
     /// Bounds `(min, max)` of all lane and road-line vertices; `None` for an empty map.
@@ -396,14 +330,12 @@ impl LaneMap {
     /// point's grid cell).
     #[inline]
     pub fn offroad(&self, p: [f64; 2]) -> bool {
-        let fx = (p[0] - self.origin[0]) * self.inv_cell;
-        let fy = (p[1] - self.origin[1]) * self.inv_cell;
-        if !(fx >= 0.0 && fy >= 0.0 && fx < self.nx as f64 && fy < self.ny as f64) {
+        let Some((i, j)) = self.grid.cell_of(p) else {
             return true;
-        }
-        let k = fy as usize * self.nx + fx as usize;
+        };
         !self
-            .cell_segs(k)
+            .cells
+            .get(self.grid.index(i, j))
             .iter()
             .any(|s| seg_dist2(p, s.a, s.b) <= s.reach2)
     }
@@ -415,59 +347,32 @@ impl LaneMap {
             return None;
         }
         let mut best = (f64::INFINITY, u32::MAX);
-        let fi = ((p[0] - self.origin[0]) * self.inv_cell).floor();
-        let fj = ((p[1] - self.origin[1]) * self.inv_cell).floor();
-        let far = 4.0 * (self.nx + self.ny) as f64;
-        if fi < -far || fj < -far || fi > far || fj > far {
-            // Far outside the grid: rings would be mostly empty; test every segment.
-            for s in &self.segs {
-                let d2 = seg_dist2(p, s.a, s.b);
-                if d2 < best.0 || (d2 == best.0 && s.lane < best.1) {
-                    best = (d2, s.lane);
-                }
-            }
-            return (best.1 != u32::MAX).then(|| (&self.lanes[best.1 as usize], best.0.sqrt()));
-        }
-        let (pi, pj) = (fi as i64, fj as i64);
-        let (nx, ny) = (self.nx as i64, self.ny as i64);
-        // First ring that touches the grid, and the ring that covers all of it.
-        let r0 = 0.max(-pi).max(pi - (nx - 1)).max(-pj).max(pj - (ny - 1));
-        let r_far = pi
-            .abs()
-            .max((pi - (nx - 1)).abs())
-            .max(pj.abs().max((pj - (ny - 1)).abs()));
-        let visit = |i: i64, j: i64, best: &mut (f64, u32)| {
-            if i < 0 || j < 0 || i >= nx || j >= ny {
-                return;
-            }
-            for s in self.cell_segs((j * nx + i) as usize) {
-                let d2 = seg_dist2(p, s.a, s.b);
-                if d2 < best.0 || (d2 == best.0 && s.lane < best.1) {
-                    *best = (d2, s.lane);
-                }
+        let consider = |best: &mut (f64, u32), s: &CellSeg| {
+            let d2 = seg_dist2(p, s.a, s.b);
+            if d2 < best.0 || (d2 == best.0 && s.lane < best.1) {
+                *best = (d2, s.lane);
             }
         };
-        let mut r = r0;
-        while r <= r_far {
-            // Every cell of ring r is at least (r - 1) cells away from p.
-            let lb = (r - 1).max(0) as f64 * self.cell;
-            if lb * lb > best.0 {
-                break;
+        let g = &self.grid;
+        let fi = ((p[0] - g.origin[0]) * g.inv_cell).floor();
+        let fj = ((p[1] - g.origin[1]) * g.inv_cell).floor();
+        let far = 4.0 * (g.nx + g.ny) as f64;
+        if fi < -far || fj < -far || fi > far || fj > far {
+            // Far outside the grid: rings would be mostly empty; test every segment.
+            for s in self.cells.items() {
+                consider(&mut best, s);
             }
-            if r == 0 {
-                visit(pi, pj, &mut best);
-            } else {
-                let (ia, ib) = ((pi - r).max(0), (pi + r).min(nx - 1));
-                for i in ia..=ib {
-                    visit(i, pj - r, &mut best);
-                    visit(i, pj + r, &mut best);
+        } else {
+            for ring in g.rings(p) {
+                if ring.lower_bound * ring.lower_bound > best.0 {
+                    break;
                 }
-                for j in (pj - r + 1).max(0)..=(pj + r - 1).min(ny - 1) {
-                    visit(pi - r, j, &mut best);
-                    visit(pi + r, j, &mut best);
-                }
+                ring.for_each_cell(|k| {
+                    for s in self.cells.get(k) {
+                        consider(&mut best, s);
+                    }
+                });
             }
-            r += 1;
         }
         (best.1 != u32::MAX).then(|| (&self.lanes[best.1 as usize], best.0.sqrt()))
     }
@@ -511,7 +416,6 @@ impl LaneMap {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::time::Instant;
 
     fn lane(id: &str, pts: Vec<[f64; 2]>, width: Option<f64>) -> Lane {
         Lane {
@@ -726,60 +630,51 @@ mod tests {
         assert_eq!(m.bounds(), Some(([0.0, 0.0], [210.0, 100.0])));
     }
 
-    /// Query speed on a nuScenes-sized map: 400 lanes of ~30 one-metre segments, crossing at
-    /// intersections. Prints the cost; the bound is loose so that a loaded machine passes.
+    /// A nuScenes-sized map (400 lanes of ~30 one-metre segments crossing at intersections):
+    /// the index answers like brute force on random points. Its speed is measured by
+    /// `cargo bench --bench map`.
     #[test]
-    fn query_speed() {
-        let mut lanes = Vec::new();
-        for k in 0..20 {
-            let c = k as f64 * 15.0;
-            for off in [-1.8, 1.8] {
-                for s in 0..10 {
-                    let x0 = s as f64 * 30.0;
-                    lanes.push(lane(
-                        &format!("h{k}_{off}_{s}"),
-                        (0..=30).map(|i| [x0 + i as f64, c + off]).collect(),
-                        None,
-                    ));
-                    lanes.push(lane(
-                        &format!("v{k}_{off}_{s}"),
-                        (0..=30).map(|i| [c + off, x0 + i as f64]).collect(),
-                        None,
-                    ));
-                }
+    fn grid_city_agrees_with_brute_force() {
+        let m = grid_city();
+        let mut seed = 3;
+        for _ in 0..2000 {
+            let p = [rng(&mut seed) * 320.0 - 10.0, rng(&mut seed) * 320.0 - 10.0];
+            let brute = m.lanes().iter().all(|l| {
+                let r = l.reach();
+                let pts = &l.centreline;
+                pts.windows(2).all(|w| seg_dist2(p, w[0], w[1]) > r * r)
+            });
+            assert_eq!(m.offroad(p), brute, "{p:?}");
+        }
+        assert_eq!(m.lanes().len(), 800);
+    }
+}
+
+/// A synthetic city of lanes on a 15 m grid (for tests and the map benchmark).
+#[doc(hidden)]
+pub fn grid_city() -> LaneMap {
+    let lane = |id: String, pts: Vec<[f64; 2]>| Lane {
+        id,
+        kind: "LANE_SURFACE_STREET".into(),
+        centreline: pts,
+        width: None,
+    };
+    let mut lanes = Vec::new();
+    for k in 0..20 {
+        let c = k as f64 * 15.0;
+        for off in [-1.8, 1.8] {
+            for s in 0..10 {
+                let x0 = s as f64 * 30.0;
+                lanes.push(lane(
+                    format!("h{k}_{off}_{s}"),
+                    (0..=30).map(|i| [x0 + i as f64, c + off]).collect(),
+                ));
+                lanes.push(lane(
+                    format!("v{k}_{off}_{s}"),
+                    (0..=30).map(|i| [c + off, x0 + i as f64]).collect(),
+                ));
             }
         }
-        let t = Instant::now();
-        let m = LaneMap::from_lanes(lanes, vec![]).unwrap();
-        let build = t.elapsed();
-        let mut seed = 3;
-        let pts: Vec<[f64; 2]> = (0..200_000)
-            .map(|_| [rng(&mut seed) * 320.0 - 10.0, rng(&mut seed) * 320.0 - 10.0])
-            .collect();
-        let t = Instant::now();
-        let offs = pts.iter().filter(|&&p| m.offroad(p)).count();
-        let per_off = t.elapsed().as_secs_f64() / pts.len() as f64;
-        let t = Instant::now();
-        let sum: f64 = pts[..20_000]
-            .iter()
-            .map(|&p| m.distance_to_centreline(p).unwrap())
-            .sum();
-        let per_dist = t.elapsed().as_secs_f64() / 20_000.0;
-        println!(
-            "LaneMap: {} lanes, {} segments, {} cell entries, built in {:.1} ms; offroad {:.3} µs/query ({offs} off of {}), \
-             distance_to_centreline {:.3} µs/query (mean {:.2} m)",
-            m.lanes().len(),
-            m.num_segments(),
-            m.segs.len(),
-            build.as_secs_f64() * 1e3,
-            per_off * 1e6,
-            pts.len(),
-            per_dist * 1e6,
-            sum / 20_000.0
-        );
-        assert!(
-            per_off < 20e-6 && per_dist < 100e-6,
-            "offroad {per_off} s, distance {per_dist} s"
-        );
     }
+    LaneMap::from_lanes(lanes, vec![]).expect("a valid synthetic map")
 }

@@ -209,6 +209,21 @@ impl Obb {
     }
 }
 
+/// Squared distance from `p` to segment `a b` (a point when `a == b`).
+#[inline(always)]
+pub fn seg_dist2(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let (px, py) = (p[0] - a[0], p[1] - a[1]);
+    let len2 = dx * dx + dy * dy;
+    let t = if len2 > 0.0 {
+        ((px * dx + py * dy) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let (ex, ey) = (px - t * dx, py - t * dy);
+    ex * ex + ey * ey
+}
+
 /// Total length (m) of a polyline (sum of its segment lengths); 0 for fewer than 2 points.
 pub fn arc_length(poly: &[[f64; 2]]) -> f64 {
     poly.windows(2)

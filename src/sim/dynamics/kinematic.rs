@@ -336,26 +336,4 @@ mod tests {
         assert_eq!(out.state, s0);
         assert!(out.contacts.is_empty());
     }
-
-    /// Throughput (run with `--ignored --nocapture`, release build).
-    #[test]
-    #[ignore]
-    fn kinematic_throughput() {
-        let mut k = KinematicBicycle::new(Limits::default());
-        k.reset(VehicleState::new(Pose2::new(100.0, 200.0, 0.1), 10.0));
-        let n = 20_000_000u64;
-        let t = std::time::Instant::now();
-        let mut acc = 0.0;
-        for i in 0..n {
-            let steer = if (i / 100) % 2 == 0 { 0.1 } else { -0.1 };
-            let s = k.advance(Actuation { accel: 0.0, steer }, 0.1);
-            acc += s.pose.x;
-        }
-        let el = t.elapsed().as_secs_f64();
-        println!(
-            "kinematic: {:.3e} steps/s ({:.1} ns/step) [{acc:.1}]",
-            n as f64 / el,
-            el / n as f64 * 1e9
-        );
-    }
 }

@@ -882,10 +882,11 @@ mod tests {
         assert_eq!(r.step(Actuation::default(), 0.0, &[]).state, s);
     }
 
-    /// Substep convergence of the arc comparison (run with `--ignored --nocapture`).
+    /// Against the kinematic bicycle on a low-speed arc, the deviation converges as the substep
+    /// shrinks (to the dynamic model's own ≈ 0.29 m): successive halvings change it less and less.
     #[test]
-    #[ignore]
     fn rapier_substep_convergence() {
+        let mut errs = Vec::new();
         for hmax in [0.02, 0.01, 0.005, 0.001] {
             let start = VehicleState {
                 pose: Pose2::new(1234.5, -987.6, 0.7),
@@ -910,47 +911,10 @@ mod tests {
                 k.step(cmd, 0.1, &[]);
                 r.step(cmd, 0.1, &[]);
             }
-            let (dp, dy) = pose_err(&k.state(), &r.state());
-            println!(
-                "max_substep {hmax}: dpos {dp:.4} m dyaw {dy:.5} rad dv {:.5} lat_vel {:.5}",
-                k.state().speed - r.state().speed,
-                r.lateral_velocity()
-            );
+            errs.push(pose_err(&k.state(), &r.state()).0);
         }
-    }
-
-    /// Throughput (run with `--ignored --nocapture`, release build).
-    #[test]
-    #[ignore]
-    fn rapier_throughput() {
-        for n_agents in [0usize, 20] {
-            let mut r = RapierDynamics::new(Limits::default());
-            r.reset(VehicleState::new(Pose2::new(100.0, 200.0, 0.0), 10.0));
-            let n = 20_000;
-            let t = std::time::Instant::now();
-            for i in 0..n {
-                let x0 = r.state().pose.x;
-                let agents: Vec<AgentBox> = (0..n_agents)
-                    .map(|j| AgentBox {
-                        id: j,
-                        pose: Pose2::new(
-                            x0 + 6.0 * (j as f64 - 10.0),
-                            204.0 + (j % 3) as f64 * 4.0,
-                            0.0,
-                        ),
-                        length: 4.5,
-                        width: 1.9,
-                    })
-                    .collect();
-                let steer = if (i / 50) % 2 == 0 { 0.05 } else { -0.05 };
-                r.step(Actuation { accel: 0.0, steer }, 0.1, &agents);
-            }
-            let el = t.elapsed().as_secs_f64();
-            println!(
-                "rapier2d, {n_agents} agents: {:.3e} steps/s ({:.1} µs/step at dt 0.1 s)",
-                n as f64 / el,
-                el / n as f64 * 1e6
-            );
-        }
+        assert!(errs.iter().all(|e| *e < 0.5), "{errs:?}");
+        let steps: Vec<f64> = errs.windows(2).map(|w| (w[1] - w[0]).abs()).collect();
+        assert!(steps[0] > steps[2] && steps[2] < 0.005, "{errs:?}");
     }
 }
