@@ -16,17 +16,17 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 
-use sim_eval::data::{DATAROOT_ENV, LoadOptions, load_nuscenes, split_scenes};
 use sim_eval::data::types::DrivingLog;
-use sim_eval::sim::dynamics::DynamicsKind;
-use sim_eval::planner::encoding::{Encoding, Loss};
 use sim_eval::data::types::Pose2;
+use sim_eval::data::{DATAROOT_ENV, LoadOptions, load_nuscenes, split_scenes};
+use sim_eval::learn::model::{OptimConfig, Trainer};
+use sim_eval::learn::train::{DataSpec, TrainSpec, train};
+use sim_eval::observation::{N_FEATURES, N_OUT};
+use sim_eval::planner::LearnedPlanner;
+use sim_eval::planner::encoding::{Encoding, Loss};
+use sim_eval::sim::dynamics::DynamicsKind;
 use sim_eval::sim::dynamics::{Actuation, AgentBox, Limits, VehicleState, make_dynamics};
 use sim_eval::sim::log_replay::{LoopConfig, drive_log, episode_starts};
-use sim_eval::learn::model::{OptimConfig, Trainer};
-use sim_eval::planner::LearnedPlanner;
-use sim_eval::observation::{N_FEATURES, N_OUT};
-use sim_eval::learn::train::{DataSpec, TrainSpec, train};
 
 const VERSION: &str = "v1.0-mini";
 const HORIZON_S: f64 = 8.0;
@@ -156,7 +156,11 @@ fn dynamics_step(c: &mut Criterion) {
                     let agents: Vec<AgentBox> = (0..n_agents)
                         .map(|j| AgentBox {
                             id: j,
-                            pose: Pose2::new(x0 + 6.0 * (j as f64 - 10.0), 204.0 + (j % 3) as f64 * 4.0, 0.0),
+                            pose: Pose2::new(
+                                x0 + 6.0 * (j as f64 - 10.0),
+                                204.0 + (j % 3) as f64 * 4.0,
+                                0.0,
+                            ),
                             length: 4.5,
                             width: 1.9,
                         })

@@ -31,11 +31,20 @@ fn points(area: &DrivableArea, n: usize) -> Vec<[f64; 2]> {
             .wrapping_add(1442695040888963407);
         (seed >> 11) as f64 / (1u64 << 53) as f64
     };
-    let verts: Vec<[f64; 2]> = area.polygons().iter().flatten().flatten().copied().collect();
+    let verts: Vec<[f64; 2]> = area
+        .polygons()
+        .iter()
+        .flatten()
+        .flatten()
+        .copied()
+        .collect();
     (0..n)
         .map(|k| {
             if k % 2 == 0 {
-                [lo[0] + rng() * (hi[0] - lo[0]), lo[1] + rng() * (hi[1] - lo[1])]
+                [
+                    lo[0] + rng() * (hi[0] - lo[0]),
+                    lo[1] + rng() * (hi[1] - lo[1]),
+                ]
             } else {
                 let v = verts[(rng() * verts.len() as f64) as usize % verts.len()];
                 [v[0] + rng() - 0.5, v[1] + rng() - 0.5]
@@ -57,7 +66,11 @@ fn drivable(c: &mut Criterion) {
         b.iter(|| pts.iter().filter(|&&p| area.contains(black_box(p))).count())
     });
     group.bench_function("outside_by", |b| {
-        b.iter(|| pts.iter().map(|&p| area.outside_by(black_box(p)).min(1e3)).sum::<f64>())
+        b.iter(|| {
+            pts.iter()
+                .map(|&p| area.outside_by(black_box(p)).min(1e3))
+                .sum::<f64>()
+        })
     });
     group.finish();
 }
@@ -83,7 +96,11 @@ fn lanes(c: &mut Criterion) {
         b.iter(|| pts.iter().filter(|&&p| m.offroad(black_box(p))).count())
     });
     group.bench_function("distance_to_centreline", |b| {
-        b.iter(|| pts.iter().filter_map(|&p| m.distance_to_centreline(black_box(p))).sum::<f64>())
+        b.iter(|| {
+            pts.iter()
+                .filter_map(|&p| m.distance_to_centreline(black_box(p)))
+                .sum::<f64>()
+        })
     });
     group.finish();
 }

@@ -6,14 +6,14 @@
 //! `NUSCENES_DATAROOT` (the tests panic when it is not set).
 
 mod common;
-use common::{dataroot};
+use common::dataroot;
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde_json::{Value, json};
-use sim_eval::data::{LoadOptions, load_nuscenes};
 use sim_eval::data::types::DrivingLog;
+use sim_eval::data::{LoadOptions, load_nuscenes};
 use sim_eval::map::DrivableArea;
 
 const MINI: &str = "v1.0-mini";
@@ -683,7 +683,6 @@ fn assert_same_logs(a: &[DrivingLog], b: &[DrivingLog]) {
 
 // ---------------------------------------------------------------------------------------------
 // The cases on the real mini tables.
-
 
 /// The mini tables as JSON values (read once per test).
 fn mini_tables() -> BTreeMap<String, Value> {

@@ -6,19 +6,18 @@
 //! folder holding `v1.0-mini/` and `maps/`); the tests panic when it is not set.
 
 mod common;
-use common::{dataroot};
+use common::dataroot;
 
 use std::path::PathBuf;
 
 use serde_json::Value;
+use sim_eval::eval::RunContext;
 use sim_eval::eval::check::{
     BASELINE_FORMAT, CheckOptions, CheckOutcome, MetricCheck, Status, baseline_path, render_json,
     render_markdown_summary, render_table, run_check,
 };
-use sim_eval::eval::RunContext;
 use sim_eval::eval::scenario;
 use tempfile::TempDir;
-
 
 /// Expert replay: no training, fast.
 const EXPERT: &str = r#"description = "check test: expert replay"

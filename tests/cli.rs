@@ -2,11 +2,10 @@
 //! NUSCENES_DATAROOT): outputs, determinism, and clear errors with a non-zero exit.
 
 mod common;
-use common::{dataroot};
+use common::dataroot;
 
 use std::path::Path;
 use std::process::{Command, Output};
-
 
 fn sim_eval(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_sim-eval"))

@@ -4,12 +4,8 @@
 mod common;
 use common::{ctx, write_scenario};
 
-
 use sim_eval::eval::run::run_scenario;
 use sim_eval::eval::scenario;
-
-
-
 
 const SMALL_TRAIN: &str = r#"
 [planner.train]

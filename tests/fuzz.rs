@@ -20,8 +20,8 @@ use std::path::{Path, PathBuf};
 
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
-use sim_eval::data::{LoadOptions, load_nuscenes};
 use sim_eval::data::types::DrivingLog;
+use sim_eval::data::{LoadOptions, load_nuscenes};
 use sim_eval::map::DrivableArea;
 
 /// Prefix of the temporary folders the targets write their input to.

@@ -3,21 +3,20 @@
 //! saying so.
 
 mod common;
-use common::{venv};
+use common::venv;
 
 use std::path::Path;
 use std::process::Command;
 
+use sim_eval::metrics::episode_metrics;
+use sim_eval::observation::{Frame, Normalizer, WindowOptions, build_windows};
+use sim_eval::planner::{ConstantVelocity, LinearRegression};
 use sim_eval::sim::control::ControllerParams;
 use sim_eval::sim::highway::{HighwayConfig, bench_bridge, collect_demos, run_episode};
-use sim_eval::metrics::episode_metrics;
-use sim_eval::planner::{ConstantVelocity, LinearRegression};
 use sim_eval::util::python::resolve_python_env;
-use sim_eval::observation::{Frame, Normalizer, WindowOptions, build_windows};
 
 /// The embedded interpreter runs one thread at a time anyway (the GIL); holding this lock
 /// keeps the tests from interleaving, so the throughput test measures an idle interpreter.
-
 
 /// highway-fast-v0, few vehicles, 10 s.
 fn small() -> HighwayConfig {
@@ -439,7 +438,10 @@ fn highway_a_crash_ends_the_episode() {
             steps.last().unwrap().collision
                 && steps[..steps.len() - 1].iter().all(|s| !s.collision)
         );
-        assert_eq!(m.safety.first_collision_s, Some((steps.len() - 1) as f64 * 0.1));
+        assert_eq!(
+            m.safety.first_collision_s,
+            Some((steps.len() - 1) as f64 * 0.1)
+        );
         assert!(m.safety.collision && m.drift.d_final.is_finite());
         assert_eq!(steps.last().unwrap().collided_with.len(), 1);
         assert!(

@@ -5,7 +5,7 @@
 //! variable is not set. The synthetic tests build small tables of their own in a tempdir.
 
 mod common;
-use common::{dataroot};
+use common::dataroot;
 
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -13,8 +13,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use serde_json::{Value, json};
-use sim_eval::data::{LoadOptions, load_nuscenes, resolve_dataroot, split_scenes};
 use sim_eval::data::types::{AgentClass, DrivingLog};
+use sim_eval::data::{LoadOptions, load_nuscenes, resolve_dataroot, split_scenes};
 
 const MINI: &str = "v1.0-mini";
 const CITIES: [&str; 4] = [
@@ -35,7 +35,6 @@ const TABLES: [&str; 10] = [
     "calibrated_sensor.json",
     "sensor.json",
 ];
-
 
 fn no_maps() -> LoadOptions {
     LoadOptions {

@@ -6,7 +6,7 @@
 //! recording is also checked with `rerun rrd verify` and `rerun rrd stats`.
 
 mod common;
-use common::{dataroot};
+use common::dataroot;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -14,11 +14,11 @@ use std::sync::OnceLock;
 
 use sim_eval::eval::RunContext;
 use sim_eval::eval::run::run_scenario;
-use sim_eval::output::report::RunOutput;
 use sim_eval::output::recording::{
     RecordOptions, check_rrd_file, episode_root, expected_entity_paths, record_run,
     selected_episodes,
 };
+use sim_eval::output::report::RunOutput;
 
 /// First bytes of every `.rrd` written by rerun 0.36 (`re_log_encoding::rrd::RRD_FOURCC`).
 const RRD_MAGIC: &[u8; 4] = b"RRF2";
@@ -35,7 +35,6 @@ max_starts_per_scene = 1
 [planner]
 expert = true
 "#;
-
 
 /// The expert run, computed once for all tests.
 fn run() -> &'static RunOutput {

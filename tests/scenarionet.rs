@@ -10,7 +10,7 @@
 //!   defaults to `$NUSCENES_DATAROOT/../scenarionet/nuscenes-mini`.
 
 mod common;
-use common::{dataroot};
+use common::dataroot;
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -21,14 +21,13 @@ use std::time::Instant;
 use sim_eval::data::scenarionet::{
     SCENARIONET_ENV, ScenarioNetLog, load_scenarionet, load_scenarionet_detailed,
 };
-use sim_eval::data::{LoadOptions, load_nuscenes};
 use sim_eval::data::types::{
     DrivingLog, EGO_LENGTH, EGO_WIDTH, NUSCENES_ATTRIBUTION, Pose2, wrap_angle,
 };
+use sim_eval::data::{LoadOptions, load_nuscenes};
 use sim_eval::util::python::{PythonEnv, resolve_python_env};
 
 const CHILD_ENV: &str = "SIM_EVAL_SCENARIONET_TEST_CHILD";
-
 
 /// `$SCENARIONET_PATH`, else `$NUSCENES_DATAROOT/../scenarionet/nuscenes-mini`.
 fn scenarionet_dir() -> PathBuf {

@@ -22,9 +22,9 @@
 //! the process was waiting for a core).
 
 use anyhow::{Context, Result, bail};
-use clap::Parser;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
+use clap::Parser;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
@@ -40,15 +40,19 @@ use sim_eval::data::types::DrivingLog;
 use sim_eval::eval::RunContext;
 use sim_eval::eval::planners::build_planners;
 use sim_eval::eval::run::run_scenario;
-use sim_eval::eval::sources::{SCENARIONET_VERSION, source_logs};
 use sim_eval::eval::scenario;
-use sim_eval::learn::model::{Mlp, ModelConfig, OptimConfig, Trainer, encoding_loss, training_device};
+use sim_eval::eval::sources::{SCENARIONET_VERSION, source_logs};
+use sim_eval::learn::model::{
+    Mlp, ModelConfig, OptimConfig, Trainer, encoding_loss, training_device,
+};
 use sim_eval::learn::train::TrainSpec;
 use sim_eval::observation::{N_FEATURES, N_OUT};
 use sim_eval::planner::encoding::{Encoding, Loss};
 use sim_eval::planner::{LearnedPlanner, LogExpert, Planner};
 use sim_eval::sim::dynamics::DynamicsKind;
-use sim_eval::sim::log_replay::{LoopConfig, agents_at, drive_log, drive_log_probed, episode_starts};
+use sim_eval::sim::log_replay::{
+    LoopConfig, agents_at, drive_log, drive_log_probed, episode_starts,
+};
 use sim_eval::sim::rollout::{Probe, Stage};
 use sim_eval::sim::trace::{SIM_DT, SIM_DT_US, STEPS_PER_REPLAN};
 
@@ -1012,7 +1016,13 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
         let timing = sw.stop();
         let ns_per_step = 1e9 * timing.wall_s / steps as f64;
         let profile = if opts.profile {
-            profile_parts(&logs, &episodes, planner.as_ref(), &cfg, opts.closed_loop_min_s)?
+            profile_parts(
+                &logs,
+                &episodes,
+                planner.as_ref(),
+                &cfg,
+                opts.closed_loop_min_s,
+            )?
         } else {
             Vec::new()
         };

@@ -2,7 +2,6 @@
 //! its result. No evaluation logic lives here.
 
 use anyhow::{Context, Result, bail};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 
 use super::args::{
@@ -10,30 +9,17 @@ use super::args::{
     SourceArg, TrainArgs,
 };
 use crate::data::resolve_dataroot;
+use crate::eval::RunContext;
 use crate::eval::check::{CheckOptions, CheckOutcome, Status, run_check};
 use crate::eval::compare::{CompareOptions, render_markdown, run_compare};
 use crate::eval::run::run_scenario;
 use crate::eval::scenario::{self, LoadedScenario};
 use crate::eval::train::{Demos, evaluate_checkpoint, load_split, train_checkpoint};
-use crate::eval::RunContext;
 use crate::output::recording::{RecordOptions, record_run};
 use crate::output::report::{RunOutput, render_checkpoint_metrics, render_table, write_report};
 use crate::planner::encoding::{Encoding, Loss};
 use crate::util::io::{write_atomic, write_json};
 use crate::util::python::resolve_python_env;
-
-fn progress_bar(len: u64, prefix: &str) -> ProgressBar {
-    let bar = ProgressBar::new(len);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix:>9} [{bar:40}] {pos}/{len} {msg} ({elapsed}, eta {eta})",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
-    );
-    bar.set_prefix(prefix.to_string());
-    bar
-}
 
 pub fn train(a: TrainArgs, python_env: Option<PathBuf>) -> Result<()> {
     let spec = a.spec.spec(a.encoding, a.loss, a.seed);
@@ -51,8 +37,7 @@ pub fn train(a: TrainArgs, python_env: Option<PathBuf>) -> Result<()> {
             seed: a.seed,
         },
     };
-    let bar = progress_bar(spec.epochs as u64, "train");
-    bar.set_message("epochs");
+    let bar = crate::util::progress::bar(spec.epochs as u64, "train", "epochs", true);
     let metrics = train_checkpoint(&spec, &demos, &a.out, Some(&bar))?;
     bar.finish_and_clear();
     print!("{}", render_checkpoint_metrics(&metrics));

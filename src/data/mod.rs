@@ -15,6 +15,9 @@ pub use splits::split_scenes;
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 
+/// Where nuScenes is downloaded (free registration).
+pub const NUSCENES_DOWNLOAD_URL: &str = "https://www.nuscenes.org/download";
+
 /// Environment variable that names the nuScenes data root when no `--dataroot` flag is given.
 pub const DATAROOT_ENV: &str = "NUSCENES_DATAROOT";
 
@@ -34,7 +37,9 @@ fn resolve_dataroot_from(flag: Option<&Path>, env: Option<OsString>) -> anyhow::
         Some(v) if !v.is_empty() => Ok(PathBuf::from(v)),
         _ => anyhow::bail!(
             "no nuScenes data root: pass --dataroot <DIR> or set {DATAROOT_ENV} to the folder \
-             that holds v1.0-mini/ (or v1.0-trainval/) and maps/"
+             that holds v1.0-mini/ (or v1.0-trainval/) and maps/. nuScenes v1.0-mini is a free \
+             download after registration at {NUSCENES_DOWNLOAD_URL}. To try sim-eval without \
+             it, run `sim-eval run highway-fast` (it needs only python/requirements.txt)"
         ),
     }
 }
@@ -60,6 +65,10 @@ mod tests {
         for env in [None, Some(OsString::new())] {
             let e = resolve_dataroot_from(None, env).unwrap_err().to_string();
             assert!(e.contains("--dataroot") && e.contains(DATAROOT_ENV), "{e}");
+            assert!(
+                e.contains(NUSCENES_DOWNLOAD_URL) && e.contains("sim-eval run highway-fast"),
+                "{e}"
+            );
         }
     }
 

@@ -6,8 +6,8 @@ use serde::{Deserialize, Serialize};
 pub use crate::util::geometry::{Pose2, lerp_pose, wrap_angle};
 use std::sync::Arc;
 
-use crate::map::lanes::LaneMap;
 use crate::map::DrivableArea;
+use crate::map::lanes::LaneMap;
 
 /// Ego footprint of the nuScenes car (Renault Zoe), metres.
 pub const EGO_LENGTH: f64 = 4.084;
@@ -174,7 +174,8 @@ impl DrivingLog {
     /// outside it; the default pose for a log without ego samples).
     pub fn pose_clamped(&self, t_us: i64) -> Pose2 {
         let (first, last) = self.time_span();
-        self.ego_pose_at(t_us.clamp(first, last)).unwrap_or_default()
+        self.ego_pose_at(t_us.clamp(first, last))
+            .unwrap_or_default()
     }
 
     /// Time of the first and last ego sample, µs.

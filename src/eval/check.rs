@@ -29,12 +29,12 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::util::io::write_atomic;
 use crate::eval::RunContext;
 use crate::eval::run::run_scenario;
+use crate::eval::scenario::{self, LoadedScenario, Thresholds};
 use crate::metrics::{Aggregate, Direction, Metric, Tolerance};
 use crate::output::report::{PlannerResult, RunReport};
-use crate::eval::scenario::{self, LoadedScenario, Thresholds};
+use crate::util::io::write_atomic;
 
 /// Format tag of baseline files.
 pub const BASELINE_FORMAT: &str = "sim-eval-baseline-v1";
@@ -495,7 +495,13 @@ fn row(
 }
 
 /// A planner row in only one of baseline and run: a failed presence row with a note.
-fn missing_row(t: &Target, report: &RunReport, planner: &str, in_run: bool, out: &mut CheckOutcome) {
+fn missing_row(
+    t: &Target,
+    report: &RunReport,
+    planner: &str,
+    in_run: bool,
+    out: &mut CheckOutcome,
+) {
     let name = &t.sc.name;
     let (b, n) = if in_run { (0.0, 1.0) } else { (1.0, 0.0) };
     out.rows.push(row(
@@ -682,7 +688,12 @@ fn update_one(ctx: &RunContext, t: &Target, out: &mut CheckOutcome) -> Result<()
             }
             let (ov, nv) = (ov.unwrap_or(f64::NAN), nv.unwrap_or(f64::NAN));
             if ob.is_some() && ov.to_bits() != nv.to_bits() {
-                changed.push(format!("{planner} {} {} → {}", m.name(), fmt_val(ov), fmt_val(nv)));
+                changed.push(format!(
+                    "{planner} {} {} → {}",
+                    m.name(),
+                    fmt_val(ov),
+                    fmt_val(nv)
+                ));
             }
             out.rows.push(MetricCheck {
                 scenario: name.clone(),
@@ -1008,40 +1019,43 @@ mod tests {
         // Lower is better, relative 5% of 1.0.
         assert_eq!(judge(1.0, 1.04, Metric::DMean, &t()).1, Status::Pass);
         assert_eq!(judge(1.0, 1.06, Metric::DMean, &t()).1, Status::Fail);
-        assert_eq!(
-            judge(1.0, 0.90, Metric::DMean, &t()).1,
-            Status::Improved
-        );
+        assert_eq!(judge(1.0, 0.90, Metric::DMean, &t()).1, Status::Improved);
         // Higher is better.
-        assert_eq!(judge(4.0, 3.0, Metric::TimeToDivergence, &t()).1, Status::Fail);
+        assert_eq!(
+            judge(4.0, 3.0, Metric::TimeToDivergence, &t()).1,
+            Status::Fail
+        );
         assert_eq!(
             judge(4.0, 4.5, Metric::TimeToDivergence, &t()).1,
             Status::Improved
         );
-        assert_eq!(judge(4.0, 4.1, Metric::TimeToDivergence, &t()).1, Status::Pass);
-        // Rates: absolute.
-        assert_eq!(judge(0.0, 0.02, Metric::CollisionRate, &t()).1, Status::Pass);
-        assert_eq!(judge(0.0, 0.03, Metric::CollisionRate, &t()).1, Status::Fail);
-        assert_eq!(judge(0.5, 0.4, Metric::CollisionRate, &t()).1, Status::Improved);
-        // A zero baseline keeps a tiny band.
         assert_eq!(
-            judge(0.0, 0.0, Metric::DMean, &t()),
-            (0.0, Status::Pass)
+            judge(4.0, 4.1, Metric::TimeToDivergence, &t()).1,
+            Status::Pass
         );
+        // Rates: absolute.
+        assert_eq!(
+            judge(0.0, 0.02, Metric::CollisionRate, &t()).1,
+            Status::Pass
+        );
+        assert_eq!(
+            judge(0.0, 0.03, Metric::CollisionRate, &t()).1,
+            Status::Fail
+        );
+        assert_eq!(
+            judge(0.5, 0.4, Metric::CollisionRate, &t()).1,
+            Status::Improved
+        );
+        // A zero baseline keeps a tiny band.
+        assert_eq!(judge(0.0, 0.0, Metric::DMean, &t()), (0.0, Status::Pass));
         assert_eq!(judge(0.0, 1e-6, Metric::DMean, &t()).1, Status::Fail);
         // NaN.
         assert_eq!(
             judge(f64::NAN, f64::NAN, Metric::DMean, &t()),
             (0.0, Status::Pass)
         );
-        assert_eq!(
-            judge(1.0, f64::NAN, Metric::DMean, &t()).1,
-            Status::Fail
-        );
-        assert_eq!(
-            judge(f64::NAN, 1.0, Metric::DMean, &t()).1,
-            Status::Fail
-        );
+        assert_eq!(judge(1.0, f64::NAN, Metric::DMean, &t()).1, Status::Fail);
+        assert_eq!(judge(f64::NAN, 1.0, Metric::DMean, &t()).1, Status::Fail);
     }
 
     #[test]

@@ -2,7 +2,6 @@
 //! scene-level cross-validation, with paired bootstrap comparisons against `relative`.
 
 use anyhow::Result;
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
@@ -13,12 +12,12 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
-use crate::planner::encoding::{Encoding, Loss};
 use crate::learn::openloop::{OpenLoopMetrics, WindowScore, aggregate, evaluate, window_metric};
-use crate::planner::{ConstantVelocity, LinearRegression};
-use crate::observation::{WindowOptions, build_windows};
-use crate::util::stats::{bootstrap_mean_ci, mean, std};
 use crate::learn::train::{DataSpec, TrainSpec, train, training_windows};
+use crate::observation::{WindowOptions, build_windows};
+use crate::planner::encoding::{Encoding, Loss};
+use crate::planner::{ConstantVelocity, LinearRegression};
+use crate::util::stats::{bootstrap_mean_ci, mean, std};
 
 /// Scene folds for cross-validation: scene names sorted, shuffled with a fixed seed, dealt
 /// round-robin into `k` folds. Fixed across training seeds, so comparisons stay paired.
@@ -179,15 +178,12 @@ pub fn run_compare(
             Split::Fold(f) => (subset(&folds[*f], false), subset(&folds[*f], true)),
         }
     };
-    let bar = ProgressBar::new(jobs.len() as u64 * opts.base.epochs as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix:>9} [{bar:40}] {pos}/{len} epochs, {elapsed} (eta {eta})",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
+    let bar = crate::util::progress::bar(
+        jobs.len() as u64 * opts.base.epochs as u64,
+        "compare",
+        "epochs",
+        true,
     );
-    bar.set_prefix("compare");
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Result<Vec<WindowScore>>>>> =
         Mutex::new((0..jobs.len()).map(|_| None).collect());

@@ -31,4 +31,3 @@ impl RunContext {
         resolve_python_env(self.python_env.as_deref())
     }
 }
-

@@ -253,4 +253,3 @@ pub(crate) fn build_planner_rows(
     }
     Ok(groups)
 }
-

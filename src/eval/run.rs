@@ -2,7 +2,6 @@
 //! closed loop next to its open-loop counterpart, and aggregate.
 
 use anyhow::{Context, Result, bail};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -18,6 +17,7 @@ use crate::sim::dynamics::{DynamicsKind, Limits};
 use crate::sim::log_replay::{LoopConfig, drive_log, episode_starts};
 use crate::sim::rollout::NoiseConfig;
 use crate::sim::trace::EpisodeTrace;
+use crate::util::progress;
 use crate::util::stats::bootstrap_mean_ci;
 
 /// Run a loaded scenario.
@@ -75,19 +75,7 @@ pub fn run_scenario(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> 
         open_loop: true,
     };
     let total = (episodes.len() * groups.len()) as u64;
-    let bar = if ctx.progress {
-        ProgressBar::new(total)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix:>9} [{bar:40}] {pos}/{len} episodes ({elapsed}, eta {eta})",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
-    );
-    bar.set_prefix(sc.name.chars().take(9).collect::<String>());
+    let bar = progress::bar(total, &sc.name, "episodes", ctx.progress);
     let jobs: Vec<(usize, usize)> = (0..groups.len())
         .flat_map(|g| (0..episodes.len()).map(move |e| (g, e)))
         .collect();
@@ -184,19 +172,8 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
         .map(|&seed| crate::sim::highway::episode_name(&cfg, seed))
         .collect();
     let groups = build_planner_rows(ctx, sc, &names, &[], HIGHWAY_ENV)?;
-    let bar = if ctx.progress {
-        ProgressBar::new((names.len() * groups.len()) as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix:>9} [{bar:40}] {pos}/{len} highway-env episodes ({elapsed}, eta {eta})",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
-    );
-    bar.set_prefix(sc.name.chars().take(9).collect::<String>());
+    let total = (names.len() * groups.len()) as u64;
+    let bar = progress::bar(total, &sc.name, "highway-env episodes", ctx.progress);
     let mut traces = Vec::new();
     let mut planners = Vec::new();
     let mut logs: Vec<DrivingLog> = Vec::new();
@@ -303,7 +280,9 @@ fn paired_vs_first(rows: &[PlannerResult]) -> Vec<PairedEpisodes> {
                 .episodes
                 .iter()
                 .zip(&base.episodes)
-                .map(|(a, b)| m.of_episode(a).unwrap_or(f64::NAN) - m.of_episode(b).unwrap_or(f64::NAN))
+                .map(|(a, b)| {
+                    m.of_episode(a).unwrap_or(f64::NAN) - m.of_episode(b).unwrap_or(f64::NAN)
+                })
                 .collect();
             let (mean, lo, hi) = bootstrap_mean_ci(&diffs, 2000, 0xc105ed, 0.95);
             out.push(PairedEpisodes {
@@ -318,4 +297,3 @@ fn paired_vs_first(rows: &[PlannerResult]) -> Vec<PairedEpisodes> {
     }
     out
 }
-

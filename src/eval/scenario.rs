@@ -6,9 +6,9 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 
-use crate::sim::control::ControllerParams;
-use crate::planner::encoding::Encoding;
 use crate::learn::train::TrainSpec;
+use crate::planner::encoding::Encoding;
+use crate::sim::control::ControllerParams;
 
 /// Folder of the shipped scenarios, relative to the working directory.
 pub const SCENARIO_DIR: &str = "scenarios";
@@ -224,7 +224,9 @@ pub struct RecordSpec {
 
 impl Default for RecordSpec {
     fn default() -> Self {
-        RecordSpec { max_episodes: 12 }
+        RecordSpec {
+            max_episodes: crate::output::recording::DEFAULT_MAX_EPISODES,
+        }
     }
 }
 

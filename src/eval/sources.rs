@@ -128,4 +128,3 @@ pub(crate) fn training_logs(
     );
     Ok((version.clone(), what, logs))
 }
-

@@ -16,10 +16,10 @@ use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
 use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WIDTH};
-use crate::planner::encoding::Loss;
-use crate::util::geometry::Obb;
-use crate::planner::{Plan, Planner};
 use crate::observation::{Actor, DT_WP_US, N_FUT, Window};
+use crate::planner::encoding::Loss;
+use crate::planner::{Plan, Planner};
+use crate::util::geometry::Obb;
 
 /// Per-window scores.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

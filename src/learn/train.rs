@@ -14,13 +14,15 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
-use crate::planner::encoding::{Encoding, Loss};
-use crate::util::io::{write_atomic, write_json};
 use crate::learn::model::{ModelConfig, OptimConfig, Trainer, load_checkpoint};
-use crate::planner::InferenceMlp;
 use crate::learn::openloop::{OpenLoopMetrics, aggregate, evaluate};
+use crate::observation::{
+    Frame, N_FEATURES, N_OUT, Normalizer, Window, WindowOptions, build_windows,
+};
+use crate::planner::InferenceMlp;
+use crate::planner::encoding::{Encoding, Loss};
 use crate::planner::{ConstantVelocity, LearnedPlanner, LinearRegression, Planner};
-use crate::observation::{Frame, N_FEATURES, N_OUT, Normalizer, Window, WindowOptions, build_windows};
+use crate::util::io::{write_atomic, write_json};
 
 /// Everything that decides a training run (besides the data).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -174,9 +174,16 @@ impl DrivableArea {
         // Grid covering the bounds with one spare cell on each side.
         let grid = Grid::covering(lo, hi, cell_size, 1);
         let edge_cells = register_edges(&grid, &edges, name)?;
-        let (cells, local_count) = local_segments(&grid, &edge_cells, &edges, &edge_poly, polygons.len());
-        let (cell_mask, cell_kind, overflow) =
-            centre_parity(&grid, &cells, &edges, &edge_poly, &local_count, polygons.len());
+        let (cells, local_count) =
+            local_segments(&grid, &edge_cells, &edges, &edge_poly, polygons.len());
+        let (cell_mask, cell_kind, overflow) = centre_parity(
+            &grid,
+            &cells,
+            &edges,
+            &edge_poly,
+            &local_count,
+            polygons.len(),
+        );
         Ok(DrivableArea {
             name: name.to_string(),
             polygons,
@@ -405,7 +412,10 @@ fn register_edges(grid: &Grid, edges: &[[[f64; 2]; 2]], name: &str) -> Result<Ce
             for i in i0..=i1 {
                 let l = grid.cell_min(i, j);
                 let blo = [l[0] - CELL_MARGIN, l[1] - CELL_MARGIN];
-                let bhi = [l[0] + grid.cell + CELL_MARGIN, l[1] + grid.cell + CELL_MARGIN];
+                let bhi = [
+                    l[0] + grid.cell + CELL_MARGIN,
+                    l[1] + grid.cell + CELL_MARGIN,
+                ];
                 if seg_intersects_box(a, b, blo, bhi) {
                     pairs.push((grid.index(i, j) as u32, e as u32));
                 }
@@ -728,7 +738,7 @@ mod tests {
     use super::*;
     use rand::rngs::StdRng;
     use rand::{RngExt, SeedableRng};
-    
+
     /// Brute force: inside any polygon, even-odd over its rings, classic crossing formula.
     fn brute_contains(polys: &[Polygon], p: [f64; 2]) -> bool {
         polys.iter().any(|poly| {
@@ -1154,7 +1164,11 @@ mod tests {
                     "{city} at {p:?}"
                 );
             }
-            assert!(area.num_edges() > 1000, "{city}: {} edges", area.num_edges());
+            assert!(
+                area.num_edges() > 1000,
+                "{city}: {} edges",
+                area.num_edges()
+            );
         }
     }
 }

@@ -211,7 +211,10 @@ impl<T: Clone> CellLists<T> {
         }
         CellLists {
             start,
-            items: slots.into_iter().map(|s| s.expect("every slot filled")).collect(),
+            items: slots
+                .into_iter()
+                .map(|s| s.expect("every slot filled"))
+                .collect(),
         }
     }
 

@@ -96,7 +96,7 @@ pub fn comfort(tr: &EpisodeTrace) -> Comfort {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::testing::{straight_drive, stopped_drive};
+    use crate::metrics::testing::{stopped_drive, straight_drive};
 
     #[test]
     fn a_steady_drive_is_comfortable_and_feasible() {

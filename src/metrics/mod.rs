@@ -224,7 +224,11 @@ pub(crate) mod testing {
     use crate::sim::trace::{EpisodeTrace, SIM_DT, SIM_DT_US, StepRecord};
 
     /// A trace of `horizon_s` along +x at `speed`, with the simulated ego at `sim(τ, log)`.
-    pub fn drive(speed: f64, horizon_s: f64, sim: impl Fn(f64, Pose2) -> VehicleState) -> EpisodeTrace {
+    pub fn drive(
+        speed: f64,
+        horizon_s: f64,
+        sim: impl Fn(f64, Pose2) -> VehicleState,
+    ) -> EpisodeTrace {
         let n = (horizon_s / SIM_DT).round() as usize;
         let steps = (0..=n)
             .map(|i| {
@@ -259,7 +263,9 @@ pub(crate) mod testing {
 
     /// The ego standing at the log's start while the log drives on.
     pub fn stopped_drive(speed: f64, horizon_s: f64) -> EpisodeTrace {
-        drive(speed, horizon_s, |_, _| VehicleState::new(Pose2::default(), 0.0))
+        drive(speed, horizon_s, |_, _| {
+            VehicleState::new(Pose2::default(), 0.0)
+        })
     }
 
     /// The ego beside the log, `offset(τ)` metres to its left.

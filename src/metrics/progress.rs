@@ -62,12 +62,16 @@ pub fn progress(tr: &EpisodeTrace) -> Progress {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::testing::{straight_drive, stopped_drive};
+    use crate::metrics::testing::{stopped_drive, straight_drive};
 
     #[test]
     fn following_the_log_is_progress_one() {
         let p = progress(&straight_drive(5.0, 8.0));
-        assert!((p.progress_ratio - 1.0).abs() < 1e-9, "{}", p.progress_ratio);
+        assert!(
+            (p.progress_ratio - 1.0).abs() < 1e-9,
+            "{}",
+            p.progress_ratio
+        );
         assert_eq!(p.speed_err_mean, 0.0);
     }
 

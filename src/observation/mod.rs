@@ -164,7 +164,6 @@ impl PlannerInput {
     }
 }
 
-
 /// Speed, longitudinal acceleration and yaw rate as the planner is given them.
 #[derive(Clone, Copy, Debug, PartialEq, Default, Serialize, Deserialize)]
 pub struct EgoStatus {

@@ -64,7 +64,6 @@ impl Normalizer {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -103,7 +103,14 @@ pub fn log_observation(log: &DrivingLog, t0_us: i64, frame: Frame) -> Option<Obs
         accel: state.accel,
         yaw_rate: state.yaw_rate,
     };
-    observe(frame, t0_us, state.pose, log, status, log_command(log, t0_us)?)
+    observe(
+        frame,
+        t0_us,
+        state.pose,
+        log,
+        status,
+        log_command(log, t0_us)?,
+    )
 }
 
 /// The ego window at `t0`, or `None` when the log does not cover t0 − 2 s … t0 + 3 s.
@@ -286,12 +293,12 @@ mod tests {
                 origin: Pose2::default(),
                 frame: Frame::Ego,
                 input: PlannerInput {
-                past: [[-4.0, 1.0]; N_HIST],
-                speed: 2.0,
-                accel: 0.1,
-                yaw_rate: 0.3,
-                heading: 0.0,
-                command: Command::Left,
+                    past: [[-4.0, 1.0]; N_HIST],
+                    speed: 2.0,
+                    accel: 0.1,
+                    yaw_rate: 0.3,
+                    heading: 0.0,
+                    command: Command::Left,
                 },
             },
             future: [[1.0, 2.5]; N_FUT],

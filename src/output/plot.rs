@@ -18,12 +18,13 @@
 //! It is written atomically: rendered to a hidden `.png` sibling of the target, then renamed.
 
 use anyhow::{Context, Result, anyhow};
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
 
 use crate::data::types::NUSCENES_ATTRIBUTION;
-use crate::util::io::{commit_temp, temp_for};
 use crate::output::report::RunReport;
+use crate::util::io::{commit_temp, temp_for};
 use crate::util::stats::percentile;
 
 /// Image size in pixels.
@@ -120,6 +121,128 @@ fn draw_err(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow!("drawing the plot: {e}")
 }
 
+/// The chart type every drawing helper takes.
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// Axis maxima `(x, y)` from everything drawn (finite values only).
+fn axis_ranges(
+    report: &RunReport,
+    cl: &[Vec<(f64, f64)>],
+    ol: &[Vec<(f64, f64)>],
+    bands: &[Vec<(f64, f64, f64)>],
+) -> (f64, f64) {
+    let longest = cl
+        .iter()
+        .chain(ol)
+        .map(|c| c.len().saturating_sub(1))
+        .max()
+        .unwrap_or(0);
+    let horizon = if report.horizon_s.is_finite() && report.horizon_s > 0.0 {
+        report.horizon_s
+    } else {
+        0.0
+    };
+    let x_max = horizon.max(longest as f64).max(1.0);
+    let y_data = cl
+        .iter()
+        .chain(ol)
+        .flatten()
+        .map(|p| p.1)
+        .chain(bands.iter().flatten().flat_map(|b| [b.1, b.2]))
+        .filter(|y| y.is_finite())
+        .fold(0.0_f64, f64::max);
+    let y_max = if y_data > 0.0 { y_data * 1.1 } else { 1.0 };
+
+    (x_max, y_max)
+}
+
+/// The p10–p90 bands of every row (drawn first, so the lines sit on top); whether any was drawn.
+fn draw_bands<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    bands: &[Vec<(f64, f64, f64)>],
+) -> Result<bool> {
+    let mut any_band = false;
+    for (i, b) in bands.iter().enumerate() {
+        let colour = row_colour(i);
+        let lo: Vec<(f64, f64)> = b
+            .iter()
+            .map(|&(t, lo, hi)| (t, if hi.is_finite() { lo } else { f64::NAN }))
+            .collect();
+        let hi: Vec<(f64, f64)> = b
+            .iter()
+            .map(|&(t, lo, hi)| (t, if lo.is_finite() { hi } else { f64::NAN }))
+            .collect();
+        for (lo_run, hi_run) in finite_runs(&lo).into_iter().zip(finite_runs(&hi)) {
+            if lo_run.len() < 2 {
+                continue;
+            }
+            any_band = true;
+            let poly: Vec<(f64, f64)> = hi_run
+                .iter()
+                .copied()
+                .chain(lo_run.iter().rev().copied())
+                .collect();
+            chart
+                .draw_series(std::iter::once(Polygon::new(
+                    poly,
+                    colour.mix(0.13).filled(),
+                )))
+                .map_err(draw_err)?;
+            for run in [&lo_run, &hi_run] {
+                chart
+                    .draw_series(LineSeries::new(
+                        run.iter().copied(),
+                        colour.mix(0.35).stroke_width(1),
+                    ))
+                    .map_err(draw_err)?;
+            }
+        }
+    }
+
+    Ok(any_band)
+}
+
+/// Each row's closed-loop (solid) and open-loop (dashed) mean d(t), with legend entries.
+fn draw_lines<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    report: &RunReport,
+    cl: &[Vec<(f64, f64)>],
+    ol: &[Vec<(f64, f64)>],
+) -> Result<()> {
+    for (i, p) in report.planners.iter().enumerate() {
+        let colour = row_colour(i);
+        let solid = colour.stroke_width(2);
+        for run in finite_runs(&cl[i]) {
+            chart
+                .draw_series(LineSeries::new(run, solid))
+                .map_err(draw_err)?;
+        }
+        for run in finite_runs(&ol[i]) {
+            chart
+                .draw_series(DashedLineSeries::new(run, 9, 6, solid))
+                .map_err(draw_err)?;
+        }
+        // Legend entries on empty series, so a row appears even when nothing of it is finite.
+        chart
+            .draw_series(std::iter::empty::<PathElement<(f64, f64)>>())
+            .map_err(draw_err)?
+            .label(format!("{} closed loop", p.name))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], solid));
+        chart
+            .draw_series(std::iter::empty::<PathElement<(f64, f64)>>())
+            .map_err(draw_err)?
+            .label(format!("{} open loop", p.name))
+            .legend(move |(x, y)| {
+                EmptyElement::at((x, y))
+                    + PathElement::new(vec![(0, 0), (7, 0)], solid)
+                    + PathElement::new(vec![(11, 0), (18, 0)], solid)
+                    + PathElement::new(vec![(22, 0), (22, 0)], solid)
+            });
+    }
+    Ok(())
+}
+
 fn render(report: &RunReport, file: &Path) -> Result<()> {
     let bands: Vec<Vec<(f64, f64, f64)>> =
         report.planners.iter().map(|p| band(&p.episodes)).collect();
@@ -133,30 +256,7 @@ fn render(report: &RunReport, file: &Path) -> Result<()> {
         .iter()
         .map(|p| curve_points(&p.aggregate.ol_d_curve))
         .collect();
-
-    // Axis ranges from everything drawn (finite values only).
-    let longest = cl
-        .iter()
-        .chain(&ol)
-        .map(|c| c.len().saturating_sub(1))
-        .max()
-        .unwrap_or(0);
-    let horizon = if report.horizon_s.is_finite() && report.horizon_s > 0.0 {
-        report.horizon_s
-    } else {
-        0.0
-    };
-    let x_max = horizon.max(longest as f64).max(1.0);
-    let y_data = cl
-        .iter()
-        .chain(&ol)
-        .flatten()
-        .map(|p| p.1)
-        .chain(bands.iter().flatten().flat_map(|b| [b.1, b.2]))
-        .filter(|y| y.is_finite())
-        .fold(0.0_f64, f64::max);
-    let y_max = if y_data > 0.0 { y_data * 1.1 } else { 1.0 };
-
+    let (x_max, y_max) = axis_ranges(report, &cl, &ol, &bands);
     let root = BitMapBackend::new(file, PLOT_SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(draw_err)?;
     let (main, footer) = root.split_vertically(PLOT_SIZE.1 - 24);
@@ -209,75 +309,8 @@ fn render(report: &RunReport, file: &Path) -> Result<()> {
         .draw()
         .map_err(draw_err)?;
 
-    // Bands first, so the lines sit on top.
-    let mut any_band = false;
-    for (i, b) in bands.iter().enumerate() {
-        let colour = row_colour(i);
-        let lo: Vec<(f64, f64)> = b
-            .iter()
-            .map(|&(t, lo, hi)| (t, if hi.is_finite() { lo } else { f64::NAN }))
-            .collect();
-        let hi: Vec<(f64, f64)> = b
-            .iter()
-            .map(|&(t, lo, hi)| (t, if lo.is_finite() { hi } else { f64::NAN }))
-            .collect();
-        for (lo_run, hi_run) in finite_runs(&lo).into_iter().zip(finite_runs(&hi)) {
-            if lo_run.len() < 2 {
-                continue;
-            }
-            any_band = true;
-            let poly: Vec<(f64, f64)> = hi_run
-                .iter()
-                .copied()
-                .chain(lo_run.iter().rev().copied())
-                .collect();
-            chart
-                .draw_series(std::iter::once(Polygon::new(
-                    poly,
-                    colour.mix(0.13).filled(),
-                )))
-                .map_err(draw_err)?;
-            for run in [&lo_run, &hi_run] {
-                chart
-                    .draw_series(LineSeries::new(
-                        run.iter().copied(),
-                        colour.mix(0.35).stroke_width(1),
-                    ))
-                    .map_err(draw_err)?;
-            }
-        }
-    }
-
-    for (i, p) in report.planners.iter().enumerate() {
-        let colour = row_colour(i);
-        let solid = colour.stroke_width(2);
-        for run in finite_runs(&cl[i]) {
-            chart
-                .draw_series(LineSeries::new(run, solid))
-                .map_err(draw_err)?;
-        }
-        for run in finite_runs(&ol[i]) {
-            chart
-                .draw_series(DashedLineSeries::new(run, 9, 6, solid))
-                .map_err(draw_err)?;
-        }
-        // Legend entries on empty series, so a row appears even when nothing of it is finite.
-        chart
-            .draw_series(std::iter::empty::<PathElement<(f64, f64)>>())
-            .map_err(draw_err)?
-            .label(format!("{} closed loop", p.name))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], solid));
-        chart
-            .draw_series(std::iter::empty::<PathElement<(f64, f64)>>())
-            .map_err(draw_err)?
-            .label(format!("{} open loop", p.name))
-            .legend(move |(x, y)| {
-                EmptyElement::at((x, y))
-                    + PathElement::new(vec![(0, 0), (7, 0)], solid)
-                    + PathElement::new(vec![(11, 0), (18, 0)], solid)
-                    + PathElement::new(vec![(22, 0), (22, 0)], solid)
-            });
-    }
+    let any_band = draw_bands(&mut chart, &bands)?;
+    draw_lines(&mut chart, report, &cl, &ol)?;
     if any_band {
         let grey = RGBColor(120, 120, 120);
         chart
@@ -306,8 +339,8 @@ fn render(report: &RunReport, file: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::{EpisodeMetrics, aggregate};
     use crate::metrics::{Comfort, Drift, Progress, Safety};
+    use crate::metrics::{EpisodeMetrics, aggregate};
     use crate::output::report::{PlannerResult, REPORT_FORMAT};
 
     fn episode(scene: &str, d: Vec<f64>, ol: Vec<f64>) -> EpisodeMetrics {
@@ -362,7 +395,9 @@ mod tests {
         // Sanity: the summaries come from stats::summarize.
         assert_eq!(
             agg.d_mean,
-            crate::util::stats::summarize(&episodes.iter().map(|e| e.drift.d_mean).collect::<Vec<_>>())
+            crate::util::stats::summarize(
+                &episodes.iter().map(|e| e.drift.d_mean).collect::<Vec<_>>()
+            )
         );
         PlannerResult {
             name: name.into(),

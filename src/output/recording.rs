@@ -79,10 +79,10 @@ use rerun::{
 use crate::data::types::{
     DrivingLog, EGO_LENGTH, EGO_WIDTH, NUSCENES_ATTRIBUTION, Pose2, US_PER_S, wrap_angle,
 };
-use crate::sim::trace::EpisodeTrace;
+use crate::output::report::RunOutput;
+use crate::sim::trace::{EpisodeTrace, StepRecord};
 use crate::util::geometry::Obb;
 use crate::util::io::{commit_temp, temp_for};
-use crate::output::report::RunOutput;
 
 /// Expert log (path and box), RGBA: green `#2CA02C`.
 pub const COLOR_EXPERT_LOG: [u8; 4] = [44, 160, 44, 255];
@@ -145,18 +145,13 @@ pub struct RecordOptions {
     pub max_episodes: usize,
 }
 
+/// Episodes per recording by default (keeps checked-in artifacts under 2 MB).
+pub const DEFAULT_MAX_EPISODES: usize = 12;
+
 impl Default for RecordOptions {
     fn default() -> Self {
         RecordOptions {
-            max_episodes: crate::eval::scenario::RecordSpec::default().max_episodes,
-        }
-    }
-}
-
-impl From<&crate::eval::scenario::RecordSpec> for RecordOptions {
-    fn from(spec: &crate::eval::scenario::RecordSpec) -> Self {
-        RecordOptions {
-            max_episodes: spec.max_episodes,
+            max_episodes: DEFAULT_MAX_EPISODES,
         }
     }
 }
@@ -476,27 +471,8 @@ fn strips(
         .with_draw_order(draw_order)
 }
 
-fn record_episode(
-    rec: &RecordingStream,
-    root: &str,
-    tr: &EpisodeTrace,
-    log: &DrivingLog,
-) -> Result<()> {
-    let steps = &tr.steps;
-    if steps.is_empty() {
-        bail!("the episode has no steps");
-    }
-    // Static: attribution, map, expert path.
-    rec.log_static(
-        format!("{root}/attribution"),
-        &TextDocument::new(format!(
-            "{NUSCENES_ATTRIBUTION}\n\nscene {} ({}), t0 = {} µs, {} steps of 0.1 s",
-            tr.scene,
-            log.location,
-            tr.t0_us,
-            steps.len() - 1
-        )),
-    )?;
+/// The box `(min, max)` around everything an episode draws (simulated and log poses, plans).
+fn episode_bounds(tr: &EpisodeTrace) -> ([f64; 2], [f64; 2]) {
     let (mut min, mut max) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
     let mut grow = |p: [f64; 2]| {
         for k in 0..2 {
@@ -506,7 +482,7 @@ fn record_episode(
             }
         }
     };
-    for s in steps {
+    for s in &tr.steps {
         grow(s.sim.pose.xy());
         grow(s.log.xy());
     }
@@ -516,6 +492,18 @@ fn record_episode(
             .chain(&p.open_loop)
             .for_each(|&q| grow(q));
     }
+    (min, max)
+}
+
+/// Static map geometry near the episode: drivable-area edges, or lane lines for sources
+/// without a drivable-area polygon.
+fn record_map(
+    rec: &RecordingStream,
+    root: &str,
+    log: &DrivingLog,
+    bounds: ([f64; 2], [f64; 2]),
+) -> Result<()> {
+    let (min, max) = bounds;
     if let Some(map) = &log.map {
         let lo = [min[0] - MAP_MARGIN_M, min[1] - MAP_MARGIN_M];
         let hi = [max[0] + MAP_MARGIN_M, max[1] + MAP_MARGIN_M];
@@ -541,6 +529,133 @@ fn record_episode(
             )?;
         }
     }
+    Ok(())
+}
+
+/// The agents near the ego at step `s` (collision partners within 60 m), those in collision
+/// highlighted.
+fn record_agents(
+    rec: &RecordingStream,
+    root: &str,
+    log: &DrivingLog,
+    s: &StepRecord,
+) -> Result<()> {
+    let mut boxes: Vec<Vec<[f32; 2]>> = Vec::new();
+    let mut hits: Vec<bool> = Vec::new();
+    for (id, a) in log
+        .agents
+        .iter()
+        .enumerate()
+        .filter(|(_, a)| a.class.is_collision_partner())
+    {
+        let Some(pose) = a.pose_at(s.t_us) else {
+            continue;
+        };
+        if (pose.x - s.sim.pose.x).hypot(pose.y - s.sim.pose.y) > AGENT_RADIUS_M {
+            continue;
+        }
+        boxes.extend(box_strips(&pose, a.size[1], a.size[0], false));
+        hits.push(s.collided_with.contains(&id));
+    }
+    // One colour for all boxes, unless some agent is in collision at this step.
+    let colors: Vec<rerun::Color> = if hits.iter().any(|&h| h) {
+        hits.iter()
+            .map(|&h| {
+                rgba(if h {
+                    COLOR_AGENT_IN_COLLISION
+                } else {
+                    COLOR_AGENTS
+                })
+            })
+            .collect()
+    } else {
+        vec![rgba(COLOR_AGENTS)]
+    };
+    rec.log(
+        format!("{root}/agents"),
+        &LineStrips2D::new(boxes)
+            .with_colors(colors)
+            .with_radii([rerun::Radius::new_ui_points(1.0)])
+            .with_draw_order(2.5),
+    )?;
+    Ok(())
+}
+
+/// Per-step scalars, one column per metric (see the module docs for units).
+fn record_scalars(
+    rec: &RecordingStream,
+    root: &str,
+    steps: &[StepRecord],
+    secs: &[f64],
+) -> Result<()> {
+    let flag = |b: bool| f64::from(u8::from(b));
+    let mut series: Vec<(&str, Vec<f64>)> = vec![
+        (
+            "d",
+            steps
+                .iter()
+                .map(|s| (s.sim.pose.x - s.log.x).hypot(s.sim.pose.y - s.log.y))
+                .collect(),
+        ),
+        (
+            "heading_error",
+            steps
+                .iter()
+                .map(|s| wrap_angle(s.sim.pose.yaw - s.log.yaw).abs())
+                .collect(),
+        ),
+        ("speed", steps.iter().map(|s| s.sim.speed).collect()),
+        ("accel", steps.iter().map(|s| s.applied.accel).collect()),
+        ("steer", steps.iter().map(|s| s.applied.steer).collect()),
+        (
+            "collision",
+            steps.iter().map(|s| flag(s.collision)).collect(),
+        ),
+    ];
+    if steps.iter().any(|s| s.offroad.is_some()) {
+        series.push((
+            "offroad",
+            steps
+                .iter()
+                .map(|s| flag(s.offroad == Some(true)))
+                .collect(),
+        ));
+    }
+    for (name, values) in series {
+        rec.send_columns(
+            format!("{root}/metrics/{name}"),
+            [
+                TimeColumn::new_sequence(TIMELINE_STEP, 0..steps.len() as i64),
+                TimeColumn::new_duration_secs(TIMELINE_SIM_TIME, secs.iter().copied()),
+            ],
+            Scalars::new(values).columns_of_unit_batches()?,
+        )?;
+    }
+    Ok(())
+}
+
+fn record_episode(
+    rec: &RecordingStream,
+    root: &str,
+    tr: &EpisodeTrace,
+    log: &DrivingLog,
+) -> Result<()> {
+    let steps = &tr.steps;
+    if steps.is_empty() {
+        bail!("the episode has no steps");
+    }
+    // Static: attribution, map, expert path.
+    rec.log_static(
+        format!("{root}/attribution"),
+        &TextDocument::new(format!(
+            "{NUSCENES_ATTRIBUTION}\n\nscene {} ({}), t0 = {} µs, {} steps of 0.1 s",
+            tr.scene,
+            log.location,
+            tr.t0_us,
+            steps.len() - 1
+        )),
+    )?;
+    record_map(rec, root, log, episode_bounds(tr))?;
     let log_path: Vec<[f32; 2]> = steps.iter().map(|s| f32x2(s.log.xy())).collect();
     rec.log_static(
         format!("{root}/log/path"),
@@ -608,91 +723,9 @@ fn record_episode(
         if i % AGENT_UPDATE_STEPS != 0 && !s.collision && !after_collision {
             continue;
         }
-        let mut boxes: Vec<Vec<[f32; 2]>> = Vec::new();
-        let mut hits: Vec<bool> = Vec::new();
-        for (id, a) in log
-            .agents
-            .iter()
-            .enumerate()
-            .filter(|(_, a)| a.class.is_collision_partner())
-        {
-            let Some(pose) = a.pose_at(s.t_us) else {
-                continue;
-            };
-            if (pose.x - s.sim.pose.x).hypot(pose.y - s.sim.pose.y) > AGENT_RADIUS_M {
-                continue;
-            }
-            boxes.extend(box_strips(&pose, a.size[1], a.size[0], false));
-            hits.push(s.collided_with.contains(&id));
-        }
-        // One colour for all boxes, unless some agent is in collision at this step.
-        let colors: Vec<rerun::Color> = if hits.iter().any(|&h| h) {
-            hits.iter()
-                .map(|&h| {
-                    rgba(if h {
-                        COLOR_AGENT_IN_COLLISION
-                    } else {
-                        COLOR_AGENTS
-                    })
-                })
-                .collect()
-        } else {
-            vec![rgba(COLOR_AGENTS)]
-        };
-        rec.log(
-            format!("{root}/agents"),
-            &LineStrips2D::new(boxes)
-                .with_colors(colors)
-                .with_radii([rerun::Radius::new_ui_points(1.0)])
-                .with_draw_order(2.5),
-        )?;
+        record_agents(rec, root, log, s)?;
     }
-
-    // Scalars, one column per metric (see the module docs for units).
-    let flag = |b: bool| f64::from(u8::from(b));
-    let mut series: Vec<(&str, Vec<f64>)> = vec![
-        (
-            "d",
-            steps
-                .iter()
-                .map(|s| (s.sim.pose.x - s.log.x).hypot(s.sim.pose.y - s.log.y))
-                .collect(),
-        ),
-        (
-            "heading_error",
-            steps
-                .iter()
-                .map(|s| wrap_angle(s.sim.pose.yaw - s.log.yaw).abs())
-                .collect(),
-        ),
-        ("speed", steps.iter().map(|s| s.sim.speed).collect()),
-        ("accel", steps.iter().map(|s| s.applied.accel).collect()),
-        ("steer", steps.iter().map(|s| s.applied.steer).collect()),
-        (
-            "collision",
-            steps.iter().map(|s| flag(s.collision)).collect(),
-        ),
-    ];
-    if steps.iter().any(|s| s.offroad.is_some()) {
-        series.push((
-            "offroad",
-            steps
-                .iter()
-                .map(|s| flag(s.offroad == Some(true)))
-                .collect(),
-        ));
-    }
-    for (name, values) in series {
-        rec.send_columns(
-            format!("{root}/metrics/{name}"),
-            [
-                TimeColumn::new_sequence(TIMELINE_STEP, 0..steps.len() as i64),
-                TimeColumn::new_duration_secs(TIMELINE_SIM_TIME, secs.iter().copied()),
-            ],
-            Scalars::new(values).columns_of_unit_batches()?,
-        )?;
-    }
-    Ok(())
+    record_scalars(rec, root, steps, &secs)
 }
 
 #[cfg(test)]

@@ -124,7 +124,12 @@ pub fn render_table(r: &RunReport) -> String {
             let _ = writeln!(
                 out,
                 "  {:<24} {:<22} {:+.3} [{:+.3}, {:+.3}] (n = {})",
-                p.planner, p.metric.name(), p.mean_diff, p.ci95[0], p.ci95[1], p.n
+                p.planner,
+                p.metric.name(),
+                p.mean_diff,
+                p.ci95[0],
+                p.ci95[1],
+                p.n
             );
         }
     }
@@ -144,7 +149,16 @@ pub fn render_checkpoint_metrics(m: &MetricsFile) -> String {
     let _ = writeln!(
         o,
         "{:<20} {:>5} {:>8} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7} {:>8}",
-        "planner", "split", "L1 loss", "L2 loss", "ADE", "FDE", "L2@1s", "L2@2s", "L2@3s", "col@3s%"
+        "planner",
+        "split",
+        "L1 loss",
+        "L2 loss",
+        "ADE",
+        "FDE",
+        "L2@1s",
+        "L2@2s",
+        "L2@3s",
+        "col@3s%"
     );
     let mut row = |name: &str, split: &str, x: &OpenLoopMetrics| {
         let _ = writeln!(

@@ -110,4 +110,3 @@ impl InferenceMlp {
         h
     }
 }
-

@@ -188,12 +188,27 @@ fn check_start(log: &DrivingLog, t0: i64, n_steps: usize, horizon_s: f64) -> Res
     Ok(())
 }
 
-/// The closed loop on a log (see the module docs).
-pub struct LogReplay<'a> {
-    log: &'a DrivingLog,
+/// Time of a log-replay world: `n_steps` steps of 0.1 s from `t0`.
+#[derive(Clone, Copy, Debug)]
+struct StepClock {
     t0: i64,
     n_steps: usize,
     step: usize,
+}
+
+impl StepClock {
+    fn now(&self) -> i64 {
+        self.t0 + self.step as i64 * SIM_DT_US
+    }
+    fn done(&self) -> bool {
+        self.step >= self.n_steps
+    }
+}
+
+/// The closed loop on a log (see the module docs).
+pub struct LogReplay<'a> {
+    log: &'a DrivingLog,
+    clock: StepClock,
     limits: Limits,
     dynamics: Box<dyn Dynamics>,
     history: Vec<(i64, Pose2)>,
@@ -242,9 +257,11 @@ impl<'a> LogReplay<'a> {
         };
         Ok(LogReplay {
             log,
-            t0,
-            n_steps,
-            step: 0,
+            clock: StepClock {
+                t0,
+                n_steps,
+                step: 0,
+            },
             limits: cfg.limits,
             dynamics,
             history,
@@ -258,13 +275,13 @@ impl World for LogReplay<'_> {
         &self.log.name
     }
     fn t0(&self) -> i64 {
-        self.t0
+        self.clock.t0
     }
     fn now(&self) -> i64 {
-        self.t0 + self.step as i64 * SIM_DT_US
+        self.clock.now()
     }
     fn done(&self) -> bool {
-        self.step >= self.n_steps
+        self.clock.done()
     }
     fn ego(&self) -> VehicleState {
         self.dynamics.state()
@@ -307,7 +324,7 @@ impl World for LogReplay<'_> {
             })
         };
         self.history.push((t_next, state.pose));
-        self.step += 1;
+        self.clock.step += 1;
         let limits = self.limits;
         let log_next = timed(probe, Stage::Reference, || {
             log_vehicle_state(log, t_next, &limits)
@@ -343,9 +360,7 @@ impl PoseHistory for ClampedLog<'_> {
 /// The open-loop counterpart (see the module docs).
 pub struct OpenLoopReplay<'a> {
     log: ClampedLog<'a>,
-    t0: i64,
-    n_steps: usize,
-    step: usize,
+    clock: StepClock,
     limits: Limits,
     dynamics: Box<dyn Dynamics>,
     /// The log pose the ego was last reset to.
@@ -367,9 +382,11 @@ impl<'a> OpenLoopReplay<'a> {
         Ok(OpenLoopReplay {
             origin: start.pose,
             log: ClampedLog(log),
-            t0,
-            n_steps,
-            step: 0,
+            clock: StepClock {
+                t0,
+                n_steps,
+                step: 0,
+            },
             limits,
             dynamics,
         })
@@ -389,13 +406,13 @@ impl World for OpenLoopReplay<'_> {
         &self.log.0.name
     }
     fn t0(&self) -> i64 {
-        self.t0
+        self.clock.t0
     }
     fn now(&self) -> i64 {
-        self.t0 + self.step as i64 * SIM_DT_US
+        self.clock.now()
     }
     fn done(&self) -> bool {
-        self.step >= self.n_steps
+        self.clock.done()
     }
     fn ego(&self) -> VehicleState {
         self.dynamics.state()
@@ -438,7 +455,7 @@ impl World for OpenLoopReplay<'_> {
     fn step(&mut self, cmd: Actuation, probe: &mut dyn Probe) -> Result<()> {
         let dynamics = &mut self.dynamics;
         timed(probe, Stage::Dynamics, || dynamics.step(cmd, SIM_DT, &[]));
-        self.step += 1;
+        self.clock.step += 1;
         Ok(())
     }
     fn record(&self) -> StepRecord {

@@ -215,7 +215,14 @@ pub fn rollout(
             world.begin_replan()?;
             let origin = world.plan_origin();
             let obs = timed(probe, Stage::Observe, || {
-                observe(frame, t, origin, world.history(), world.status(), world.command())
+                observe(
+                    frame,
+                    t,
+                    origin,
+                    world.history(),
+                    world.status(),
+                    world.command(),
+                )
             })
             .ok_or_else(|| {
                 anyhow!(
@@ -267,10 +274,7 @@ mod tests {
     #[test]
     fn replan_clock_fires_at_the_start_and_every_period() {
         let mut c = ReplanClock::new(0, 500_000);
-        let fired: Vec<i64> = (0..12)
-            .map(|i| i * 100_000)
-            .filter(|&t| c.due(t))
-            .collect();
+        let fired: Vec<i64> = (0..12).map(|i| i * 100_000).filter(|&t| c.due(t)).collect();
         assert_eq!(fired, vec![0, 500_000, 1_000_000]);
         // 15 Hz frames: the first frame at or after each multiple.
         let mut c = ReplanClock::new(0, 500_000);

@@ -43,7 +43,6 @@ pub fn lerp_pose(a: &Pose2, b: &Pose2, s: f64) -> Pose2 {
     }
 }
 
-
 /// World point → local frame of `origin`: translate by −origin, then rotate by −yaw.
 /// The result has x forward and y to the left of `origin` (metres).
 #[inline]

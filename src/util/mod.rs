@@ -5,5 +5,6 @@
 pub mod geometry;
 pub mod hash;
 pub mod io;
+pub mod progress;
 pub mod python;
 pub mod stats;

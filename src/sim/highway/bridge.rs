@@ -298,24 +298,23 @@ pub fn bench_bridge(
     })
 }
 
-
 /// A frame at `x` on a straight road with one neighbour 10 m ahead in the next lane (tests).
 #[cfg(test)]
 pub(crate) fn test_frame(t_us: i64, x: f64, crashed: bool) -> SimFrame {
-        SimFrame {
-            t_us,
-            pose: Pose2::new(x, 0.0, 0.0),
+    SimFrame {
+        t_us,
+        pose: Pose2::new(x, 0.0, 0.0),
+        speed: 20.0,
+        crashed,
+        on_road: true,
+        lane_offset: 0.0,
+        lane_heading: 0.0,
+        neighbours: vec![Neighbour {
+            id: 3,
+            pose: Pose2::new(x + 10.0, 4.0, 0.0),
             speed: 20.0,
-            crashed,
-            on_road: true,
-            lane_offset: 0.0,
-            lane_heading: 0.0,
-            neighbours: vec![Neighbour {
-                id: 3,
-                pose: Pose2::new(x + 10.0, 4.0, 0.0),
-                speed: 20.0,
-                length: 5.0,
-                width: 2.0,
-            }],
-        }
+            length: 5.0,
+            width: 2.0,
+        }],
     }
+}

@@ -11,7 +11,11 @@ use crate::util::python::PythonEnv;
 
 /// Run the IDM/MOBIL expert for one seed: frames at the simulation rate, up to the end or
 /// the expert's crash.
-pub(crate) fn expert_frames(bridge: &Bridge<'_>, cfg: &HighwayConfig, seed: u64) -> Result<Vec<SimFrame>> {
+pub(crate) fn expert_frames(
+    bridge: &Bridge<'_>,
+    cfg: &HighwayConfig,
+    seed: u64,
+) -> Result<Vec<SimFrame>> {
     bridge.reset(seed)?;
     let mut frames = vec![bridge.use_idm_expert()?];
     for k in 1..=cfg.n_frames() {
@@ -97,12 +101,10 @@ pub fn collect_demos(
     })
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::sim::highway::bridge::test_frame;
-
 
     #[test]
     fn highway_resampling_15hz_to_10hz() {
@@ -142,5 +144,4 @@ mod tests {
             vec![0, 500_000, 1_000_000]
         );
     }
-
 }

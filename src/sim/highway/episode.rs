@@ -12,7 +12,9 @@ use super::{
     highway_controller, normalized_to_action,
 };
 use crate::data::types::{AgentTrack, DrivingLog, Pose2, derive_ego_states, wrap_angle};
-use crate::observation::{Command, DT_WP_US, EgoStatus, N_FUT, N_HIST, PoseHistory, command_towards};
+use crate::observation::{
+    Command, DT_WP_US, EgoStatus, N_FUT, N_HIST, PoseHistory, command_towards,
+};
 use crate::planner::Planner;
 use crate::sim::control::{Controller, ControllerParams};
 use crate::sim::dynamics::{Actuation, DynamicsKind, Limits, VehicleState};
@@ -190,7 +192,9 @@ impl World for HighwayEnv<'_, '_> {
     /// The lateral offset of the expert pose 3 s later (clamped to the expert log's end) in
     /// the ego's current frame.
     fn command(&self) -> Command {
-        let fut = self.expert.pose_clamped(self.now() + N_FUT as i64 * DT_WP_US);
+        let fut = self
+            .expert
+            .pose_clamped(self.now() + N_FUT as i64 * DT_WP_US);
         command_towards(&self.current().pose, &fut)
     }
     fn step(&mut self, cmd: Actuation, _probe: &mut dyn Probe) -> Result<()> {
@@ -351,8 +355,13 @@ pub fn run_episode(
     // highway-env cannot be reset to the expert's state: the counterpart runs in the Rust
     // kinematic simulator on the expert log, with the same constant-velocity past.
     let ol_log = with_synthetic_past(&cl.expert, &cl.frames[0]);
-    let mut ol_world =
-        OpenLoopReplay::new(&ol_log, 0, n_steps, DynamicsKind::Kinematic, Limits::default())?;
+    let mut ol_world = OpenLoopReplay::new(
+        &ol_log,
+        0,
+        n_steps,
+        DynamicsKind::Kinematic,
+        Limits::default(),
+    )?;
     let ol = rollout(
         &mut ol_world,
         planner,
@@ -420,7 +429,6 @@ fn crash_partner(frame: &SimFrame, agents: &[AgentTrack]) -> Vec<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
 
     #[test]
     fn highway_history_differences_and_synthetic_past() {

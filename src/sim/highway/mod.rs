@@ -291,7 +291,6 @@ pub fn episode_name(cfg: &HighwayConfig, seed: u64) -> String {
     format!("highway-{}-seed{}", cfg.env_id, seed)
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -352,7 +351,6 @@ mod tests {
         }
     }
 
-
     #[test]
     fn highway_config_defaults_and_validation() {
         let c: HighwayConfig = toml::from_str("").unwrap();
@@ -379,6 +377,4 @@ mod tests {
         assert!(bad(&|c| c.duration_s = f64::NAN).contains("duration_s"));
         assert!(bad(&|c| c.seeds.clear()).contains("seeds"));
     }
-
-
 }
