@@ -4,7 +4,9 @@
 //!
 //! An observation at time t holds n = 4 past positions at 0.5 s spacing (t − 2.0 … t − 0.5 s)
 //! read from a pose history ([`history`]), the current speed, longitudinal acceleration and
-//! yaw rate ([`EgoStatus`]), and a driving command. Positions are expressed in the current ego
+//! yaw rate ([`EgoStatus`], estimated causally from the same history by [`kinematics`]), and a
+//! driving command. Nothing after t is read, except the command: it comes from the
+//! reference's own future, as the nuScenes planning protocol defines it. Positions are expressed in the current ego
 //! frame (x forward, y to the left), or with [`Frame::Translate`] only translated (the
 //! paper's Eq. 3).
 //!
@@ -14,6 +16,7 @@
 //! frame, whatever frame the positions use.
 
 pub mod history;
+pub mod kinematics;
 pub mod normalize;
 pub mod windows;
 
@@ -22,7 +25,7 @@ use serde::{Deserialize, Serialize};
 use crate::data::types::{DrivingLog, Pose2};
 use crate::util::geometry::{to_local, translate_only};
 
-pub use history::{PoseHistory, SampledHistory, history_at};
+pub use history::{CausalRules, PoseHistory, SampledHistory, causal_pose, history_at};
 pub use normalize::{MIN_STD, Normalizer};
 pub use windows::{
     Actor, MOVING_MIN_DISPLACEMENT, Window, WindowOptions, build_windows, current_times,
@@ -195,8 +198,9 @@ impl Observation {
 }
 
 /// Build the planner's observation at `t_us`: the 4 past positions read from `history`
-/// (world frame) at t − 2.0 … t − 0.5 s, expressed in `frame` around `origin`, with `status`
-/// and `command`. `None` when the history does not cover those times.
+/// (world frame) at t − 2.0 … t − 0.5 s, expressed in `frame` around `origin`, the causal
+/// speed, acceleration and yaw rate of the same history ([`kinematics::estimate`]), and
+/// `command`. `None` when the history does not cover those times.
 ///
 /// This is the only place that turns a history into planner features: training windows, the
 /// closed loop, the open-loop counterpart, highway-env and the benchmark all call it.
@@ -205,12 +209,12 @@ pub fn observe(
     t_us: i64,
     origin: Pose2,
     history: &dyn PoseHistory,
-    status: EgoStatus,
     command: Command,
 ) -> Option<Observation> {
+    let status = kinematics::estimate(history, t_us)?;
     let mut past = [[0.0; 2]; N_HIST];
     for (k, p) in past.iter_mut().enumerate() {
-        *p = history.position_at(t_us - (N_HIST - k) as i64 * DT_WP_US)?;
+        *p = history.position_known_at(t_us - (N_HIST - k) as i64 * DT_WP_US, t_us)?;
     }
     Some(Observation {
         t_us,

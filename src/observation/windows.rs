@@ -7,10 +7,11 @@ use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
 use super::{
-    Command, DT_WP, DT_WP_US, EgoStatus, Frame, N_FUT, N_HIST, Observation, PlannerInput,
-    command_towards, observe,
+    Command, DT_WP, DT_WP_US, Frame, N_FUT, N_HIST, Observation, PlannerInput, command_towards,
+    observe,
 };
-use crate::data::types::{AgentClass, DrivingLog, Pose2, US_PER_S, wrap_angle};
+use super::PoseHistory;
+use crate::data::types::{AgentClass, DrivingLog, US_PER_S};
 
 /// Whose trajectory a window follows.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
@@ -97,20 +98,8 @@ pub fn log_command(log: &DrivingLog, t0_us: i64) -> Option<Command> {
 /// The log's own observation at `t0` (open loop): its history, its state and its command.
 /// `None` when the log does not cover t0 − 2 s … t0 + 3 s.
 pub fn log_observation(log: &DrivingLog, t0_us: i64, frame: Frame) -> Option<Observation> {
-    let state = log.ego_state_at(t0_us)?;
-    let status = EgoStatus {
-        speed: state.speed,
-        accel: state.accel,
-        yaw_rate: state.yaw_rate,
-    };
-    observe(
-        frame,
-        t0_us,
-        state.pose,
-        log,
-        status,
-        log_command(log, t0_us)?,
-    )
+    let origin = log.pose_known_at(t0_us, t0_us)?;
+    observe(frame, t0_us, origin, log, log_command(log, t0_us)?)
 }
 
 /// The ego window at `t0`, or `None` when the log does not cover t0 − 2 s … t0 + 3 s.
@@ -173,21 +162,8 @@ fn agent_windows(log: &DrivingLog, frame: Frame, out: &mut Vec<Window>) {
                 continue;
             }
             let cur = at(0);
-            let (prev, next) = (at(-1), at(1));
-            let dt = (next.t_us - prev.t_us) as f64 / US_PER_S;
-            let dist = |a: &Pose2, b: &Pose2| ((b.x - a.x).powi(2) + (b.y - a.y).powi(2)).sqrt();
-            let speed = dist(&prev.pose, &next.pose) / dt;
-            let v_back = dist(&prev.pose, &cur.pose) / ((cur.t_us - prev.t_us) as f64 / US_PER_S);
-            let v_fwd = dist(&cur.pose, &next.pose) / ((next.t_us - cur.t_us) as f64 / US_PER_S);
-            let accel = (v_fwd - v_back) / (dt / 2.0);
-            let yaw_rate = wrap_angle(next.pose.yaw - prev.pose.yaw) / dt;
-            let status = EgoStatus {
-                speed,
-                accel,
-                yaw_rate,
-            };
             let command = command_towards(&cur.pose, &at(N_FUT as isize).pose);
-            let Some(obs) = observe(frame, cur.t_us, cur.pose, agent, status, command) else {
+            let Some(obs) = observe(frame, cur.t_us, cur.pose, agent, command) else {
                 continue;
             };
             let mut future = [[0.0; 2]; N_FUT];
@@ -248,6 +224,7 @@ pub fn build_windows(logs: &[DrivingLog], opts: &WindowOptions) -> Result<Vec<Wi
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::data::types::Pose2;
 
     fn straight_log(name: &str, seconds: f64) -> DrivingLog {
         let n = (seconds * 10.0) as usize + 1;

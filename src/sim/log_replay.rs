@@ -16,9 +16,7 @@
 use anyhow::{Result, bail};
 
 use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, Pose2, wrap_angle};
-use crate::observation::{
-    Command, DT_WP_US, EgoStatus, N_HIST, PoseHistory, log_command, log_command_clamped,
-};
+use crate::observation::{Command, PoseHistory, log_command, log_command_clamped};
 use crate::planner::Planner;
 use crate::sim::control::{Controller, ControllerParams};
 use crate::sim::dynamics::{
@@ -27,7 +25,8 @@ use crate::sim::dynamics::{
 use crate::sim::rollout::{NoProbe, NoiseConfig, Probe, RolloutOptions, Stage, rollout, timed};
 use crate::sim::trace::{EpisodeTrace, HISTORY_US, SIM_DT, SIM_DT_US, StepRecord};
 use crate::sim::world::World;
-use crate::util::geometry::Obb;
+use crate::observation::kinematics::LOOKBACK_US;
+use crate::util::geometry::{Obb, pose_to_local, pose_to_world};
 
 /// Off-road tolerance: a box corner further than this outside the drivable area (nuPlan).
 pub const OFFROAD_TOLERANCE_M: f64 = 0.3;
@@ -235,11 +234,20 @@ impl<'a> LogReplay<'a> {
             ..log_t0
         });
         let state = dynamics.state();
-        // The history at t0 is the log's own past, at 10 Hz.
-        let mut history: Vec<(i64, Pose2)> = (0..(HISTORY_US / SIM_DT_US))
+        // The history at t0 is the log's own past at 10 Hz, moved with the start: a perturbed
+        // start carries its past along (rotated and shifted with it, stretched by the speed
+        // scale), so the history's kinematics match the perturbed start.
+        let perturbed = cfg.lateral_m != 0.0 || cfg.heading_rad != 0.0 || cfg.speed_scale != 1.0;
+        let mut history: Vec<(i64, Pose2)> = (0..(HISTORY_US + LOOKBACK_US) / SIM_DT_US)
             .map(|k| {
-                let t = t0 - HISTORY_US + k * SIM_DT_US;
-                (t, log.pose_clamped(t))
+                let t = t0 - HISTORY_US - LOOKBACK_US + k * SIM_DT_US;
+                let p = log.pose_clamped(t);
+                if !perturbed {
+                    return (t, p);
+                }
+                let rel = pose_to_local(&log_t0.pose, &p);
+                let scaled = Pose2::new(rel.x * cfg.speed_scale, rel.y * cfg.speed_scale, rel.yaw);
+                (t, pose_to_world(&state.pose, &scaled))
             })
             .collect();
         history.push((t0, state.pose));
@@ -288,14 +296,6 @@ impl World for LogReplay<'_> {
     }
     fn history(&self) -> &dyn PoseHistory {
         &self.history
-    }
-    fn status(&self) -> EgoStatus {
-        let s = self.dynamics.state();
-        EgoStatus {
-            speed: s.speed,
-            accel: s.accel,
-            yaw_rate: s.yaw_rate,
-        }
     }
     fn command(&self) -> Command {
         log_command_clamped(self.log, self.now())
@@ -352,8 +352,10 @@ impl World for LogReplay<'_> {
 struct ClampedLog<'a>(&'a DrivingLog);
 
 impl PoseHistory for ClampedLog<'_> {
-    fn pose_at(&self, t_us: i64) -> Option<Pose2> {
-        Some(self.0.pose_clamped(t_us))
+    fn pose_known_at(&self, t_query: i64, now: i64) -> Option<Pose2> {
+        let (first, last) = self.0.time_span();
+        self.0
+            .pose_known_at(t_query.clamp(first, last), now.clamp(first, last))
     }
 }
 
@@ -363,8 +365,6 @@ pub struct OpenLoopReplay<'a> {
     clock: StepClock,
     limits: Limits,
     dynamics: Box<dyn Dynamics>,
-    /// The log pose the ego was last reset to.
-    origin: Pose2,
 }
 
 impl<'a> OpenLoopReplay<'a> {
@@ -380,7 +380,6 @@ impl<'a> OpenLoopReplay<'a> {
         let start = log_vehicle_state(log, t0, &limits)?;
         dynamics.reset(start);
         Ok(OpenLoopReplay {
-            origin: start.pose,
             log: ClampedLog(log),
             clock: StepClock {
                 t0,
@@ -390,14 +389,6 @@ impl<'a> OpenLoopReplay<'a> {
             limits,
             dynamics,
         })
-    }
-    /// Whether the log itself covers the whole observation at `t` (its 2 s past, its state
-    /// and its 3 s command future).
-    fn log_covers(&self, t: i64) -> bool {
-        let log = self.log.0;
-        log.ego_state_at(t).is_some()
-            && (1..=N_HIST as i64).all(|k| log.ego_pose_at(t - k * DT_WP_US).is_some())
-            && log_command(log, t).is_some()
     }
 }
 
@@ -417,39 +408,21 @@ impl World for OpenLoopReplay<'_> {
     fn ego(&self) -> VehicleState {
         self.dynamics.state()
     }
-    /// The log pose itself (not the dynamics' copy, whose yaw the reset re-wraps).
-    fn plan_origin(&self) -> Pose2 {
-        self.origin
-    }
     fn history(&self) -> &dyn PoseHistory {
         &self.log
-    }
-    /// The log's own state; near the log's end (no 3 s future for the command) the clamped
-    /// vehicle state.
-    fn status(&self) -> EgoStatus {
-        let t = self.now();
-        let log = self.log.0;
-        let s = match log.ego_state_at(t) {
-            Some(s) if self.log_covers(t) => (s.speed, s.accel, s.yaw_rate),
-            _ => {
-                let v = log_vehicle_state(log, t, &self.limits).unwrap_or_default();
-                (v.speed, v.accel, v.yaw_rate)
-            }
-        };
-        EgoStatus {
-            speed: s.0,
-            accel: s.1,
-            yaw_rate: s.2,
-        }
     }
     fn command(&self) -> Command {
         log_command(self.log.0, self.now())
             .unwrap_or_else(|| log_command_clamped(self.log.0, self.now()))
     }
     fn begin_replan(&mut self) -> Result<()> {
-        let s = log_vehicle_state(self.log.0, self.now(), &self.limits)?;
+        // The log's state now, its pose as known now (no later sample).
+        let t = self.now();
+        let mut s = log_vehicle_state(self.log.0, t, &self.limits)?;
+        if let Some(p) = self.log.pose_known_at(t, t) {
+            s.pose = p;
+        }
         self.dynamics.reset(s);
-        self.origin = s.pose;
         Ok(())
     }
     fn step(&mut self, cmd: Actuation, probe: &mut dyn Probe) -> Result<()> {

@@ -192,8 +192,8 @@ struct ActivePlan {
 
 /// Drive `world` with `planner` through `controller` until the world is done.
 ///
-/// Per step: at a replan, the observation is built by [`observe`] from the world's history,
-/// status and command, and the planner's plan (world frame) must be finite — a non-finite
+/// Per step: at a replan, the observation is built by [`observe`] from the world's history
+/// and command, and the planner's plan (world frame) must be finite — a non-finite
 /// plan is an error naming the episode, time and planner, never a silent stop. Then the
 /// controller's command, plus actuation noise, advances the world by one step.
 pub fn rollout(
@@ -213,16 +213,9 @@ pub fn rollout(
         let t = world.now();
         if clock.due(t) {
             world.begin_replan()?;
-            let origin = world.plan_origin();
+            let origin = world.ego().pose;
             let obs = timed(probe, Stage::Observe, || {
-                observe(
-                    frame,
-                    t,
-                    origin,
-                    world.history(),
-                    world.status(),
-                    world.command(),
-                )
+                observe(frame, t, origin, world.history(), world.command())
             })
             .ok_or_else(|| {
                 anyhow!(

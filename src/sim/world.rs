@@ -6,8 +6,7 @@
 
 use anyhow::Result;
 
-use crate::data::types::Pose2;
-use crate::observation::{Command, EgoStatus, PoseHistory};
+use crate::observation::{Command, PoseHistory};
 use crate::sim::dynamics::{Actuation, VehicleState};
 use crate::sim::rollout::Probe;
 use crate::sim::trace::StepRecord;
@@ -23,14 +22,9 @@ pub trait World {
     fn done(&self) -> bool;
     /// The ego state the controller tracks from.
     fn ego(&self) -> VehicleState;
-    /// Where the planner's frame and the plan's start sit at a replan (the ego's pose).
-    fn plan_origin(&self) -> Pose2 {
-        self.ego().pose
-    }
-    /// The ego's pose history up to now (world frame), for the observation.
+    /// The ego's pose history up to now (world frame): the observation's past positions and
+    /// its causal speed, acceleration and yaw rate come from it.
     fn history(&self) -> &dyn PoseHistory;
-    /// Speed, acceleration and yaw rate as the planner is given them now.
-    fn status(&self) -> EgoStatus;
     /// The driving command now (from the reference's future).
     fn command(&self) -> Command;
     /// Called at each replan, before the observation is built (the open-loop world resets

@@ -26,6 +26,10 @@ impl Pose2 {
 
 /// Wrap an angle to (−π, π].
 pub fn wrap_angle(a: f64) -> f64 {
+    // Already in range: unchanged, bit for bit (re-wrapping would round).
+    if a > -std::f64::consts::PI && a <= std::f64::consts::PI {
+        return a;
+    }
     let mut r =
         (a + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
     if r <= -std::f64::consts::PI {

@@ -201,6 +201,123 @@ pub fn paired_diff_ci(
     Ok(bootstrap_mean_ci(&d, n_resamples, seed, level))
 }
 
+/// Cluster (block) bootstrap CI of the mean of `values`, where `clusters[i]` names the cluster
+/// of `values[i]` (e.g. its scene): each resample draws as many clusters as there are, with
+/// replacement, keeps all values of every drawn cluster together, and takes the mean of all
+/// of them. Values in one cluster are not treated as independent, so overlapping episodes
+/// of one scene count as one draw. Returns `(mean, lo, hi)` as [`bootstrap_mean_ci`] does;
+/// NaN bounds for empty input, mismatched lengths, `n_resamples == 0` or `level` outside
+/// (0, 1).
+pub fn cluster_bootstrap_mean_ci<C: Ord>(
+    values: &[f64],
+    clusters: &[C],
+    n_resamples: usize,
+    seed: u64,
+    level: f64,
+) -> (f64, f64, f64) {
+    let m = mean(values);
+    if values.is_empty()
+        || values.len() != clusters.len()
+        || n_resamples == 0
+        || !(level > 0.0 && level < 1.0)
+        || m.is_nan()
+    {
+        return (m, f64::NAN, f64::NAN);
+    }
+    // Per cluster (in sorted cluster order): sum and count.
+    let mut keyed: Vec<(&C, f64)> = clusters.iter().zip(values.iter().copied()).collect();
+    keyed.sort_by(|a, b| a.0.cmp(b.0));
+    let mut sums: Vec<(f64, f64)> = Vec::new();
+    let mut last: Option<&C> = None;
+    for (c, v) in keyed {
+        if last != Some(c) {
+            sums.push((0.0, 0.0));
+            last = Some(c);
+        }
+        let e = sums.last_mut().expect("pushed");
+        e.0 += v;
+        e.1 += 1.0;
+    }
+    let k = sums.len();
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut means = Vec::with_capacity(n_resamples);
+    for _ in 0..n_resamples {
+        let (mut s, mut n) = (0.0, 0.0);
+        for _ in 0..k {
+            let (cs, cn) = sums[rng.random_range(0..k as u64) as usize];
+            s += cs;
+            n += cn;
+        }
+        means.push(s / n);
+    }
+    if means.iter().any(|x| x.is_nan()) {
+        return (m, f64::NAN, f64::NAN);
+    }
+    means.sort_by(f64::total_cmp);
+    let alpha = (1.0 - level) / 2.0;
+    (
+        m,
+        percentile_sorted(&means, 100.0 * alpha),
+        percentile_sorted(&means, 100.0 * (1.0 - alpha)),
+    )
+}
+
+/// Seeds needed before a difference may hold (the project's standard: at least 5).
+pub const MIN_SEEDS_FOR_VERDICT: usize = 5;
+/// Share of seeds that must agree in sign with the mean difference (4 of 5).
+pub const SEED_AGREEMENT: f64 = 0.8;
+
+/// Whether a paired difference holds on the data.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Verdict {
+    /// The interval excludes 0 above it and the seeds agree: the row is higher.
+    HoldsHigher,
+    /// The interval excludes 0 below it and the seeds agree: the row is lower.
+    HoldsLower,
+    /// Anything else.
+    NotDistinguishable,
+}
+
+impl Verdict {
+    /// A difference holds only if its 95% interval excludes 0, there are at least
+    /// [`MIN_SEEDS_FOR_VERDICT`] seeds, and at least [`SEED_AGREEMENT`] of the per-seed mean
+    /// differences have the sign of the interval. A difference with no seed variation (every
+    /// row deterministic, `per_seed` empty) needs only the interval.
+    pub fn judge(ci: [f64; 2], per_seed: &[f64]) -> Verdict {
+        let side = if ci[0] > 0.0 {
+            1.0
+        } else if ci[1] < 0.0 {
+            -1.0
+        } else {
+            return Verdict::NotDistinguishable;
+        };
+        if !per_seed.is_empty() {
+            let agree = per_seed.iter().filter(|d| **d * side > 0.0).count();
+            let needed = (SEED_AGREEMENT * per_seed.len() as f64).ceil() as usize;
+            if per_seed.len() < MIN_SEEDS_FOR_VERDICT || agree < needed {
+                return Verdict::NotDistinguishable;
+            }
+        }
+        if side > 0.0 {
+            Verdict::HoldsHigher
+        } else {
+            Verdict::HoldsLower
+        }
+    }
+    /// Words for tables.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Verdict::HoldsHigher => "holds: higher",
+            Verdict::HoldsLower => "holds: lower",
+            Verdict::NotDistinguishable => "not distinguishable on this data",
+        }
+    }
+    pub fn holds(self) -> bool {
+        self != Verdict::NotDistinguishable
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -327,5 +444,45 @@ mod tests {
             paired_diff_ci(&a, &a, 100, 0, 0.95).unwrap(),
             (0.0, 0.0, 0.0)
         );
+    }
+
+    #[test]
+    fn cluster_bootstrap_widens_with_clustered_values_and_is_zero_on_identical_rows() {
+        // Two clusters of 50 identical values each: the pooled i.i.d. bootstrap sees 100
+        // independent values, the cluster bootstrap only two draws.
+        let mut values = vec![1.0; 50];
+        values.extend(vec![3.0; 50]);
+        let clusters: Vec<usize> = (0..100).map(|i| i / 50).collect();
+        let (m, lo, hi) = cluster_bootstrap_mean_ci(&values, &clusters, 2000, 7, 0.95);
+        let (m2, lo2, hi2) = bootstrap_mean_ci(&values, 2000, 7, 0.95);
+        assert_eq!(m, m2);
+        assert!(hi - lo > 3.0 * (hi2 - lo2), "cluster [{lo}, {hi}] vs iid [{lo2}, {hi2}]");
+        // With two clusters the resampled mean is 1, 2 or 3.
+        assert!(lo <= 1.0 + 1e-12 && hi >= 3.0 - 1e-12, "[{lo}, {hi}]");
+        // Identical rows: every paired difference is 0, and so is the interval.
+        let zeros = vec![0.0; 40];
+        let c: Vec<&str> = (0..40).map(|i| if i < 20 { "a" } else { "b" }).collect();
+        assert_eq!(cluster_bootstrap_mean_ci(&zeros, &c, 500, 1, 0.95), (0.0, 0.0, 0.0));
+        // Deterministic for a seed; degenerate input gives NaN bounds.
+        assert_eq!(
+            cluster_bootstrap_mean_ci(&values, &clusters, 500, 3, 0.95),
+            cluster_bootstrap_mean_ci(&values, &clusters, 500, 3, 0.95)
+        );
+        assert!(cluster_bootstrap_mean_ci(&values, &clusters[..3], 10, 0, 0.95).1.is_nan());
+        assert!(cluster_bootstrap_mean_ci::<usize>(&[], &[], 10, 0, 0.95).1.is_nan());
+    }
+
+    #[test]
+    fn verdict_needs_the_interval_and_the_seeds() {
+        let up = [0.2, 0.9];
+        assert_eq!(Verdict::judge(up, &[0.3, 0.5, 0.6, 0.4, 0.1]), Verdict::HoldsHigher);
+        assert_eq!(Verdict::judge(up, &[0.3, 0.5, 0.6, 0.4, -0.1]), Verdict::HoldsHigher);
+        assert_eq!(Verdict::judge(up, &[0.3, 0.5, 0.6, -0.4, -0.1]), Verdict::NotDistinguishable);
+        assert_eq!(Verdict::judge([-0.9, -0.1], &[-1.0; 5]), Verdict::HoldsLower);
+        assert_eq!(Verdict::judge([-0.1, 0.4], &[1.0; 5]), Verdict::NotDistinguishable);
+        // Too few seeds never hold; no seed variation at all needs only the interval.
+        assert_eq!(Verdict::judge(up, &[0.5; 3]), Verdict::NotDistinguishable);
+        assert_eq!(Verdict::judge(up, &[]), Verdict::HoldsHigher);
+        assert_eq!(Verdict::judge([f64::NAN, f64::NAN], &[1.0; 5]), Verdict::NotDistinguishable);
     }
 }

@@ -12,9 +12,8 @@ use super::{
     highway_controller, normalized_to_action,
 };
 use crate::data::types::{AgentTrack, DrivingLog, Pose2, derive_ego_states, wrap_angle};
-use crate::observation::{
-    Command, DT_WP_US, EgoStatus, N_FUT, N_HIST, PoseHistory, command_towards,
-};
+use crate::observation::kinematics::{LOOKBACK_US, estimate};
+use crate::observation::{Command, DT_WP_US, N_FUT, N_HIST, PoseHistory, command_towards};
 use crate::planner::Planner;
 use crate::sim::control::{Controller, ControllerParams};
 use crate::sim::dynamics::{Actuation, DynamicsKind, Limits, VehicleState};
@@ -44,9 +43,10 @@ pub struct HighwayEpisode {
 }
 
 /// Past positions by constant-velocity extrapolation backwards from the initial frame, at
-/// times `t < 0` (`dt_us` spacing, covering the planner's 2 s history plus one sample).
+/// times `t < 0` (`dt_us` spacing, covering the planner's 2 s history, the kinematics'
+/// look-back, and one sample).
 fn synthetic_past(first: &SimFrame, dt_us: i64) -> Vec<(i64, Pose2)> {
-    let n = (N_HIST as i64 * DT_WP_US) / dt_us + 2;
+    let n = (N_HIST as i64 * DT_WP_US + LOOKBACK_US) / dt_us + 2;
     let (s, c) = first.pose.yaw.sin_cos();
     (1..=n)
         .rev()
@@ -59,27 +59,6 @@ fn synthetic_past(first: &SimFrame, dt_us: i64) -> Vec<(i64, Pose2)> {
             )
         })
         .collect()
-}
-
-/// Signed speed over a history interval (positive along the later heading).
-fn interval_speed(a: &(i64, Pose2), b: &(i64, Pose2)) -> f64 {
-    let dt = (b.0 - a.0) as f64 * 1e-6;
-    let (dx, dy) = (b.1.x - a.1.x, b.1.y - a.1.y);
-    let d = dx.hypot(dy);
-    let along = dx * b.1.yaw.cos() + dy * b.1.yaw.sin();
-    if along >= 0.0 { d / dt } else { -d / dt }
-}
-
-/// Speed, acceleration and yaw rate at the end of `history` by backward finite differences
-/// over its last frames (at least three samples: the synthetic past guarantees them).
-fn backward_differences(history: &[(i64, Pose2)]) -> (f64, f64, f64) {
-    let n = history.len();
-    let (a, b, c) = (&history[n - 3], &history[n - 2], &history[n - 1]);
-    let v_prev = interval_speed(a, b);
-    let v = interval_speed(b, c);
-    let dt = (c.0 - b.0) as f64 * 1e-6;
-    let dt_mid = (c.0 - a.0) as f64 * 0.5e-6;
-    (v, (v - v_prev) / dt_mid, wrap_angle(c.1.yaw - b.1.yaw) / dt)
 }
 
 /// `log` with the constant-velocity past of its first state prepended (10 Hz, t < 0), so the
@@ -168,7 +147,8 @@ impl World for HighwayEnv<'_, '_> {
         self.frames.len() > self.cfg.n_frames() || self.crash_end.is_some_and(|e| self.now() >= e)
     }
     fn ego(&self) -> VehicleState {
-        let (_, accel, yaw_rate) = backward_differences(&self.history);
+        let k = estimate(&self.history, self.now()).unwrap_or_default();
+        let (accel, yaw_rate) = (k.accel, k.yaw_rate);
         let cur = self.current();
         VehicleState {
             pose: cur.pose,
@@ -180,14 +160,6 @@ impl World for HighwayEnv<'_, '_> {
     }
     fn history(&self) -> &dyn PoseHistory {
         &self.history
-    }
-    fn status(&self) -> EgoStatus {
-        let (speed, accel, yaw_rate) = backward_differences(&self.history);
-        EgoStatus {
-            speed,
-            accel,
-            yaw_rate,
-        }
     }
     /// The lateral offset of the expert pose 3 s later (clamped to the expert log's end) in
     /// the ego's current frame.
@@ -434,12 +406,12 @@ mod tests {
     fn highway_history_differences_and_synthetic_past() {
         let f0 = crate::sim::highway::bridge::test_frame(0, 100.0, false);
         let mut h = synthetic_past(&f0, SIM_DT_US);
-        assert!(h.first().unwrap().0 <= -(N_HIST as i64) * DT_WP_US);
+        assert!(h.first().unwrap().0 <= -(N_HIST as i64) * DT_WP_US - LOOKBACK_US);
         h.push((0, f0.pose));
-        let (v, a, w) = backward_differences(&h);
+        let k = estimate(&h, 0).unwrap();
         assert!(
-            (v - 20.0).abs() < 1e-9 && a.abs() < 1e-6 && w.abs() < 1e-12,
-            "{v} {a} {w}"
+            (k.speed - 20.0).abs() < 1e-9 && k.accel.abs() < 1e-6 && k.yaw_rate.abs() < 1e-12,
+            "{k:?}"
         );
         assert_eq!(crate::observation::history_at(&h, -2_000_000), [60.0, 0.0]);
         assert_eq!(crate::observation::history_at(&h, -50_000), [99.0, 0.0]);
