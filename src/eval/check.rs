@@ -24,7 +24,7 @@
 //! numbers, so an unchanged tree checks with every change exactly 0.
 
 use anyhow::{Context, Result, anyhow, bail};
-use serde::{Deserialize, Deserializer, Serialize};
+use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -37,7 +37,7 @@ use crate::output::report::{PlannerResult, RunReport};
 use crate::util::io::write_atomic;
 
 /// Format tag of baseline files.
-pub const BASELINE_FORMAT: &str = "sim-eval-baseline-v1";
+pub const BASELINE_FORMAT: &str = "sim-eval-baseline-v2";
 /// Format tag of [`render_json`]'s output.
 pub const CHECK_FORMAT: &str = "sim-eval-check-v1";
 /// Default folder of the baseline files, relative to the working directory.
@@ -46,12 +46,13 @@ pub const BASELINE_DIR: &str = "baselines";
 pub const MIN_REL_TOLERANCE: f64 = 1e-9;
 
 /// The metrics checked, in the order rows are reported.
-pub const CHECKED: [Metric; 5] = [
+pub const CHECKED: [Metric; 6] = [
     Metric::DMean,
     Metric::DFinal,
     Metric::TimeToDivergence,
     Metric::CollisionRate,
     Metric::OffroadRate,
+    Metric::StallRate,
 ];
 /// Pseudo-metric of the episode count row.
 pub const EPISODES_ROW: &str = "episodes";
@@ -155,51 +156,33 @@ pub struct Baseline {
     pub planners: BTreeMap<String, PlannerBaseline>,
 }
 
-/// Recorded values of one planner row (means over episodes).
+/// Recorded values of one planner row (means over its episodes and seeds).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlannerBaseline {
-    #[serde(deserialize_with = "nan_from_null")]
-    pub d_mean: f64,
-    #[serde(deserialize_with = "nan_from_null")]
-    pub d_final: f64,
-    #[serde(deserialize_with = "nan_from_null")]
-    pub time_to_divergence_s: f64,
-    #[serde(deserialize_with = "nan_from_null")]
-    pub collision_rate: f64,
-    /// Absent when the scenario has no map (no off-road check).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub offroad_rate: Option<f64>,
     pub episodes: usize,
-}
-
-fn nan_from_null<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
-    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    /// Every checked metric the row has (off-road is absent without a map); `null` is NaN.
+    pub metrics: BTreeMap<Metric, Option<f64>>,
 }
 
 impl PlannerBaseline {
     /// The recorded values of a row's aggregate.
     pub fn from_aggregate(a: &Aggregate) -> Self {
+        let metrics = CHECKED
+            .iter()
+            .filter_map(|&m| {
+                m.of_aggregate(a)
+                    .map(|v| (m, if v.is_nan() { None } else { Some(v) }))
+            })
+            .collect();
         PlannerBaseline {
-            d_mean: a.d_mean.mean,
-            d_final: a.d_final.mean,
-            time_to_divergence_s: a.time_to_divergence_s.mean,
-            collision_rate: a.collision_rate,
-            offroad_rate: a.offroad_rate,
             episodes: a.episodes,
+            metrics,
         }
     }
-    /// Value of a checked metric; `None` when not recorded (off-road without maps) or not
-    /// one that baselines record.
+    /// Value of a checked metric; `None` when not recorded (off-road without maps).
     pub fn get(&self, metric: Metric) -> Option<f64> {
-        match metric {
-            Metric::DMean => Some(self.d_mean),
-            Metric::DFinal => Some(self.d_final),
-            Metric::TimeToDivergence => Some(self.time_to_divergence_s),
-            Metric::CollisionRate => Some(self.collision_rate),
-            Metric::OffroadRate => self.offroad_rate,
-            Metric::GapFinal => None,
-        }
+        self.metrics.get(&metric).map(|v| v.unwrap_or(f64::NAN))
     }
 }
 
@@ -1079,12 +1062,16 @@ mod tests {
         planners.insert(
             "relative".to_string(),
             PlannerBaseline {
-                d_mean: 0.1 + 0.2,
-                d_final: 1.0 / 3.0,
-                time_to_divergence_s: 3.9,
-                collision_rate: 0.0,
-                offroad_rate: None,
                 episodes: 12,
+                metrics: [
+                    (Metric::DMean, Some(0.1 + 0.2)),
+                    (Metric::DFinal, Some(1.0 / 3.0)),
+                    (Metric::TimeToDivergence, Some(3.9)),
+                    (Metric::CollisionRate, Some(0.0)),
+                    (Metric::StallRate, None),
+                ]
+                .into_iter()
+                .collect(),
             },
         );
         Baseline {
@@ -1108,7 +1095,7 @@ mod tests {
         let back = read_baseline(&p, "x").unwrap();
         assert_eq!(back, b);
         assert_eq!(
-            back.planners["relative"].d_mean.to_bits(),
+            back.planners["relative"].get(Metric::DMean).unwrap().to_bits(),
             (0.1f64 + 0.2).to_bits()
         );
     }

@@ -1,35 +1,81 @@
-//! The planner rows of a scenario: a checkpoint, inline training specs (one per encoding,
-//! trained once and cached under a hash of spec and data), one planner per
-//! cross-validation fold, or the log expert.
+//! The planner rows of a scenario. A row is one way of driving every episode:
+//!
+//! - a learned planner per training seed — from a checkpoint, or from the inline training
+//!   spec (one row per encoding), trained once and cached under a hash of spec and data; with
+//!   cross-validation, one planner per seed and fold, each driving only the scenes it never
+//!   saw;
+//! - the two baselines, constant velocity and linear regression, fitted on the same training
+//!   scenes (per fold) as the learned rows;
+//! - or the log expert.
+//!
+//! Training runs on the context's worker threads; every planner is seeded and trained alone,
+//! so the thread count cannot change one.
 
 use anyhow::{Context, Result, bail};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::RunContext;
 use super::compare::scene_folds;
 use super::scenario::{HIGHWAY_ENV, LoadedScenario};
-use super::sources::{SCENARIONET_VERSION, training_logs};
+use super::sources::{SCENARIONET_VERSION, load_logs, training_logs};
 use crate::data::types::DrivingLog;
-use crate::learn::train::{DataSpec, TrainSpec, load_planner, train, write_checkpoint_files};
-use crate::planner::LearnedPlanner;
+use crate::learn::train::{
+    DataSpec, TrainSpec, load_planner, train, training_windows, write_checkpoint_files,
+};
+use crate::output::report::RowKind;
 use crate::planner::encoding::Encoding;
+use crate::planner::{ConstantVelocity, LinearRegression, Planner};
 use crate::util::hash::hex;
 
-/// The drivers of one row of the report: one planner, or one per CV fold.
-pub struct PlannerGroup {
-    pub name: String,
-    pub encoding: Option<Encoding>,
-    /// How the planner was obtained, for the report.
-    pub origin: String,
-    /// scene name → planner driving it (`None`: the expert).
-    pub by_scene: BTreeMap<String, Option<LearnedPlanner>>,
+/// A planner shared by the episode workers.
+pub type SharedPlanner = Arc<dyn Planner + Send + Sync>;
+
+/// What drives the episodes of one scene.
+#[derive(Clone)]
+pub enum Driver {
+    Planner(SharedPlanner),
+    /// The log's own future (built per log when the episode runs).
+    LogExpert,
 }
+
+/// The drivers of one row for one training seed (`None` for baselines and the expert).
+#[derive(Clone)]
+pub struct SeedDrivers {
+    pub seed: Option<u64>,
+    /// Scene name → driver.
+    pub by_scene: BTreeMap<String, Driver>,
+}
+
+/// One row of the report.
+pub struct PlannerRow {
+    pub name: String,
+    pub kind: RowKind,
+    pub encoding: Option<Encoding>,
+    /// How the planners were obtained, for the report.
+    pub origin: String,
+    pub seeds: Vec<SeedDrivers>,
+}
+
+impl PlannerRow {
+    /// The training seeds of the row (empty for baselines and the expert).
+    pub fn seed_list(&self) -> Vec<u64> {
+        self.seeds.iter().filter_map(|s| s.seed).collect()
+    }
+}
+
+/// Version of the training code in the planner cache key: bump it whenever training or
+/// its inputs change, so that old cache entries are never taken for new ones.
+pub const TRAINING_CODE_VERSION: &str = "training-v2 (causal kinematics)";
 
 /// Content hash of a training spec plus the data it trains on.
 pub fn training_key(spec: &TrainSpec, version: &str, logs: &[DrivingLog]) -> String {
     let mut h = Sha256::new();
-    h.update(b"sim-eval planner cache v1\n");
+    h.update(b"sim-eval planner cache v2\n");
+    h.update(TRAINING_CODE_VERSION.as_bytes());
     h.update(env!("CARGO_PKG_VERSION").as_bytes());
     h.update(serde_json::to_vec(spec).expect("spec serialises"));
     h.update(version.as_bytes());
@@ -62,24 +108,30 @@ pub fn cached_planner(
     spec: &TrainSpec,
     version: &str,
     logs: &[DrivingLog],
-) -> Result<LearnedPlanner> {
+) -> Result<crate::planner::LearnedPlanner> {
     let key = training_key(spec, version, logs);
     let dir = ctx.cache_dir.join(&key[..16]);
     if dir.join("config.json").is_file() && dir.join("model.safetensors").is_file() {
-        if let Ok((_, p)) = load_planner(&dir) {
-            eprintln!(
-                "planner {} {} seed {}: from the cache ({})",
-                spec.encoding,
-                spec.loss,
-                spec.seed,
+        match load_planner(&dir) {
+            Ok((cfg, p)) if cfg.train == *spec && cfg.data.version == version => {
+                let names: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
+                if cfg.data.train_scenes == names {
+                    return Ok(p);
+                }
+                eprintln!(
+                    "warning: cache entry {} was trained on other scenes; retraining",
+                    dir.display()
+                );
+            }
+            Ok(_) => eprintln!(
+                "warning: cache entry {} holds another training spec; retraining",
                 dir.display()
-            );
-            return Ok(p);
+            ),
+            Err(e) => eprintln!(
+                "warning: cached planner {} is unreadable ({e:#}); retraining",
+                dir.display()
+            ),
         }
-        eprintln!(
-            "warning: cached planner {} is unreadable; retraining",
-            dir.display()
-        );
     }
     let data = DataSpec {
         version: version.to_string(),
@@ -92,118 +144,80 @@ pub fn cached_planner(
     Ok(trained.planner)
 }
 
-/// Build every planner row of a scenario. `logs` are the logs it drives (used by
-/// cross-validation), `version` their data version.
-pub fn build_planners(
-    ctx: &RunContext,
-    sc: &LoadedScenario,
-    logs: &[DrivingLog],
-    version: &str,
-) -> Result<Vec<PlannerGroup>> {
-    let scenes: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
-    build_planner_rows(ctx, sc, &scenes, logs, version)
+/// One training job: a spec on some training logs.
+struct Job<'a> {
+    spec: TrainSpec,
+    version: &'a str,
+    logs: &'a [DrivingLog],
 }
 
-/// [`build_planners`] for episodes named `scenes` (highway-env seeds have no logs).
-pub(crate) fn build_planner_rows(
+/// Train (or fetch) every job on the context's threads; results in job order.
+fn train_all(ctx: &RunContext, jobs: &[Job<'_>]) -> Result<Vec<SharedPlanner>> {
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<SharedPlanner>>>> =
+        Mutex::new((0..jobs.len()).map(|_| None).collect());
+    let bar = crate::util::progress::bar(jobs.len() as u64, "train", "planners", ctx.progress);
+    std::thread::scope(|scope| {
+        for _ in 0..ctx.threads.max(1).min(jobs.len().max(1)) {
+            scope.spawn(|| {
+                loop {
+                    let j = next.fetch_add(1, Ordering::SeqCst);
+                    if j >= jobs.len() {
+                        break;
+                    }
+                    let job = &jobs[j];
+                    let r = cached_planner(ctx, &job.spec, job.version, job.logs)
+                        .map(|p| Arc::new(p) as SharedPlanner);
+                    results.lock().expect("no worker panics holding the lock")[j] = Some(r);
+                    bar.inc(1);
+                }
+            });
+        }
+    });
+    bar.finish_and_clear();
+    results
+        .into_inner()
+        .expect("workers finished")
+        .into_iter()
+        .map(|r| r.expect("every job ran"))
+        .collect()
+}
+
+/// The constant-velocity and linear-regression drivers of `spec` fitted on `logs`.
+fn baseline_drivers(spec: &TrainSpec, logs: &[DrivingLog]) -> Result<(SharedPlanner, SharedPlanner)> {
+    let (windows, norm) = training_windows(spec, logs)?;
+    Ok((
+        Arc::new(ConstantVelocity { frame: spec.frame }),
+        Arc::new(LinearRegression::fit(&windows, &norm)?),
+    ))
+}
+
+/// Where the learned rows train: one set of training logs for all scenes, or one per fold.
+struct Folds<'a> {
+    /// (training logs, the scenes they drive)
+    parts: Vec<(Vec<DrivingLog>, Vec<String>)>,
+    version: String,
+    describe: String,
+    transfer: Option<&'a str>,
+}
+
+fn folds<'a>(
     ctx: &RunContext,
     sc: &LoadedScenario,
     scenes: &[String],
     logs: &[DrivingLog],
-    version: &str,
-) -> Result<Vec<PlannerGroup>> {
-    let s = &sc.scenario;
-    let p = &s.planner;
-    let everywhere = |planner: Option<LearnedPlanner>| -> BTreeMap<String, Option<LearnedPlanner>> {
-        scenes
-            .iter()
-            .map(|n| (n.clone(), planner.clone()))
-            .collect()
-    };
-    if p.expert {
-        return Ok(vec![PlannerGroup {
-            name: "expert-log".into(),
-            encoding: None,
-            origin: "the log itself replayed through the controller and dynamics".into(),
-            by_scene: everywhere(None),
-        }]);
-    }
-    if let Some(ck) = &p.checkpoint {
-        let (cfg, planner) = load_planner(ck)?;
-        let transfer = cfg.data.version != version;
-        if transfer && version != HIGHWAY_ENV && version != SCENARIONET_VERSION {
-            bail!(
-                "checkpoint {} was trained on {} but scenario {} uses {}",
-                ck.display(),
-                cfg.data.version,
-                sc.name,
-                version
-            );
-        }
-        let seen = scenes
-            .iter()
-            .filter(|n| cfg.data.train_scenes.contains(n))
-            .count();
-        let origin = format!(
-            "checkpoint {} ({} {} seed {}; trained on {} {} scenes{}{})",
-            ck.display(),
-            cfg.train.encoding,
-            cfg.train.loss,
-            cfg.train.seed,
-            cfg.data.train_scenes.len(),
-            cfg.data.version,
-            if seen == 0 {
-                String::new()
-            } else {
-                format!(", {seen} of the driven scenes among them")
-            },
-            if transfer {
-                format!("; a transfer test to {version}")
-            } else {
-                String::new()
-            }
-        );
-        return Ok(vec![PlannerGroup {
-            name: cfg.train.encoding.to_string(),
-            encoding: Some(cfg.train.encoding),
-            origin,
-            by_scene: everywhere(Some(planner)),
-        }]);
-    }
-    let base = p
-        .train
-        .clone()
-        .context("planner needs `checkpoint`, `train` or `expert`")?;
-    let encodings = p.encodings.clone().unwrap_or_else(|| vec![base.encoding]);
-    let mut groups = Vec::new();
+    version: &'a str,
+) -> Result<Folds<'a>> {
+    let p = &sc.scenario.planner;
     if p.cv_folds == 0 {
         let (train_version, what, train_logs) = training_logs(ctx, sc)?;
-        for e in encodings {
-            let spec = TrainSpec {
-                encoding: e,
-                ..base.clone()
-            };
-            let planner = cached_planner(ctx, &spec, &train_version, &train_logs)?;
-            let transfer = train_version != version;
-            groups.push(PlannerGroup {
-                name: e.to_string(),
-                encoding: Some(e),
-                origin: format!(
-                    "inline spec ({} {} seed {}, {} epochs) trained on {what}{}",
-                    e,
-                    spec.loss,
-                    spec.seed,
-                    spec.epochs,
-                    if transfer {
-                        format!("; a transfer test to {version}")
-                    } else {
-                        String::new()
-                    }
-                ),
-                by_scene: everywhere(Some(planner)),
-            });
-        }
-        return Ok(groups);
+        let transfer = (train_version != version).then_some(version);
+        return Ok(Folds {
+            parts: vec![(train_logs, scenes.to_vec())],
+            version: train_version,
+            describe: format!("trained on {what}"),
+            transfer,
+        });
     }
     if scenes.len() < p.cv_folds {
         bail!(
@@ -220,36 +234,237 @@ pub(crate) fn build_planner_rows(
         );
     }
     let folds = scene_folds(scenes, p.cv_folds);
-    for e in encodings {
-        let spec = TrainSpec {
-            encoding: e,
-            ..base.clone()
-        };
-        let mut by_scene = BTreeMap::new();
-        for fold in &folds {
-            let train_logs: Vec<DrivingLog> = logs
+    let parts = folds
+        .iter()
+        .map(|fold| {
+            let train: Vec<DrivingLog> = logs
                 .iter()
                 .filter(|l| !fold.contains(&l.name))
                 .cloned()
                 .collect();
-            let planner = cached_planner(ctx, &spec, version, &train_logs)?;
-            for n in fold {
-                by_scene.insert(n.clone(), Some(planner.clone()));
+            (train, fold.clone())
+        })
+        .collect();
+    Ok(Folds {
+        parts,
+        version: version.to_string(),
+        describe: format!(
+            "{}-fold cross-validation by scene: each scene driven by a planner that never saw it",
+            folds.len()
+        ),
+        transfer: None,
+    })
+}
+
+/// The learned rows (one per encoding, each with every seed) and the baseline rows of an
+/// inline spec.
+fn inline_rows(
+    ctx: &RunContext,
+    sc: &LoadedScenario,
+    scenes: &[String],
+    logs: &[DrivingLog],
+    version: &str,
+) -> Result<Vec<PlannerRow>> {
+    let p = &sc.scenario.planner;
+    let base = p
+        .train
+        .clone()
+        .context("planner needs `checkpoint`, `train` or `expert`")?;
+    let encodings = p.encodings.clone().unwrap_or_else(|| vec![base.encoding]);
+    let seeds = p.seeds.clone().unwrap_or_else(|| vec![base.seed]);
+    let f = folds(ctx, sc, scenes, logs, version)?;
+    let mut jobs = Vec::new();
+    for &e in &encodings {
+        for &seed in &seeds {
+            for (train_logs, _) in &f.parts {
+                jobs.push(Job {
+                    spec: TrainSpec {
+                        encoding: e,
+                        seed,
+                        ..base.clone()
+                    },
+                    version: &f.version,
+                    logs: train_logs,
+                });
             }
         }
-        groups.push(PlannerGroup {
+    }
+    let trained = train_all(ctx, &jobs)?;
+    let transfer = f
+        .transfer
+        .map_or(String::new(), |v| format!("; a transfer test to {v}"));
+    let mut rows = Vec::new();
+    let mut k = 0;
+    for &e in &encodings {
+        let mut per_seed = Vec::new();
+        for &seed in &seeds {
+            let mut by_scene = BTreeMap::new();
+            for (_, driven) in &f.parts {
+                for n in driven {
+                    by_scene.insert(n.clone(), Driver::Planner(trained[k].clone()));
+                }
+                k += 1;
+            }
+            per_seed.push(SeedDrivers {
+                seed: Some(seed),
+                by_scene,
+            });
+        }
+        rows.push(PlannerRow {
             name: e.to_string(),
+            kind: RowKind::Learned,
             encoding: Some(e),
             origin: format!(
-                "{}-fold cross-validation by scene: each scene driven by a planner that never saw it ({} {} seed {}, {} epochs)",
-                folds.len(),
-                e,
-                spec.loss,
-                spec.seed,
-                spec.epochs
+                "inline spec ({e} {} {} epochs, seeds {seeds:?}) {}{transfer}",
+                base.loss, base.epochs, f.describe
             ),
-            by_scene,
+            seeds: per_seed,
         });
     }
-    Ok(groups)
+    if p.baselines {
+        rows.extend(baseline_rows(&base, &f.parts, &f.describe)?);
+    }
+    Ok(rows)
+}
+
+/// Constant velocity and linear regression, fitted per part (fold) on its training logs.
+fn baseline_rows(
+    spec: &TrainSpec,
+    parts: &[(Vec<DrivingLog>, Vec<String>)],
+    describe: &str,
+) -> Result<Vec<PlannerRow>> {
+    let mut cv = BTreeMap::new();
+    let mut lr = BTreeMap::new();
+    for (train_logs, driven) in parts {
+        let (c, l) = baseline_drivers(spec, train_logs)?;
+        for n in driven {
+            cv.insert(n.clone(), Driver::Planner(c.clone()));
+            lr.insert(n.clone(), Driver::Planner(l.clone()));
+        }
+    }
+    let row = |name: &str, origin: String, by_scene| PlannerRow {
+        name: name.into(),
+        kind: RowKind::Baseline,
+        encoding: None,
+        origin,
+        seeds: vec![SeedDrivers {
+            seed: None,
+            by_scene,
+        }],
+    };
+    Ok(vec![
+        row(
+            "constant-velocity",
+            "constant velocity along the current heading at the current speed".into(),
+            cv,
+        ),
+        row(
+            "linear-regression",
+            format!("least squares on the same features ({describe})"),
+            lr,
+        ),
+    ])
+}
+
+/// The row of a checkpoint, with the baselines fitted on its own training scenes when they
+/// are nuScenes scenes under the data root.
+fn checkpoint_rows(
+    ctx: &RunContext,
+    sc: &LoadedScenario,
+    scenes: &[String],
+    version: &str,
+) -> Result<Vec<PlannerRow>> {
+    let ck = sc
+        .scenario
+        .planner
+        .checkpoint
+        .as_ref()
+        .expect("checked by the caller");
+    let (cfg, planner) = load_planner(ck)?;
+    let transfer = cfg.data.version != version;
+    if transfer && version != HIGHWAY_ENV && version != SCENARIONET_VERSION {
+        bail!(
+            "checkpoint {} was trained on {} but scenario {} uses {}",
+            ck.display(),
+            cfg.data.version,
+            sc.name,
+            version
+        );
+    }
+    let seen = scenes
+        .iter()
+        .filter(|n| cfg.data.train_scenes.contains(n))
+        .count();
+    let origin = format!(
+        "checkpoint {} ({} {} seed {}; trained on {} {} scenes{}{})",
+        ck.display(),
+        cfg.train.encoding,
+        cfg.train.loss,
+        cfg.train.seed,
+        cfg.data.train_scenes.len(),
+        cfg.data.version,
+        if seen == 0 {
+            String::new()
+        } else {
+            format!(", {seen} of the driven scenes among them")
+        },
+        if transfer {
+            format!("; a transfer test to {version}")
+        } else {
+            String::new()
+        }
+    );
+    let driver = Driver::Planner(Arc::new(planner));
+    let mut rows = vec![PlannerRow {
+        name: cfg.train.encoding.to_string(),
+        kind: RowKind::Learned,
+        encoding: Some(cfg.train.encoding),
+        origin,
+        seeds: vec![SeedDrivers {
+            seed: Some(cfg.train.seed),
+            by_scene: scenes.iter().map(|n| (n.clone(), driver.clone())).collect(),
+        }],
+    }];
+    if sc.scenario.planner.baselines && cfg.data.version != HIGHWAY_ENV {
+        let train_logs = load_logs(ctx, &cfg.data.version, &cfg.data.train_scenes, false)?;
+        let parts = vec![(train_logs, scenes.to_vec())];
+        rows.extend(baseline_rows(
+            &cfg.train,
+            &parts,
+            &format!("fitted on the checkpoint's {} training scenes", cfg.data.train_scenes.len()),
+        )?);
+    }
+    Ok(rows)
+}
+
+/// Every planner row of a scenario whose episodes come from the scenes `scenes`; `logs` are
+/// the logs it drives (used by cross-validation; empty for highway-env), `version` their
+/// data version.
+pub fn build_planners(
+    ctx: &RunContext,
+    sc: &LoadedScenario,
+    scenes: &[String],
+    logs: &[DrivingLog],
+    version: &str,
+) -> Result<Vec<PlannerRow>> {
+    let p = &sc.scenario.planner;
+    if p.expert {
+        return Ok(vec![PlannerRow {
+            name: crate::planner::expert::EXPERT_NAME.into(),
+            kind: RowKind::Expert,
+            encoding: None,
+            origin: "the log itself replayed through the controller and dynamics".into(),
+            seeds: vec![SeedDrivers {
+                seed: None,
+                by_scene: scenes
+                    .iter()
+                    .map(|n| (n.clone(), Driver::LogExpert))
+                    .collect(),
+            }],
+        }]);
+    }
+    if p.checkpoint.is_some() {
+        return checkpoint_rows(ctx, sc, scenes, version);
+    }
+    inline_rows(ctx, sc, scenes, logs, version)
 }

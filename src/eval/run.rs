@@ -1,24 +1,295 @@
-//! `sim-eval run NAME`: resolve the scenario, build its planner rows, drive every episode
-//! closed loop next to its open-loop counterpart, and aggregate.
+//! `sim-eval run NAME`: resolve the scenario, build its planner rows, drive every episode of
+//! every row and training seed closed loop next to its open-loop counterpart, and aggregate:
+//! per row, pooled over seeds; per episode, averaged over seeds; paired differences of every
+//! row against the first with scene-bootstrap intervals and per-seed signs.
+//!
+//! Episodes run on the context's worker threads and are collected in a fixed order, so the
+//! thread count cannot change a number.
 
 use anyhow::{Context, Result, bail};
+use std::collections::BTreeMap;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::RunContext;
-use super::planners::{build_planner_rows, build_planners};
+use super::planners::{Driver, PlannerRow, build_planners};
 use super::scenario::{HIGHWAY_ENV, LoadedScenario};
 use super::sources::{SCENARIONET_VERSION, source_logs};
 use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
-use crate::metrics::{EpisodeMetrics, Metric, aggregate, episode_metrics};
-use crate::output::report::{PairedEpisodes, PlannerResult, REPORT_FORMAT, RunOutput, RunReport};
-use crate::planner::LogExpert;
+use crate::metrics::{EpisodeMean, EpisodeMetrics, Metric, aggregate, episode_means, episode_metrics};
+use crate::output::report::{
+    PairedEpisodes, PlannerResult, REPORT_FORMAT, RunOutput, RunReport, SeedValues,
+};
+use crate::planner::{LogExpert, Planner};
 use crate::sim::dynamics::{DynamicsKind, Limits};
+use crate::sim::highway::HighwayConfig;
 use crate::sim::log_replay::{LoopConfig, drive_log, episode_starts};
 use crate::sim::rollout::NoiseConfig;
 use crate::sim::trace::EpisodeTrace;
 use crate::util::progress;
-use crate::util::stats::bootstrap_mean_ci;
+use crate::util::stats::{Verdict, cluster_bootstrap_mean_ci};
+
+/// Metrics compared pairwise between rows.
+pub const PAIRED_RUN_METRICS: [Metric; 5] = [
+    Metric::DMean,
+    Metric::DFinal,
+    Metric::TimeToDivergence,
+    Metric::GapFinal,
+    Metric::StallRate,
+];
+/// Bootstrap resamples of the paired intervals.
+pub const BOOTSTRAP_RESAMPLES: usize = 2000;
+/// Seed of the bootstrap resampling.
+pub const BOOTSTRAP_SEED: u64 = 0xc105ed;
+
+/// One row's results: per seed (in the row's seed order), per episode, the metrics; and the
+/// traces of the first seed (for recordings).
+struct RowRun {
+    metrics: Vec<Vec<EpisodeMetrics>>,
+    traces: Vec<EpisodeTrace>,
+}
+
+/// The episode starts of every log; scenes without one are named on stderr.
+fn list_episodes(sc: &LoadedScenario, logs: &[DrivingLog]) -> Result<Vec<(usize, i64)>> {
+    let s = &sc.scenario;
+    let mut episodes = Vec::new();
+    let mut skipped = Vec::new();
+    for (i, log) in logs.iter().enumerate() {
+        let starts = episode_starts(
+            log,
+            s.horizon_s,
+            s.source.start_every_s,
+            s.source.max_starts_per_scene,
+        );
+        if starts.is_empty() {
+            let (a, b) = log.time_span();
+            skipped.push(format!("{} ({:.1} s long)", log.name, (b - a) as f64 * 1e-6));
+        }
+        episodes.extend(starts.into_iter().map(|t0| (i, t0)));
+    }
+    if episodes.is_empty() {
+        bail!(
+            "{}: no start in scenes {} has 2 s of history and {} s of log after it",
+            sc.path.display(),
+            logs.iter()
+                .map(|l| l.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", "),
+            s.horizon_s
+        );
+    }
+    if !skipped.is_empty() {
+        eprintln!(
+            "warning: skipped {} of {} scenes: none has a start with 2 s of history and {} s of log after it: {}",
+            skipped.len(),
+            logs.len(),
+            s.horizon_s,
+            skipped.join(", ")
+        );
+    }
+    Ok(episodes)
+}
+
+/// The closed-loop settings of a log-replay scenario.
+fn loop_config(sc: &LoadedScenario, dynamics: DynamicsKind) -> LoopConfig {
+    let s = &sc.scenario;
+    let q = &s.perturbation;
+    LoopConfig {
+        horizon_s: s.horizon_s,
+        dynamics,
+        limits: Limits::default(),
+        controller: s.controller,
+        lateral_m: q.lateral_m,
+        heading_rad: q.heading_deg.to_radians(),
+        speed_scale: q.speed_scale,
+        noise: NoiseConfig {
+            accel_std: q.accel_noise_std,
+            steer_std: q.steer_noise_std,
+            seed: q.seed,
+        },
+        open_loop: true,
+    }
+}
+
+/// One episode with the driver of its scene.
+fn drive(row: &PlannerRow, seed: usize, log: &DrivingLog, t0: i64, cfg: &LoopConfig) -> Result<EpisodeTrace> {
+    let expert = LogExpert { log };
+    let planner: &dyn Planner = match row.seeds[seed].by_scene.get(&log.name) {
+        Some(Driver::Planner(p)) => p.as_ref(),
+        Some(Driver::LogExpert) => &expert,
+        None => bail!("row {}: no planner for scene {}", row.name, log.name),
+    };
+    drive_log(log, t0, planner, cfg)
+}
+
+/// Drive every (row, seed, episode) on the context's threads.
+fn drive_all(
+    ctx: &RunContext,
+    sc: &LoadedScenario,
+    rows: &[PlannerRow],
+    logs: &[DrivingLog],
+    episodes: &[(usize, i64)],
+    cfg: &LoopConfig,
+) -> Result<Vec<RowRun>> {
+    let jobs: Vec<(usize, usize, usize)> = rows
+        .iter()
+        .enumerate()
+        .flat_map(|(r, row)| {
+            (0..row.seeds.len()).flat_map(move |s| (0..episodes.len()).map(move |e| (r, s, e)))
+        })
+        .collect();
+    let bar = progress::bar(jobs.len() as u64, &sc.name, "episodes", ctx.progress);
+    let next = AtomicUsize::new(0);
+    type Out = Result<(EpisodeMetrics, Option<EpisodeTrace>)>;
+    let results: Mutex<Vec<Option<Out>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
+    std::thread::scope(|scope| {
+        for _ in 0..ctx.threads.max(1) {
+            scope.spawn(|| {
+                loop {
+                    let j = next.fetch_add(1, Ordering::SeqCst);
+                    if j >= jobs.len() {
+                        break;
+                    }
+                    let (r, s, e) = jobs[j];
+                    let (li, t0) = episodes[e];
+                    let out = drive(&rows[r], s, &logs[li], t0, cfg)
+                        .map(|tr| (episode_metrics(&tr), (s == 0).then_some(tr)));
+                    results.lock().expect("no worker panics holding the lock")[j] = Some(out);
+                    bar.inc(1);
+                }
+            });
+        }
+    });
+    bar.finish_and_clear();
+    let mut runs: Vec<RowRun> = rows
+        .iter()
+        .map(|row| RowRun {
+            metrics: vec![Vec::new(); row.seeds.len()],
+            traces: Vec::new(),
+        })
+        .collect();
+    for ((r, s, _), out) in jobs
+        .iter()
+        .zip(results.into_inner().expect("workers finished"))
+    {
+        let (m, tr) = out.expect("every job ran")?;
+        runs[*r].metrics[*s].push(m);
+        runs[*r].traces.extend(tr);
+    }
+    Ok(runs)
+}
+
+/// Each metric's mean over the episodes that have it.
+fn seed_values(eps: &[EpisodeMetrics]) -> BTreeMap<Metric, f64> {
+    let mut out = BTreeMap::new();
+    for &m in Metric::ALL {
+        let v: Vec<f64> = eps.iter().filter_map(|e| m.of_episode(e)).collect();
+        if !v.is_empty() {
+            out.insert(m, v.iter().sum::<f64>() / v.len() as f64);
+        }
+    }
+    out
+}
+
+/// The report row of a planner row's metrics.
+fn row_result(row: &PlannerRow, metrics: &[Vec<EpisodeMetrics>]) -> PlannerResult {
+    let pooled: Vec<EpisodeMetrics> = metrics.iter().flatten().cloned().collect();
+    let seeds = row.seed_list();
+    let per_seed = if seeds.is_empty() {
+        Vec::new()
+    } else {
+        seeds
+            .iter()
+            .zip(metrics)
+            .map(|(&seed, eps)| SeedValues {
+                seed,
+                values: seed_values(eps),
+            })
+            .collect()
+    };
+    PlannerResult {
+        name: row.name.clone(),
+        kind: row.kind,
+        encoding: row.encoding,
+        origin: row.origin.clone(),
+        seeds,
+        aggregate: aggregate(&pooled),
+        per_seed,
+        episodes: episode_means(metrics),
+    }
+}
+
+/// Per-seed mean differences of `row` against `base` for `m`: seed by seed when both have
+/// seeds, against the other's only value when one has none, empty when neither has.
+fn per_seed_diffs(row: &PlannerResult, base: &PlannerResult, m: Metric) -> Vec<f64> {
+    let mean = |r: &PlannerResult| Metric::of_aggregate(m, &r.aggregate);
+    let at = |r: &PlannerResult, k: usize| r.per_seed.get(k).and_then(|s| s.values.get(&m).copied());
+    match (row.per_seed.is_empty(), base.per_seed.is_empty()) {
+        (true, true) => Vec::new(),
+        (false, true) => (0..row.per_seed.len())
+            .filter_map(|k| Some(at(row, k)? - mean(base)?))
+            .collect(),
+        (true, false) => (0..base.per_seed.len())
+            .filter_map(|k| Some(mean(row)? - at(base, k)?))
+            .collect(),
+        (false, false) => (0..row.per_seed.len().min(base.per_seed.len()))
+            .filter_map(|k| Some(at(row, k)? - at(base, k)?))
+            .collect(),
+    }
+}
+
+/// The paired difference of two rows' episodes for `m`.
+fn paired(row: &PlannerResult, base: &PlannerResult, m: Metric) -> PairedEpisodes {
+    let pairs: Vec<(f64, &str)> = row
+        .episodes
+        .iter()
+        .zip(&base.episodes)
+        .filter_map(|(a, b): (&EpisodeMean, &EpisodeMean)| {
+            Some((a.values.get(&m)? - b.values.get(&m)?, a.scene.as_str()))
+        })
+        .collect();
+    let diffs: Vec<f64> = pairs.iter().map(|p| p.0).collect();
+    let scenes: Vec<&str> = pairs.iter().map(|p| p.1).collect();
+    let (mean, lo, hi) =
+        cluster_bootstrap_mean_ci(&diffs, &scenes, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, 0.95);
+    let mut distinct = scenes.clone();
+    distinct.sort_unstable();
+    distinct.dedup();
+    let per_seed = per_seed_diffs(row, base, m);
+    PairedEpisodes {
+        planner: row.name.clone(),
+        baseline: base.name.clone(),
+        metric: m,
+        n: diffs.len(),
+        scenes: distinct.len(),
+        mean_diff: mean,
+        ci95: [lo, hi],
+        verdict: Verdict::judge([lo, hi], &per_seed),
+        per_seed,
+    }
+}
+
+/// Paired differences of every row against the first.
+pub fn paired_vs_first(rows: &[PlannerResult]) -> Vec<PairedEpisodes> {
+    let Some(base) = rows.first() else {
+        return Vec::new();
+    };
+    rows.iter()
+        .skip(1)
+        .flat_map(|r| PAIRED_RUN_METRICS.iter().map(move |&m| paired(r, base, m)))
+        .collect()
+}
+
+/// Distinct scenes of the episodes.
+fn scene_count(rows: &[PlannerResult]) -> usize {
+    let mut s: Vec<&str> = rows
+        .first()
+        .map(|r| r.episodes.iter().map(|e| e.scene.as_str()).collect())
+        .unwrap_or_default();
+    s.sort_unstable();
+    s.dedup();
+    s.len()
+}
 
 /// Run a loaded scenario.
 pub fn run_scenario(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
@@ -31,127 +302,67 @@ pub fn run_scenario(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> 
         .model
         .parse()
         .with_context(|| format!("{}: dynamics.model", sc.path.display()))?;
-    let (data_label, logs) = source_logs(ctx, sc)?;
+    let source = source_logs(ctx, sc)?;
+    let logs = source.logs;
     let version = if s.source.scenarionet.is_some() {
         SCENARIONET_VERSION.to_string()
     } else {
         s.source.version.clone()
     };
+    let episodes = list_episodes(sc, &logs)?;
     let scenes: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
-    let mut episodes: Vec<(usize, i64)> = Vec::new();
-    for (i, log) in logs.iter().enumerate() {
-        for t0 in episode_starts(
-            log,
-            s.horizon_s,
-            s.source.start_every_s,
-            s.source.max_starts_per_scene,
-        ) {
-            episodes.push((i, t0));
-        }
-    }
-    if episodes.is_empty() {
-        bail!(
-            "{}: no start in scenes {} has 2 s of history and {} s of log after it",
-            sc.path.display(),
-            scenes.join(", "),
-            s.horizon_s
-        );
-    }
-    let groups = build_planners(ctx, sc, &logs, &version)?;
-    let q = &s.perturbation;
-    let cfg = LoopConfig {
-        horizon_s: s.horizon_s,
-        dynamics,
-        limits: Limits::default(),
-        controller: s.controller.clone(),
-        lateral_m: q.lateral_m,
-        heading_rad: q.heading_deg.to_radians(),
-        speed_scale: q.speed_scale,
-        noise: NoiseConfig {
-            accel_std: q.accel_noise_std,
-            steer_std: q.steer_noise_std,
-            seed: q.seed,
-        },
-        open_loop: true,
-    };
-    let total = (episodes.len() * groups.len()) as u64;
-    let bar = progress::bar(total, &sc.name, "episodes", ctx.progress);
-    let jobs: Vec<(usize, usize)> = (0..groups.len())
-        .flat_map(|g| (0..episodes.len()).map(move |e| (g, e)))
-        .collect();
-    let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<EpisodeTrace>>>> =
-        Mutex::new((0..jobs.len()).map(|_| None).collect());
-    std::thread::scope(|scope| {
-        for _ in 0..ctx.threads.max(1) {
-            scope.spawn(|| {
-                loop {
-                    let j = next.fetch_add(1, Ordering::SeqCst);
-                    if j >= jobs.len() {
-                        break;
-                    }
-                    let (g, e) = jobs[j];
-                    let (li, t0) = episodes[e];
-                    let log = &logs[li];
-                    let r = match groups[g].by_scene.get(&log.name) {
-                        Some(Some(p)) => drive_log(log, t0, p, &cfg),
-                        Some(None) => drive_log(log, t0, &LogExpert { log }, &cfg),
-                        None => Err(anyhow::anyhow!("no planner for scene {}", log.name)),
-                    };
-                    results
-                        .lock()
-                        .expect("no worker panics while holding the lock")[j] = Some(r);
-                    bar.inc(1);
-                }
-            });
-        }
-    });
-    bar.finish_and_clear();
-    let mut traces: Vec<Vec<EpisodeTrace>> = (0..groups.len()).map(|_| Vec::new()).collect();
-    for ((g, _), r) in jobs
+    let rows = build_planners(ctx, sc, &scenes, &logs, &version)?;
+    let cfg = loop_config(sc, dynamics);
+    let runs = drive_all(ctx, sc, &rows, &logs, &episodes, &cfg)?;
+    let planners: Vec<PlannerResult> = rows
         .iter()
-        .zip(results.into_inner().expect("workers finished"))
-    {
-        traces[*g].push(r.expect("every job ran")?);
-    }
-    let planners: Vec<PlannerResult> = groups
-        .iter()
-        .zip(&traces)
-        .map(|(g, tr)| {
-            let eps: Vec<EpisodeMetrics> = tr.iter().map(episode_metrics).collect();
-            PlannerResult {
-                name: g.name.clone(),
-                encoding: g.encoding,
-                origin: g.origin.clone(),
-                aggregate: aggregate(&eps),
-                episodes: eps,
-            }
-        })
+        .zip(&runs)
+        .map(|(row, run)| row_result(row, &run.metrics))
         .collect();
-    let paired = paired_vs_first(&planners);
     let report = RunReport {
         format: REPORT_FORMAT.into(),
         scenario: sc.name.clone(),
         scenario_hash: sc.hash.clone(),
-        attribution: NUSCENES_ATTRIBUTION.into(),
-        data: data_label,
+        attribution: source.attribution,
+        data: source.label,
         dynamics: dynamics.to_string(),
         horizon_s: s.horizon_s,
         episodes_per_planner: episodes.len(),
+        scenes: scene_count(&planners),
+        paired: paired_vs_first(&planners),
         planners,
-        paired,
     };
     Ok(RunOutput {
         report,
-        traces,
+        traces: runs.into_iter().map(|r| r.traces).collect(),
         logs,
         episode_logs: Vec::new(),
     })
 }
 
-/// A highway-env scenario: every planner row drives every seed in highway-env, scored
-/// against the IDM expert of the same seed.
-fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
+/// The expert log of a highway-env episode with its lanes, for drawing.
+fn highway_log(ep: &crate::sim::highway::HighwayEpisode) -> Result<DrivingLog> {
+    let lanes: Vec<crate::map::lanes::Lane> = ep
+        .lanes
+        .iter()
+        .enumerate()
+        .map(|(i, c)| crate::map::lanes::Lane {
+            id: i.to_string(),
+            kind: "highway-env lane".into(),
+            centreline: c.clone(),
+            width: None,
+        })
+        .collect();
+    let mut log = ep.expert_log.clone();
+    log.lanes = Some(std::sync::Arc::new(crate::map::lanes::LaneMap::from_lanes(
+        lanes,
+        Vec::new(),
+    )?));
+    Ok(log)
+}
+
+/// A highway-env scenario's `[highway]` table, checked.
+fn highway_config(sc: &LoadedScenario) -> Result<HighwayConfig> {
     let s = &sc.scenario;
     let cfg = s.highway.clone().with_context(|| {
         format!(
@@ -165,91 +376,84 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
             sc.path.display()
         );
     }
+    Ok(cfg)
+}
+
+/// A highway-env scenario: every row and training seed drives every episode seed in
+/// highway-env, scored against the IDM expert of the same episode seed (sequentially: the
+/// environments share the embedded interpreter).
+fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
+    let cfg = highway_config(sc)?;
     let env = ctx.python()?;
     let names: Vec<String> = cfg
         .seeds
         .iter()
         .map(|&seed| crate::sim::highway::episode_name(&cfg, seed))
         .collect();
-    let groups = build_planner_rows(ctx, sc, &names, &[], HIGHWAY_ENV)?;
-    let total = (names.len() * groups.len()) as u64;
-    let bar = progress::bar(total, &sc.name, "highway-env episodes", ctx.progress);
-    let mut traces = Vec::new();
-    let mut planners = Vec::new();
-    let mut logs: Vec<DrivingLog> = Vec::new();
-    let mut episode_logs = Vec::new();
-    for g in &groups {
-        let mut row_traces = Vec::new();
-        let mut row_logs = Vec::new();
-        let mut eps = Vec::new();
-        for (&seed, name) in cfg.seeds.iter().zip(&names) {
-            let planner = g
-                .by_scene
-                .get(name)
-                .and_then(|p| p.as_ref())
-                .context("highway-env rows need a planner")?;
-            let ep = crate::sim::highway::run_episode(&env, &cfg, seed, planner, &s.controller)?;
-            let mut m = episode_metrics(&ep.trace);
-            m.lane_offset_mean = Some(ep.lane_offset_mean);
-            m.lane_heading_err_mean = Some(ep.lane_heading_err_mean);
-            eps.push(m);
-            let lanes: Vec<crate::map::lanes::Lane> = ep
-                .lanes
-                .iter()
-                .enumerate()
-                .map(|(i, c)| crate::map::lanes::Lane {
-                    id: i.to_string(),
-                    kind: "highway-env lane".into(),
-                    centreline: c.clone(),
-                    width: None,
-                })
-                .collect();
-            let mut log = ep.expert_log.clone();
-            log.lanes = Some(std::sync::Arc::new(crate::map::lanes::LaneMap::from_lanes(
-                lanes,
-                Vec::new(),
-            )?));
-            // For drawing: the traffic of this closed-loop run (it reacted to this planner).
-            row_logs.push(DrivingLog {
-                agents: ep.agents.clone(),
-                ..log.clone()
-            });
-            if !logs.iter().any(|l| l.name == log.name) {
-                logs.push(log);
+    let rows = build_planners(ctx, sc, &names, &[], HIGHWAY_ENV)?;
+    let total: usize = rows.iter().map(|r| r.seeds.len() * names.len()).sum();
+    let bar = progress::bar(total as u64, &sc.name, "highway-env episodes", ctx.progress);
+    let (mut planners, mut traces, mut logs, mut episode_logs) =
+        (Vec::new(), Vec::new(), Vec::<DrivingLog>::new(), Vec::new());
+    for row in &rows {
+        let mut metrics = vec![Vec::new(); row.seeds.len()];
+        let (mut row_traces, mut row_logs) = (Vec::new(), Vec::new());
+        for (k, drivers) in row.seeds.iter().enumerate() {
+            for (&seed, name) in cfg.seeds.iter().zip(&names) {
+                let Some(Driver::Planner(planner)) = drivers.by_scene.get(name) else {
+                    bail!("highway-env row {} has no planner for {name}", row.name);
+                };
+                let ep = crate::sim::highway::run_episode(
+                    &env,
+                    &cfg,
+                    seed,
+                    planner.as_ref(),
+                    &sc.scenario.controller,
+                )?;
+                let mut m = episode_metrics(&ep.trace);
+                m.lane_offset_mean = Some(ep.lane_offset_mean);
+                m.lane_heading_err_mean = Some(ep.lane_heading_err_mean);
+                metrics[k].push(m);
+                if k == 0 {
+                    let log = highway_log(&ep)?;
+                    // For drawing: the traffic of this closed-loop run (it reacted to it).
+                    row_logs.push(DrivingLog {
+                        agents: ep.agents.clone(),
+                        ..log.clone()
+                    });
+                    if !logs.iter().any(|l| l.name == log.name) {
+                        logs.push(log);
+                    }
+                    row_traces.push(ep.trace);
+                }
+                bar.inc(1);
             }
-            row_traces.push(ep.trace);
-            bar.inc(1);
         }
-        planners.push(PlannerResult {
-            name: g.name.clone(),
-            encoding: g.encoding,
-            origin: g.origin.clone(),
-            aggregate: aggregate(&eps),
-            episodes: eps,
-        });
+        planners.push(row_result(row, &metrics));
         traces.push(row_traces);
         episode_logs.push(row_logs);
     }
     bar.finish_and_clear();
-    let paired = paired_vs_first(&planners);
+    let transfer = planners.iter().any(|p| p.origin.contains("nuScenes"));
     let report = RunReport {
         format: REPORT_FORMAT.into(),
         scenario: sc.name.clone(),
         scenario_hash: sc.hash.clone(),
-        attribution: if planners.iter().any(|p| p.origin.contains("nuScenes")) {
-            NUSCENES_ATTRIBUTION.into()
+        attribution: if transfer {
+            format!("highway-env (MIT); planners trained on {NUSCENES_ATTRIBUTION}")
         } else {
-            "highway-env (MIT)".into()
+            "highway-env (MIT); no nuScenes data".into()
         },
         data: format!(
-            "highway-env {} ({} lanes, {} vehicles, {} Hz simulation), seeds {:?}; reference: the IDM/MOBIL expert of the same seed",
+            "highway-env {} ({} lanes, {} vehicles, {} Hz simulation), episode seeds {:?}; reference: the IDM/MOBIL expert of the same seed",
             cfg.env_id, cfg.lanes_count, cfg.vehicles_count, cfg.simulation_frequency, cfg.seeds
         ),
         dynamics: HIGHWAY_ENV.into(),
         horizon_s: cfg.duration_s,
         episodes_per_planner: names.len(),
+        scenes: names.len(),
+        paired: paired_vs_first(&planners),
         planners,
-        paired,
     };
     Ok(RunOutput {
         report,
@@ -257,43 +461,4 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
         logs,
         episode_logs,
     })
-}
-
-/// Metrics compared pairwise between rows.
-pub const PAIRED_RUN_METRICS: [Metric; 4] = [
-    Metric::DMean,
-    Metric::DFinal,
-    Metric::TimeToDivergence,
-    Metric::GapFinal,
-];
-
-/// Paired differences of every row against the first (`relative` in comparisons), with
-/// bootstrap 95% intervals over episodes.
-fn paired_vs_first(rows: &[PlannerResult]) -> Vec<PairedEpisodes> {
-    let Some(base) = rows.first() else {
-        return Vec::new();
-    };
-    let mut out = Vec::new();
-    for r in rows.iter().skip(1) {
-        for m in PAIRED_RUN_METRICS {
-            let diffs: Vec<f64> = r
-                .episodes
-                .iter()
-                .zip(&base.episodes)
-                .map(|(a, b)| {
-                    m.of_episode(a).unwrap_or(f64::NAN) - m.of_episode(b).unwrap_or(f64::NAN)
-                })
-                .collect();
-            let (mean, lo, hi) = bootstrap_mean_ci(&diffs, 2000, 0xc105ed, 0.95);
-            out.push(PairedEpisodes {
-                planner: r.name.clone(),
-                baseline: base.name.clone(),
-                metric: m,
-                n: diffs.len(),
-                mean_diff: mean,
-                ci95: [lo, hi],
-            });
-        }
-    }
-    out
 }

@@ -125,6 +125,18 @@ pub struct PlannerSpec {
     /// Drive the log itself (the expert as the planner): validates the loop.
     #[serde(default)]
     pub expert: bool,
+    /// Training seeds of every learned row (with an inline `train` spec): each episode's
+    /// figure is its mean over these seeds. Default: the spec's own `seed` alone.
+    #[serde(default)]
+    pub seeds: Option<Vec<u64>>,
+    /// Add the constant-velocity and linear-regression rows, driven by the same controller and
+    /// dynamics (default true; fitted on the same training scenes as the learned rows).
+    #[serde(default = "default_true")]
+    pub baselines: bool,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 fn default_train_split() -> String {
@@ -353,8 +365,22 @@ fn validate(s: &Scenario) -> Result<()> {
     if p.cv_folds == 1 {
         bail!("planner.cv_folds must be 0 (off) or at least 2");
     }
-    if (p.cv_folds > 0 || p.encodings.is_some()) && p.train.is_none() {
-        bail!("planner.cv_folds and planner.encodings need an inline `train` spec");
+    if (p.cv_folds > 0 || p.encodings.is_some() || p.seeds.is_some()) && p.train.is_none() {
+        bail!("planner.cv_folds, planner.encodings and planner.seeds need an inline `train` spec");
+    }
+    if p.encodings.as_ref().is_some_and(|e| e.is_empty()) {
+        bail!("planner.encodings is empty: list at least one encoding, or leave it out");
+    }
+    if let Some(seeds) = &p.seeds {
+        if seeds.is_empty() {
+            bail!("planner.seeds is empty: list at least one training seed, or leave it out");
+        }
+        let mut sorted = seeds.clone();
+        sorted.sort_unstable();
+        sorted.dedup();
+        if sorted.len() != seeds.len() {
+            bail!("planner.seeds {seeds:?} lists a seed twice");
+        }
     }
     if let Some(t) = &p.train {
         t.validate()?;

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use super::RunContext;
 use super::scenario::{HIGHWAY_ENV, LoadedScenario};
-use crate::data::types::DrivingLog;
+use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
 use crate::data::{LoadOptions, load_nuscenes, split_scenes};
 
 /// Data version recorded for planners trained on ScenarioNet logs.
@@ -47,39 +47,60 @@ pub(crate) fn load_logs(
     )
 }
 
+/// The logs a scenario drives, with a data label and the source's attribution.
+pub struct SourceLogs {
+    pub label: String,
+    /// The licence line of the source's dataset(s).
+    pub attribution: String,
+    pub logs: Vec<DrivingLog>,
+}
+
 /// The logs a scenario drives: nuScenes tables, or a ScenarioNet file or folder (resolved
 /// relative to the working directory), optionally restricted to `scenes`.
-pub fn source_logs(ctx: &RunContext, sc: &LoadedScenario) -> Result<(String, Vec<DrivingLog>)> {
+pub fn source_logs(ctx: &RunContext, sc: &LoadedScenario) -> Result<SourceLogs> {
     let src = &sc.scenario.source;
     if let Some(raw) = &src.scenarionet {
         let path = &expand_env(raw)
             .with_context(|| format!("{}: source.scenarionet", sc.path.display()))?;
         let env = ctx.python()?;
-        let mut logs = crate::data::scenarionet::load_scenarionet(path, &env)
+        let mut detailed = crate::data::scenarionet::load_scenarionet_detailed(path, &env)
             .with_context(|| format!("{}: source.scenarionet", sc.path.display()))?;
         if let Some(names) = &src.scenes {
-            if let Some(missing) = names.iter().find(|n| !logs.iter().any(|l| &l.name == *n)) {
+            if let Some(missing) = names
+                .iter()
+                .find(|n| !detailed.iter().any(|l| &l.log.name == *n))
+            {
                 bail!(
                     "{}: scenario {missing:?} is not in {}",
                     sc.path.display(),
                     path.display()
                 );
             }
-            logs.retain(|l| names.contains(&l.name));
+            detailed.retain(|l| names.contains(&l.log.name));
         }
+        let mut attributions: Vec<String> =
+            detailed.iter().map(|l| l.attribution.clone()).collect();
+        attributions.sort();
+        attributions.dedup();
+        let logs: Vec<DrivingLog> = detailed.into_iter().map(|l| l.log).collect();
         let label = format!(
             "ScenarioNet {} ({} scenarios; off-road from lane centre lines: > half lane width + 0.3 m)",
             raw.display(),
             logs.len()
         );
-        return Ok((label, logs));
+        return Ok(SourceLogs {
+            label,
+            attribution: attributions.join("; "),
+            logs,
+        });
     }
     let scenes = source_scenes(sc)?;
     let logs = load_logs(ctx, &src.version, &scenes, true)?;
-    Ok((
-        format!("nuScenes {} ({})", src.version, scenes.join(", ")),
+    Ok(SourceLogs {
+        label: format!("nuScenes {} ({})", src.version, scenes.join(", ")),
+        attribution: NUSCENES_ATTRIBUTION.into(),
         logs,
-    ))
+    })
 }
 
 /// `${VAR}` at the start of a path is replaced by the environment variable (so scenario

@@ -5,6 +5,10 @@
 //! - heading error |wrap(ψ_sim − ψ_log)| (mean, final, max).
 //! - time-to-divergence: the first τ with d(τ) > 2 m, or H if never.
 //! - `ol_*`: the same d(τ) for the open-loop counterpart; `gap_at_s` = d − d_ol per second.
+//! - `ol_plan_err_at_s[k]`: the open-loop error at T = k + 1 s (1, 2, 3) of the plan made from
+//!   the log state at t0 (the counterpart's first plan): ‖plan(T) − log(t0 + T)‖. Beside
+//!   d(T) from the same start it gives the matched-horizon compounding factor d(T) / e_OL(T).
+//! - `d_profile`: d at every 0.5 s (for the growth exponent α of d(t) ≈ c·t^α).
 
 use serde::{Deserialize, Serialize};
 
@@ -29,6 +33,8 @@ pub struct Drift {
     pub ol_d_mean: f64,
     pub ol_d_final: f64,
     pub gap_at_s: Vec<f64>,
+    pub ol_plan_err_at_s: Vec<f64>,
+    pub d_profile: Vec<f64>,
 }
 
 pub(crate) fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -45,11 +51,32 @@ pub(crate) fn mean_after0(v: &[f64]) -> f64 {
     }
 }
 
-/// Values at 1, 2, … s (every 10th step).
-fn at_seconds(v: &[f64]) -> Vec<f64> {
-    let per_s = (1.0 / SIM_DT).round() as usize;
+/// Values every `every_s` seconds after the start (every 10th step for 1 s).
+fn every(v: &[f64], every_s: f64) -> Vec<f64> {
+    let per = (every_s / SIM_DT).round() as usize;
     let n = v.len().saturating_sub(1);
-    (1..=n / per_s).map(|k| v[k * per_s]).collect()
+    (1..=n / per).map(|k| v[k * per]).collect()
+}
+
+/// Horizons of the matched-horizon comparison, seconds.
+pub const MATCHED_HORIZONS_S: [usize; 3] = [1, 2, 3];
+
+/// The open-loop error at 1, 2, 3 s of the counterpart's first plan (made from the log state
+/// at t0); empty without a counterpart.
+fn first_plan_errors(tr: &EpisodeTrace) -> Vec<f64> {
+    let Some(plan) = tr.replans.first().map(|r| &r.open_loop) else {
+        return Vec::new();
+    };
+    let per_s = (1.0 / SIM_DT).round() as usize;
+    MATCHED_HORIZONS_S
+        .iter()
+        .map_while(|&t| {
+            // The plan is [start, wp(0.5 s), wp(1.0 s), …]: T seconds is index 2T.
+            let p = plan.get(2 * t)?;
+            let s = tr.steps.get(t * per_s)?;
+            Some(dist(*p, s.log.xy()))
+        })
+        .collect()
 }
 
 /// Drift of one trace (see the module docs).
@@ -72,8 +99,8 @@ pub fn drift(tr: &EpisodeTrace) -> Drift {
         .iter()
         .position(|&x| x > DIVERGENCE_M)
         .map_or(n as f64 * SIM_DT, |i| i as f64 * SIM_DT);
-    let d_at_s = at_seconds(&d);
-    let ol_d_at_s = at_seconds(&d_ol);
+    let d_at_s = every(&d, 1.0);
+    let ol_d_at_s = every(&d_ol, 1.0);
     let gap_at_s = d_at_s.iter().zip(&ol_d_at_s).map(|(a, b)| a - b).collect();
     Drift {
         d_mean: mean_after0(&d),
@@ -85,6 +112,8 @@ pub fn drift(tr: &EpisodeTrace) -> Drift {
         time_to_divergence_s: ttd,
         ol_d_mean: mean_after0(&d_ol),
         ol_d_final: d_ol[n],
+        ol_plan_err_at_s: first_plan_errors(tr),
+        d_profile: every(&d, 0.5),
         d_at_s,
         ol_d_at_s,
         gap_at_s,

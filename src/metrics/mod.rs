@@ -13,6 +13,7 @@ pub mod progress;
 pub mod safety;
 
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 use crate::sim::trace::EpisodeTrace;
 use crate::util::stats::{Summary, summarize};
@@ -62,6 +63,8 @@ pub fn episode_metrics(tr: &EpisodeTrace) -> EpisodeMetrics {
 pub enum Direction {
     LowerIsBetter,
     HigherIsBetter,
+    /// Closer to 1 is better (progress ratios).
+    TowardsOne,
 }
 
 /// How `check` tolerates a change of a metric.
@@ -73,55 +76,51 @@ pub enum Tolerance {
     Absolute,
 }
 
-/// An aggregate metric of a planner row (the mean over episodes, or a rate).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-pub enum Metric {
-    #[serde(rename = "d_mean")]
-    DMean,
-    #[serde(rename = "d_final")]
-    DFinal,
-    #[serde(rename = "time_to_divergence_s")]
-    TimeToDivergence,
-    /// d(H) − d_OL(H): the compounding gap at the horizon.
-    #[serde(rename = "gap_final")]
-    GapFinal,
-    #[serde(rename = "collision_rate")]
-    CollisionRate,
-    #[serde(rename = "offroad_rate")]
-    OffroadRate,
+macro_rules! metrics {
+    ($($variant:ident => $name:literal, $unit:literal, $dir:ident, $tol:ident, $doc:literal;)*) => {
+        /// An aggregate metric of a planner row (the mean over episodes, or a rate).
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+        pub enum Metric {
+            $(#[doc = $doc] #[serde(rename = $name)] $variant,)*
+        }
+        impl Metric {
+            /// Every metric, in report order.
+            pub const ALL: &'static [Metric] = &[$(Metric::$variant,)*];
+            /// Name in reports, baselines and on the command line.
+            pub fn name(self) -> &'static str {
+                match self { $(Metric::$variant => $name,)* }
+            }
+            pub fn unit(self) -> &'static str {
+                match self { $(Metric::$variant => $unit,)* }
+            }
+            pub fn direction(self) -> Direction {
+                match self { $(Metric::$variant => Direction::$dir,)* }
+            }
+            pub fn tolerance(self) -> Tolerance {
+                match self { $(Metric::$variant => Tolerance::$tol,)* }
+            }
+            /// What it measures.
+            pub fn doc(self) -> &'static str {
+                match self { $(Metric::$variant => $doc,)* }
+            }
+        }
+    };
+}
+
+metrics! {
+    DMean => "d_mean", "m", LowerIsBetter, Relative, "mean distance to the reference over the horizon";
+    DFinal => "d_final", "m", LowerIsBetter, Relative, "distance to the reference at the horizon";
+    TimeToDivergence => "time_to_divergence_s", "s", HigherIsBetter, Relative, "first time the distance exceeds 2 m";
+    GapFinal => "gap_final", "m", LowerIsBetter, Relative, "closed-loop minus open-loop distance at the horizon";
+    CollisionRate => "collision_rate", "fraction of episodes", LowerIsBetter, Absolute, "episodes with an ego-agent overlap";
+    OffroadRate => "offroad_rate", "fraction of episodes", LowerIsBetter, Absolute, "episodes with a box corner more than 0.3 m off the drivable area";
+    StallRate => "stall_rate", "fraction of episodes", LowerIsBetter, Absolute, "episodes ending below 0.5 m/s while the log averages over 2 m/s";
+    ProgressRatio => "progress_ratio", "ratio", TowardsOne, Relative, "distance driven over the log's distance";
+    RouteProgress => "route_progress", "ratio", TowardsOne, Relative, "progress along the log path";
+    ComfortRate => "comfortable_rate", "fraction of episodes", HigherIsBetter, Absolute, "episodes within every nuPlan comfort bound";
 }
 
 impl Metric {
-    /// Name in reports, baselines and on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            Metric::DMean => "d_mean",
-            Metric::DFinal => "d_final",
-            Metric::TimeToDivergence => "time_to_divergence_s",
-            Metric::GapFinal => "gap_final",
-            Metric::CollisionRate => "collision_rate",
-            Metric::OffroadRate => "offroad_rate",
-        }
-    }
-    pub fn unit(self) -> &'static str {
-        match self {
-            Metric::DMean | Metric::DFinal | Metric::GapFinal => "m",
-            Metric::TimeToDivergence => "s",
-            Metric::CollisionRate | Metric::OffroadRate => "fraction of episodes",
-        }
-    }
-    pub fn direction(self) -> Direction {
-        match self {
-            Metric::TimeToDivergence => Direction::HigherIsBetter,
-            _ => Direction::LowerIsBetter,
-        }
-    }
-    pub fn tolerance(self) -> Tolerance {
-        match self {
-            Metric::CollisionRate | Metric::OffroadRate => Tolerance::Absolute,
-            _ => Tolerance::Relative,
-        }
-    }
     /// The episode's value (rates: 1 or 0); `None` where the episode has none (off-road
     /// without a map).
     pub fn of_episode(self, e: &EpisodeMetrics) -> Option<f64> {
@@ -133,6 +132,10 @@ impl Metric {
             Metric::GapFinal => Some(e.drift.d_final - e.drift.ol_d_final),
             Metric::CollisionRate => Some(b(e.safety.collision)),
             Metric::OffroadRate => e.safety.offroad.map(b),
+            Metric::StallRate => Some(b(e.progress.stalled)),
+            Metric::ProgressRatio => Some(e.progress.progress_ratio),
+            Metric::RouteProgress => Some(e.progress.route_progress),
+            Metric::ComfortRate => Some(b(e.comfort.comfortable)),
         }
     }
     /// The row's value; `None` where it has none.
@@ -144,11 +147,108 @@ impl Metric {
             Metric::GapFinal => Some(a.d_final.mean - a.ol_d_final.mean),
             Metric::CollisionRate => Some(a.collision_rate),
             Metric::OffroadRate => a.offroad_rate,
+            Metric::StallRate => Some(a.stall_rate),
+            Metric::ProgressRatio => Some(a.progress_ratio.mean),
+            Metric::RouteProgress => Some(a.route_progress.mean),
+            Metric::ComfortRate => Some(a.comfortable_rate),
         }
     }
 }
 
-/// Aggregates over episodes.
+/// One episode of a row, averaged over the row's training seeds: the unit that paired
+/// differences and scene-bootstrap intervals work on.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMean {
+    pub scene: String,
+    pub t0_us: i64,
+    /// Seeds averaged.
+    pub seeds: usize,
+    /// Every [`Metric`] the episode has, as the mean over seeds (rates: the fraction of seeds).
+    pub values: BTreeMap<Metric, f64>,
+    /// Mean over seeds of d at 1, 2, … s.
+    pub d_at_s: Vec<f64>,
+}
+
+/// Per-episode means over seeds: `per_seed[s][e]` is episode `e` of seed `s` (every seed
+/// drives the same episodes).
+pub fn episode_means(per_seed: &[Vec<EpisodeMetrics>]) -> Vec<EpisodeMean> {
+    let Some(first) = per_seed.first() else {
+        return Vec::new();
+    };
+    (0..first.len())
+        .map(|e| {
+            let eps: Vec<&EpisodeMetrics> = per_seed.iter().map(|s| &s[e]).collect();
+            let mut values = BTreeMap::new();
+            for &m in Metric::ALL {
+                let v: Vec<f64> = eps.iter().filter_map(|x| m.of_episode(x)).collect();
+                if !v.is_empty() {
+                    values.insert(m, v.iter().sum::<f64>() / v.len() as f64);
+                }
+            }
+            let len = eps.iter().map(|x| x.drift.d_at_s.len()).min().unwrap_or(0);
+            let d_at_s = (0..len)
+                .map(|k| eps.iter().map(|x| x.drift.d_at_s[k]).sum::<f64>() / eps.len() as f64)
+                .collect();
+            EpisodeMean {
+                scene: first[e].scene.clone(),
+                t0_us: first[e].t0_us,
+                seeds: eps.len(),
+                values,
+                d_at_s,
+            }
+        })
+        .collect()
+}
+
+/// The matched-horizon comparison of closed and open loop, and the growth of d(t).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Compounding {
+    /// T, seconds.
+    pub horizons_s: Vec<usize>,
+    /// Mean closed-loop d(T) over episodes, m.
+    pub closed_loop_d: Vec<f64>,
+    /// Mean open-loop error at T of the plan made from the log state at t0, m.
+    pub open_loop_err: Vec<f64>,
+    /// closed_loop_d / open_loop_err: how much the closed loop compounds.
+    pub factor: Vec<f64>,
+    /// Least-squares fit of the mean d(t) ≈ c·t^α over (0, H] (every 0.5 s, log-log).
+    #[serde(deserialize_with = "nan_from_null")]
+    pub alpha: f64,
+    #[serde(deserialize_with = "nan_from_null")]
+    pub c: f64,
+}
+
+fn nan_from_null<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// Fit y ≈ c·t^α by least squares on (ln t, ln y) over the points with y > 0; NaN with fewer
+/// than two such points.
+pub fn power_fit(t: &[f64], y: &[f64]) -> (f64, f64) {
+    let pts: Vec<(f64, f64)> = t
+        .iter()
+        .zip(y)
+        .filter(|(t, y)| **t > 0.0 && **y > 0.0 && y.is_finite())
+        .map(|(t, y)| (t.ln(), y.ln()))
+        .collect();
+    if pts.len() < 2 {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = pts.len() as f64;
+    let (mx, my) = (
+        pts.iter().map(|p| p.0).sum::<f64>() / n,
+        pts.iter().map(|p| p.1).sum::<f64>() / n,
+    );
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    if sxx <= 0.0 {
+        return (f64::NAN, f64::NAN);
+    }
+    let alpha = sxy / sxx;
+    (alpha, (my - alpha * mx).exp())
+}
+
+/// Aggregates over episodes (pooled over a row's seeds).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Aggregate {
     pub episodes: usize,
@@ -160,17 +260,20 @@ pub struct Aggregate {
     pub ol_d_mean: Summary,
     pub ol_d_final: Summary,
     pub progress_ratio: Summary,
+    pub route_progress: Summary,
     pub speed_err_mean: Summary,
     /// Fractions of episodes.
     pub collision_rate: f64,
     /// `None` when no episode had a map.
     pub offroad_rate: Option<f64>,
+    pub stall_rate: f64,
     pub comfortable_rate: f64,
     pub infeasible_rate: f64,
     /// Mean over episodes of d at 1, 2, … s, of the open-loop counterpart, and of the gap.
     pub d_curve: Vec<f64>,
     pub ol_d_curve: Vec<f64>,
     pub gap_curve: Vec<f64>,
+    pub compounding: Compounding,
 }
 
 fn curve(eps: &[EpisodeMetrics], f: impl Fn(&EpisodeMetrics) -> &Vec<f64>) -> Vec<f64> {
@@ -178,6 +281,29 @@ fn curve(eps: &[EpisodeMetrics], f: impl Fn(&EpisodeMetrics) -> &Vec<f64>) -> Ve
     (0..len)
         .map(|k| eps.iter().map(|e| f(e)[k]).sum::<f64>() / eps.len() as f64)
         .collect()
+}
+
+fn compounding(eps: &[EpisodeMetrics]) -> Compounding {
+    let cl = curve(eps, |e| &e.drift.d_at_s);
+    let ol = curve(eps, |e| &e.drift.ol_plan_err_at_s);
+    let horizons: Vec<usize> = drift::MATCHED_HORIZONS_S
+        .iter()
+        .copied()
+        .take(ol.len().min(cl.len()))
+        .collect();
+    let closed: Vec<f64> = horizons.iter().map(|&t| cl[t - 1]).collect();
+    let open: Vec<f64> = ol[..horizons.len()].to_vec();
+    let profile = curve(eps, |e| &e.drift.d_profile);
+    let times: Vec<f64> = (1..=profile.len()).map(|k| 0.5 * k as f64).collect();
+    let (alpha, c) = power_fit(&times, &profile);
+    Compounding {
+        factor: closed.iter().zip(&open).map(|(a, b)| a / b).collect(),
+        horizons_s: horizons,
+        closed_loop_d: closed,
+        open_loop_err: open,
+        alpha,
+        c,
+    }
 }
 
 pub fn aggregate(eps: &[EpisodeMetrics]) -> Aggregate {
@@ -200,6 +326,7 @@ pub fn aggregate(eps: &[EpisodeMetrics]) -> Aggregate {
         ol_d_mean: s(|e| e.drift.ol_d_mean),
         ol_d_final: s(|e| e.drift.ol_d_final),
         progress_ratio: s(|e| e.progress.progress_ratio),
+        route_progress: s(|e| e.progress.route_progress),
         speed_err_mean: s(|e| e.progress.speed_err_mean),
         collision_rate: rate(|e| e.safety.collision),
         offroad_rate: if with_map.is_empty() {
@@ -207,11 +334,45 @@ pub fn aggregate(eps: &[EpisodeMetrics]) -> Aggregate {
         } else {
             Some(with_map.iter().filter(|x| **x).count() as f64 / with_map.len() as f64)
         },
+        stall_rate: rate(|e| e.progress.stalled),
         comfortable_rate: rate(|e| e.comfort.comfortable),
         infeasible_rate: rate(|e| e.comfort.infeasible),
         d_curve: curve(eps, |e| &e.drift.d_at_s),
         ol_d_curve: curve(eps, |e| &e.drift.ol_d_at_s),
         gap_curve: curve(eps, |e| &e.drift.gap_at_s),
+        compounding: compounding(eps),
+    }
+}
+
+#[cfg(test)]
+mod aggregate_tests {
+    use super::*;
+    use crate::metrics::testing::{offset_drive, straight_drive};
+
+    #[test]
+    fn power_fit_recovers_the_exponent() {
+        let t: Vec<f64> = (1..=16).map(|k| 0.5 * k as f64).collect();
+        let y: Vec<f64> = t.iter().map(|t| 0.3 * t.powf(1.7)).collect();
+        let (a, c) = power_fit(&t, &y);
+        assert!((a - 1.7).abs() < 1e-9 && (c - 0.3).abs() < 1e-9, "{a} {c}");
+        assert!(power_fit(&[1.0], &[2.0]).0.is_nan());
+    }
+
+    #[test]
+    fn seed_means_average_metrics_and_rates() {
+        let a = episode_metrics(&straight_drive(5.0, 8.0));
+        let b = episode_metrics(&offset_drive(5.0, 8.0, |t| 0.5 * t));
+        let means = episode_means(&[vec![a.clone()], vec![b.clone()]]);
+        assert_eq!(means.len(), 1);
+        let m = &means[0];
+        assert_eq!(m.seeds, 2);
+        let want = (a.drift.d_mean + b.drift.d_mean) / 2.0;
+        assert!((m.values[&Metric::DMean] - want).abs() < 1e-12);
+        assert!(!m.values.contains_key(&Metric::OffroadRate), "no map, no off-road");
+        let agg = aggregate(&[a, b]);
+        assert_eq!(Metric::DMean.of_aggregate(&agg), Some(want));
+        // Linear drift: d(t) = 0.5 t, α = 1.
+        assert!((agg.compounding.alpha - 1.0).abs() < 0.3, "{:?}", agg.compounding);
     }
 }
 

@@ -1,20 +1,34 @@
-//! Progress along the reference and speed tracking.
+//! Progress along the reference, stalls, and speed tracking.
 //!
-//! - progress ratio: arc length advanced along the log path (projection of the final sim
-//!   position minus projection of the start, extended past the path's end along its last
-//!   segment) divided by the log path's own length; 1 for a log that barely moves.
+//! - progress ratio: the arc length the simulated ego drove over the horizon divided by the
+//!   log's own arc length over the same horizon (1 for a log that barely moves, < 0.5 m);
+//! - route progress: how far the ego got *along the log path* — the projection of its final
+//!   position minus that of its start (extended past the path's end along the last segment),
+//!   over the path's length. Leaving the path at a turn reads as low route progress even when
+//!   the ego drove on, so stalls are counted separately:
+//! - stall: the final simulated speed is below 0.5 m/s while the log's mean speed over the
+//!   horizon is above 2 m/s;
 //! - speed error: mean |v_sim − v_log| over the steps after the first.
 
 use serde::{Deserialize, Serialize};
 
 use super::drift::{dist, mean_after0};
-use crate::sim::trace::EpisodeTrace;
+use crate::sim::trace::{EpisodeTrace, SIM_DT};
 use crate::util::geometry::{arc_length, project_on_polyline};
+
+/// Final speed below this counts as stopped, m/s.
+pub const STALL_SPEED: f64 = 0.5;
+/// ... when the log's mean speed over the horizon is above this, m/s.
+pub const STALL_LOG_SPEED: f64 = 2.0;
+/// Logs shorter than this over the horizon count as not moving, m.
+pub const MIN_LOG_LENGTH: f64 = 0.5;
 
 /// The progress family of one episode.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Progress {
     pub progress_ratio: f64,
+    pub route_progress: f64,
+    pub stalled: bool,
     pub speed_err_mean: f64,
 }
 
@@ -41,20 +55,29 @@ pub fn progress(tr: &EpisodeTrace) -> Progress {
     let steps = &tr.steps;
     let n = steps.len().saturating_sub(1);
     let path: Vec<[f64; 2]> = steps.iter().map(|s| s.log.xy()).collect();
+    let driven: Vec<[f64; 2]> = steps.iter().map(|s| s.sim.pose.xy()).collect();
     let log_len = arc_length(&path);
-    let s_start = along_extended(&path, log_len, steps[0].sim.pose.xy());
-    let s_end = along_extended(&path, log_len, steps[n].sim.pose.xy());
-    let progress_ratio = if log_len > 0.5 {
-        (s_end - s_start) / log_len
-    } else {
-        1.0
-    };
+    let moving = log_len > MIN_LOG_LENGTH;
+    let s_start = along_extended(&path, log_len, driven[0]);
+    let s_end = along_extended(&path, log_len, driven[n]);
+    let horizon = n as f64 * SIM_DT;
+    let log_speed = if horizon > 0.0 { log_len / horizon } else { 0.0 };
     let speed_err: Vec<f64> = steps
         .iter()
         .map(|s| (s.sim.speed - s.log_speed).abs())
         .collect();
     Progress {
-        progress_ratio,
+        progress_ratio: if moving {
+            arc_length(&driven) / log_len
+        } else {
+            1.0
+        },
+        route_progress: if moving {
+            (s_end - s_start) / log_len
+        } else {
+            1.0
+        },
+        stalled: steps[n].sim.speed < STALL_SPEED && log_speed > STALL_LOG_SPEED,
         speed_err_mean: mean_after0(&speed_err),
     }
 }
@@ -62,23 +85,41 @@ pub fn progress(tr: &EpisodeTrace) -> Progress {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::metrics::testing::{stopped_drive, straight_drive};
+    use crate::data::types::Pose2;
+    use crate::metrics::testing::{drive, straight_drive, stopped_drive};
+    use crate::sim::dynamics::VehicleState;
 
     #[test]
     fn following_the_log_is_progress_one() {
         let p = progress(&straight_drive(5.0, 8.0));
-        assert!(
-            (p.progress_ratio - 1.0).abs() < 1e-9,
-            "{}",
-            p.progress_ratio
-        );
+        assert!((p.progress_ratio - 1.0).abs() < 1e-9, "{}", p.progress_ratio);
+        assert!((p.route_progress - 1.0).abs() < 1e-9);
+        assert!(!p.stalled);
         assert_eq!(p.speed_err_mean, 0.0);
     }
 
     #[test]
-    fn a_stopped_ego_makes_no_progress() {
+    fn a_stopped_ego_makes_no_progress_and_stalls() {
         let p = progress(&stopped_drive(5.0, 8.0));
-        assert!(p.progress_ratio.abs() < 1e-9, "{}", p.progress_ratio);
+        assert!(p.progress_ratio.abs() < 1e-9 && p.route_progress.abs() < 1e-9);
+        assert!(p.stalled);
         assert!((p.speed_err_mean - 5.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn leaving_the_path_keeps_driven_progress_but_loses_route_progress() {
+        // At the log's speed but turned 90° left after 2 s: it drove as far as the log.
+        let tr = drive(5.0, 8.0, |t, _| {
+            let p = if t <= 2.0 {
+                Pose2::new(5.0 * t, 0.0, 0.0)
+            } else {
+                Pose2::new(10.0, 5.0 * (t - 2.0), std::f64::consts::FRAC_PI_2)
+            };
+            VehicleState::new(p, 5.0)
+        });
+        let p = progress(&tr);
+        assert!((p.progress_ratio - 1.0).abs() < 1e-9, "{}", p.progress_ratio);
+        assert!(p.route_progress < 0.3, "{}", p.route_progress);
+        assert!(!p.stalled);
     }
 }

@@ -101,16 +101,16 @@ fn finite_runs(points: &[(f64, f64)]) -> Vec<Vec<(f64, f64)>> {
 
 /// Closed-loop p10 and p90 across episodes at each second (over the episodes that reach it),
 /// starting with (0, 0, 0). Empty for fewer than two episodes.
-fn band(eps: &[crate::metrics::EpisodeMetrics]) -> Vec<(f64, f64, f64)> {
+fn band(eps: &[crate::metrics::EpisodeMean]) -> Vec<(f64, f64, f64)> {
     if eps.len() < 2 {
         return Vec::new();
     }
-    let len = eps.iter().map(|e| e.drift.d_at_s.len()).max().unwrap_or(0);
+    let len = eps.iter().map(|e| e.d_at_s.len()).max().unwrap_or(0);
     let mut out = vec![(0.0, 0.0, 0.0)];
     for k in 0..len {
         let xs: Vec<f64> = eps
             .iter()
-            .filter_map(|e| e.drift.d_at_s.get(k).copied())
+            .filter_map(|e| e.d_at_s.get(k).copied())
             .collect();
         out.push(((k + 1) as f64, percentile(&xs, 10.0), percentile(&xs, 90.0)));
     }
