@@ -21,6 +21,7 @@ pub mod io;
 pub mod lanes;
 pub mod map;
 pub mod metrics;
+pub mod mlp_fast;
 pub mod model;
 pub mod openloop;
 pub mod planner;

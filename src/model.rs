@@ -2,8 +2,10 @@
 //! normalised input features to m × 2 outputs, its training step with the encoding-specific
 //! loss, safetensors checkpoints, and a plain-Rust copy of the weights for inference.
 //!
-//! All tensor code lives in this module, so another burn backend (wgpu, cuda) can be
-//! switched in by changing [`training_device`] alone.
+//! [`Trainer`] runs [`crate::mlp_fast`] by default (our own kernels, the same bytes on every
+//! CPU); the burn path here is its reference ([`TrainBackend::Burn`]), and burn-store reads
+//! the checkpoints. All burn tensor code lives in this module, so another burn backend
+//! (wgpu, cuda) can be switched in by changing [`training_device`] alone.
 //!
 //! Weights are initialised from our own seeded RNG (PyTorch's default `U(−1/√fan_in,
 //! 1/√fan_in)`), never from a backend's global RNG, so trainings running in parallel threads
@@ -20,6 +22,7 @@ use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::encoding::{Encoding, Loss};
+use crate::mlp_fast::FastTrainer;
 
 /// Network shape.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize, Hash)]
@@ -114,14 +117,40 @@ impl Mlp {
         Ok(InferenceMlp { layers })
     }
 
-    /// Serialise the weights as safetensors bytes.
+    /// Serialise the weights as safetensors bytes, deterministically (burn-store's own
+    /// writer orders `__metadata__` by a `HashMap`): [`crate::mlp_fast::dense_safetensors`].
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
-        let mut store = SafetensorsStore::from_bytes(None);
-        self.save_into(&mut store)
-            .map_err(|e| anyhow::anyhow!("cannot serialise weights: {e}"))?;
-        store
-            .get_bytes()
-            .map_err(|e| anyhow::anyhow!("cannot serialise weights: {e}"))
+        Ok(crate::mlp_fast::dense_safetensors(
+            &self.to_inference()?.layers,
+        ))
+    }
+
+    /// The gradients of this model's parameters in `grads`, laid out as [`DenseLayer`]s.
+    pub fn gradients(&self, grads: &burn::tensor::Gradients) -> Result<Vec<DenseLayer>> {
+        let read = |t: Option<Tensor<2>>, what: &str| -> Result<Vec<f32>> {
+            let t = t.ok_or_else(|| anyhow::anyhow!("no gradient for {what}"))?;
+            Ok(t.into_data()
+                .as_slice::<f32>()
+                .map_err(|e| anyhow::anyhow!("{what} gradient read-back: {e:?}"))?
+                .to_vec())
+        };
+        let layer = |l: &Linear| -> Result<DenseLayer> {
+            let w = l.weight.val();
+            let [n_in, n_out] = w.dims();
+            let bias = match &l.bias {
+                Some(b) => read(b.val().grad(grads).map(|g| g.unsqueeze()), "bias")?,
+                None => vec![0.0; n_out],
+            };
+            Ok(DenseLayer {
+                n_in,
+                n_out,
+                weight: read(w.grad(grads), "weight")?,
+                bias,
+            })
+        };
+        let mut layers = self.hidden.iter().map(layer).collect::<Result<Vec<_>>>()?;
+        layers.push(layer(&self.output)?);
+        Ok(layers)
     }
 
     /// Rebuild a model of shape `cfg` from safetensors bytes; `origin` names the file in errors.
@@ -201,8 +230,104 @@ pub struct OptimConfig {
     pub weight_decay: f64,
 }
 
-/// A model with its AdamW optimiser on the training device.
+/// Which implementation a [`Trainer`] runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TrainBackend {
+    /// [`crate::mlp_fast`]: our own kernels, the same bytes on every CPU. The default.
+    #[default]
+    Fast,
+    /// burn 0.22 flex with autodiff and burn's AdamW: the reference.
+    Burn,
+}
+
+/// The planner MLP with its AdamW optimiser.
 pub struct Trainer {
+    engine: Engine,
+}
+
+enum Engine {
+    Fast(FastTrainer),
+    Burn(BurnTrainer),
+}
+
+/// The trainer's current weights.
+pub enum TrainedWeights<'a> {
+    Fast(&'a FastTrainer),
+    Burn(&'a Mlp),
+}
+
+impl TrainedWeights<'_> {
+    /// Plain-Rust copy of the weights for inference.
+    pub fn to_inference(&self) -> Result<InferenceMlp> {
+        match self {
+            TrainedWeights::Fast(t) => Ok(t.to_inference()),
+            TrainedWeights::Burn(m) => m.to_inference(),
+        }
+    }
+
+    /// Safetensors bytes ([`crate::mlp_fast::dense_safetensors`]): equal weights, equal bytes.
+    pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        match self {
+            TrainedWeights::Fast(t) => Ok(t.to_safetensors()),
+            TrainedWeights::Burn(m) => m.to_safetensors(),
+        }
+    }
+}
+
+impl Trainer {
+    /// The default (fast) trainer.
+    pub fn new(
+        cfg: &ModelConfig,
+        opt: &OptimConfig,
+        encoding: Encoding,
+        loss: Loss,
+        seed: u64,
+    ) -> Self {
+        Self::with_backend(cfg, opt, encoding, loss, seed, TrainBackend::Fast)
+    }
+
+    pub fn with_backend(
+        cfg: &ModelConfig,
+        opt: &OptimConfig,
+        encoding: Encoding,
+        loss: Loss,
+        seed: u64,
+        backend: TrainBackend,
+    ) -> Self {
+        let engine = match backend {
+            TrainBackend::Fast => Engine::Fast(FastTrainer::new(cfg, opt, encoding, loss, seed)),
+            TrainBackend::Burn => Engine::Burn(BurnTrainer::new(cfg, opt, encoding, loss, seed)),
+        };
+        Trainer { engine }
+    }
+
+    pub fn backend(&self) -> TrainBackend {
+        match self.engine {
+            Engine::Fast(_) => TrainBackend::Fast,
+            Engine::Burn(_) => TrainBackend::Burn,
+        }
+    }
+
+    /// One optimiser step on a batch (`x`: batch × n_in, `y`: batch × n_out, row-major).
+    /// Returns the batch loss before the step.
+    pub fn step(&mut self, x: Vec<f32>, y: Vec<f32>) -> f32 {
+        match &mut self.engine {
+            Engine::Fast(t) => t.step(&x, &y),
+            Engine::Burn(t) => t.step(x, y),
+        }
+    }
+
+    pub fn model(&self) -> TrainedWeights<'_> {
+        match &self.engine {
+            Engine::Fast(t) => TrainedWeights::Fast(t),
+            Engine::Burn(t) => TrainedWeights::Burn(t.model()),
+        }
+    }
+}
+
+/// A burn model with burn's AdamW optimiser on the training device (the reference
+/// implementation of [`Trainer`]).
+pub struct BurnTrainer {
     /// Always `Some` between calls; taken while the optimiser consumes it.
     model: Option<Mlp>,
     optim: burn::optim::ModuleOptimizer,
@@ -214,7 +339,7 @@ pub struct Trainer {
     n_out: usize,
 }
 
-impl Trainer {
+impl BurnTrainer {
     pub fn new(
         cfg: &ModelConfig,
         opt: &OptimConfig,
@@ -227,7 +352,7 @@ impl Trainer {
         let optim = AdamWConfig::new()
             .with_weight_decay(opt.weight_decay as f32)
             .init();
-        Trainer {
+        BurnTrainer {
             model: Some(model),
             optim,
             device,
@@ -435,25 +560,43 @@ mod tests {
             hidden: vec![16],
             n_out: 2,
         };
-        let mut t = Trainer::new(
-            &cfg,
-            &OptimConfig {
-                lr: 1e-2,
-                weight_decay: 0.0,
-            },
-            Encoding::Relative,
-            Loss::L2,
-            1,
-        );
         let x: Vec<f32> = (0..64).flat_map(|i| [i as f32 / 64.0, 1.0]).collect();
         let y: Vec<f32> = (0..64)
             .flat_map(|i| [2.0 * i as f32 / 64.0, -1.0])
             .collect();
-        let first = t.step(x.clone(), y.clone());
-        let mut last = first;
-        for _ in 0..200 {
-            last = t.step(x.clone(), y.clone());
+        for backend in [TrainBackend::Fast, TrainBackend::Burn] {
+            let mut t = Trainer::with_backend(
+                &cfg,
+                &OptimConfig {
+                    lr: 1e-2,
+                    weight_decay: 0.0,
+                },
+                Encoding::Relative,
+                Loss::L2,
+                1,
+                backend,
+            );
+            assert_eq!(t.backend(), backend);
+            let first = t.step(x.clone(), y.clone());
+            let mut last = first;
+            for _ in 0..200 {
+                last = t.step(x.clone(), y.clone());
+            }
+            assert!(last < first * 0.1, "{backend:?}: {first} -> {last}");
         }
-        assert!(last < first * 0.1, "{first} -> {last}");
+        assert_eq!(
+            Trainer::new(
+                &cfg,
+                &OptimConfig {
+                    lr: 1e-2,
+                    weight_decay: 0.0
+                },
+                Encoding::Relative,
+                Loss::L2,
+                1
+            )
+            .backend(),
+            TrainBackend::Fast
+        );
     }
 }
