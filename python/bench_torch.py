@@ -1,6 +1,7 @@
 """PyTorch CPU reference for `sim-eval bench`: training throughput of the planner MLP.
 
-The same network, batch, loss and optimiser as the burn trainer in `src/model.rs`:
+The same network, batch, loss and optimiser as the trainers in `src/mlp_fast.rs` (the
+default) and `src/model.rs` (burn):
 16 -> 256 -> 256 -> 12 (ReLU), L1 loss (mean over batch and outputs, the `relative`
 encoding), AdamW with burn's defaults (betas 0.9/0.999, eps 1e-5) and the crate's
 lr 1e-3 / weight decay 1e-4, on random seeded data. Prints one JSON object on stdout.

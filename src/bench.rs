@@ -2,13 +2,15 @@
 //! invocation so that peers are compared under the same machine load.
 //!
 //! 1. **Training throughput** of the default MLP (16 → 256 → 256 → 12, ReLU, AdamW, L1 loss,
-//!    relative encoding, batch 256) on seeded random data: burn flex (single-threaded: this
-//!    build enables neither burn-flex's `rayon` nor its `simd` feature) against PyTorch on the
-//!    CPU with one thread, run as a subprocess (`python/bench_torch.py`, embedded in the
-//!    binary and fed to the interpreter on stdin, or a file given in
+//!    relative encoding, batch 256) on seeded random data: the default trainer
+//!    ([`crate::mlp_fast`]) and burn flex (single-threaded: this build enables neither
+//!    burn-flex's `rayon` nor its `simd` feature), their timed chunks interleaved, against
+//!    PyTorch on the CPU with one thread, run as a subprocess (`python/bench_torch.py`,
+//!    embedded in the binary and fed to the interpreter on stdin, or a file given in
 //!    [`BenchOptions::torch_script`]).
-//! 2. **Achieved FLOP/s** of the training step (≈ 6·batch·Σ in·out per step: forward 2, backward
-//!    4) against a square f32 matmul through burn flex (gemm, one thread) in the same run.
+//! 2. **Achieved FLOP/s** of the training steps (≈ 6·batch·Σ in·out per step: forward 2,
+//!    backward 4) against a square f32 matmul on one thread in the same run, through the fast
+//!    trainer's own sgemm and through burn flex (the `gemm` crate).
 //! 3. **Closed-loop simulated steps per second**, kinematic and rapier2d, with the scenario's
 //!    learned planner replanning at 2 Hz on one thread, open-loop counterpart off; plus a
 //!    per-component profile with plain timers (each part replayed alone over the recorded
@@ -43,7 +45,10 @@ use crate::env::{
     episode_starts, geometric_contacts, history_at, log_command_clamped, log_pose_clamped,
     offroad_at, run_episode,
 };
-use crate::model::{Mlp, ModelConfig, OptimConfig, Trainer, encoding_loss, training_device};
+use crate::mlp_fast::{FastTrainer, Isa};
+use crate::model::{
+    Mlp, ModelConfig, OptimConfig, TrainBackend, Trainer, encoding_loss, training_device,
+};
 use crate::planner::{LearnedPlanner, Planner};
 use crate::run::{RunContext, SCENARIONET_VERSION, build_planners, run_scenario, source_logs};
 use crate::samples::{DT_WP, DT_WP_US, N_FEATURES, N_HIST, N_OUT, PlannerInput};
@@ -51,7 +56,11 @@ use crate::scenario;
 use crate::train::TrainSpec;
 
 /// Report format tag.
-pub const BENCH_FORMAT: &str = "sim-eval-bench-v1";
+pub const BENCH_FORMAT: &str = "sim-eval-bench-v2";
+/// The goal for the default trainer's throughput over PyTorch's (one thread).
+pub const GOAL_TRAIN_OVER_TORCH: f64 = 1.2;
+/// The goal for the training step's FLOP/s as a fraction of the 1024³ matmul rate.
+pub const GOAL_TRAIN_FRACTION_OF_MATMUL: f64 = 0.85;
 /// The goal for closed-loop throughput on one core with the kinematic backend.
 pub const GOAL_SIM_STEPS_PER_S: f64 = 100_000.0;
 /// The goal for `sim-eval run nuscenes-mini-val` with a warm planner cache, seconds.
@@ -97,7 +106,7 @@ pub struct BenchOptions {
     pub torch_python: Option<PathBuf>,
     /// Run this file instead of the embedded copy of `python/bench_torch.py`.
     pub torch_script: Option<PathBuf>,
-    /// Timed training steps (burn and PyTorch alike).
+    /// Timed training steps (each trainer and PyTorch alike).
     pub train_steps: usize,
     /// Untimed steps before them.
     pub warmup_steps: usize,
@@ -209,6 +218,16 @@ pub struct Throughput {
     pub loss_last: f64,
 }
 
+/// Where a fast training step's time goes (each phase's median over the steps).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FastBreakdown {
+    pub steps: usize,
+    /// Forward (fused bias + ReLU) and the loss with its gradient.
+    pub forward_ms: f64,
+    /// Backward with each layer's AdamW update fused in as soon as its gradients are ready.
+    pub backward_update_ms: f64,
+}
+
 /// Where a burn training step's time goes (same steps, each phase's median over the steps).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StepBreakdown {
@@ -238,9 +257,16 @@ pub struct TrainingBench {
     pub optimizer: String,
     pub loss: String,
     pub warmup_steps: usize,
+    /// The default trainer ([`crate::mlp_fast`]), and the sgemm kernel it ran.
+    pub fast: Throughput,
+    pub fast_kernel: String,
+    pub fast_breakdown: FastBreakdown,
+    /// The burn reference trainer ([`TrainBackend::Burn`]).
     pub burn: Throughput,
     pub burn_breakdown: StepBreakdown,
     pub torch: Outcome<TorchThroughput>,
+    /// Fast samples/s ÷ PyTorch samples/s (best chunks; goal [`GOAL_TRAIN_OVER_TORCH`]).
+    pub ratio_fast_over_torch: Option<f64>,
     /// burn samples/s ÷ PyTorch samples/s.
     pub ratio_burn_over_torch: Option<f64>,
 }
@@ -252,17 +278,27 @@ pub struct FlopsBench {
     pub weights: usize,
     /// 6·batch·Σ in·out.
     pub flops_per_step: f64,
-    /// Achieved by the burn training step of section 1 (`None` when it did not run).
+    /// Achieved by the default (fast) training step of section 1 (`None` when it did not run).
     pub train_gflops: Option<f64>,
+    /// Achieved by the burn training step.
+    pub burn_train_gflops: Option<f64>,
     /// Achieved by the PyTorch step.
     pub torch_gflops: Option<f64>,
     pub matmul_n: usize,
     pub matmul_reps: usize,
-    /// Best and median f32 matmul rate (2·n³ per matmul), burn flex, one thread.
+    /// The fast trainer's sgemm kernel (`avx512`, `avx2+fma`, `scalar`).
+    pub matmul_kernel: String,
+    /// Best and median f32 matmul rate (2·n³ per matmul), one thread, through the fast
+    /// trainer's sgemm.
     pub matmul_gflops_best: f64,
     pub matmul_gflops_median: f64,
-    /// train_gflops ÷ matmul_gflops_best.
+    /// The same through burn flex (the `gemm` crate).
+    pub burn_matmul_gflops_best: f64,
+    pub burn_matmul_gflops_median: f64,
+    /// train_gflops ÷ matmul_gflops_best (goal [`GOAL_TRAIN_FRACTION_OF_MATMUL`]).
     pub train_fraction_of_matmul: Option<f64>,
+    /// burn_train_gflops ÷ burn_matmul_gflops_best.
+    pub burn_train_fraction_of_matmul: Option<f64>,
 }
 
 /// One part of a closed-loop step.
@@ -354,9 +390,12 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
     let load_avg_start = load_avg();
     // Half the reference matmuls before the training section, half after it.
     let early_matmuls = if opts.sections.flops {
-        matmul_rates(opts.matmul_n, opts.matmul_reps / 2, opts.seed)
+        (
+            fast_matmul_rates(opts.matmul_n, opts.matmul_reps / 2, opts.seed),
+            matmul_rates(opts.matmul_n, opts.matmul_reps / 2, opts.seed),
+        )
     } else {
-        Vec::new()
+        (Vec::new(), Vec::new())
     };
     let training = if opts.sections.training {
         Outcome::Measured(training_bench(opts)?)
@@ -523,32 +562,50 @@ fn random_batches(batch: usize, n: usize, seed: u64) -> Vec<(Vec<f32>, Vec<f32>)
         .collect()
 }
 
-fn burn_throughput(opts: &BenchOptions, cfg: &ModelConfig, opt: &OptimConfig) -> Throughput {
+/// The default (fast) and the burn trainer on the same batches, each round's chunk of one
+/// right after the other's so both see the same machine load.
+fn trainer_throughputs(
+    opts: &BenchOptions,
+    cfg: &ModelConfig,
+    opt: &OptimConfig,
+) -> [Throughput; 2] {
     let pool = random_batches(opts.batch, 8, opts.seed);
-    let mut trainer = Trainer::new(cfg, opt, Encoding::Relative, Loss::L1, opts.seed);
-    for i in 0..opts.warmup_steps {
-        let (x, y) = &pool[i % pool.len()];
-        black_box(trainer.step(x.clone(), y.clone()));
-    }
-    let mut first = f64::NAN;
-    let mut last = f64::NAN;
-    let mut chunks = Vec::new();
-    let mut i = 0;
-    let sw = Stopwatch::start();
-    for n in round_sizes(opts.train_steps, opts.rounds) {
-        let t = Instant::now();
-        for _ in 0..n {
+    let mut trainers = [TrainBackend::Fast, TrainBackend::Burn].map(|b| {
+        let mut t = Trainer::with_backend(cfg, opt, Encoding::Relative, Loss::L1, opts.seed, b);
+        for i in 0..opts.warmup_steps {
             let (x, y) = &pool[i % pool.len()];
-            last = trainer.step(x.clone(), y.clone()) as f64;
-            if i == 0 {
-                first = last;
-            }
-            i += 1;
+            black_box(t.step(x.clone(), y.clone()));
         }
-        chunks.push((n, t.elapsed().as_secs_f64()));
+        t
+    });
+    let mut first = [f64::NAN; 2];
+    let mut last = [f64::NAN; 2];
+    let mut chunks: [Vec<(usize, f64)>; 2] = [Vec::new(), Vec::new()];
+    let mut cpu: [Option<f64>; 2] = [Some(0.0); 2];
+    let mut i = 0;
+    for n in round_sizes(opts.train_steps, opts.rounds) {
+        for (k, trainer) in trainers.iter_mut().enumerate() {
+            let sw = Stopwatch::start();
+            for j in i..i + n {
+                let (x, y) = &pool[j % pool.len()];
+                last[k] = trainer.step(x.clone(), y.clone()) as f64;
+                if j == 0 {
+                    first[k] = last[k];
+                }
+            }
+            let t = sw.stop();
+            chunks[k].push((n, t.wall_s));
+            cpu[k] = cpu[k].zip(t.cpu_s).map(|(a, b)| a + b);
+        }
+        i += n;
     }
-    let timing = sw.stop();
-    throughput(opts.batch, &chunks, timing, first, last)
+    std::array::from_fn(|k| {
+        let timing = Timing {
+            wall_s: chunks[k].iter().map(|c| c.1).sum(),
+            cpu_s: cpu[k],
+        };
+        throughput(opts.batch, &chunks[k], timing, first[k], last[k])
+    })
 }
 
 /// `steps` split into `rounds` chunks as evenly as possible (as `bench_torch.py` does).
@@ -589,6 +646,34 @@ fn throughput(
     }
 }
 
+/// The fast trainer's step with its phase timers.
+fn fast_breakdown(opts: &BenchOptions, cfg: &ModelConfig, opt: &OptimConfig) -> FastBreakdown {
+    let steps = opts.train_steps.div_ceil(3).max(1);
+    let pool = random_batches(opts.batch, 8, opts.seed);
+    let mut t = FastTrainer::new(cfg, opt, Encoding::Relative, Loss::L1, opts.seed);
+    let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
+    for i in 0..opts.warmup_steps.min(5) + steps {
+        let (x, y) = &pool[i % pool.len()];
+        let (loss, f, b) = t.step_timed(x, y);
+        black_box(loss);
+        if i >= opts.warmup_steps.min(5) {
+            fwd.push(f);
+            bwd.push(b);
+        }
+    }
+    FastBreakdown {
+        steps,
+        forward_ms: median_ms(fwd),
+        backward_update_ms: median_ms(bwd),
+    }
+}
+
+/// Median of seconds, in ms: robust to the steps that other load on the machine delayed.
+fn median_ms(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    1e3 * v[v.len() / 2]
+}
+
 /// The same step as [`Trainer::step`], with a timer between its phases.
 fn burn_breakdown(opts: &BenchOptions, cfg: &ModelConfig, opt: &OptimConfig) -> StepBreakdown {
     let steps = opts.train_steps.div_ceil(3).max(1);
@@ -620,16 +705,11 @@ fn burn_breakdown(opts: &BenchOptions, cfg: &ModelConfig, opt: &OptimConfig) -> 
             upd.push((t3 - t2).as_secs_f64());
         }
     }
-    // Medians: robust to the steps that other load on the machine delayed.
-    let ms = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        1e3 * v[v.len() / 2]
-    };
     StepBreakdown {
         steps,
-        forward_ms: ms(fwd),
-        backward_ms: ms(bwd),
-        optimizer_ms: ms(upd),
+        forward_ms: median_ms(fwd),
+        backward_ms: median_ms(bwd),
+        optimizer_ms: median_ms(upd),
     }
 }
 
@@ -816,18 +896,23 @@ fn torch_throughput(
 
 fn training_bench(opts: &BenchOptions) -> Result<TrainingBench> {
     let (cfg, opt) = default_model();
-    let burn = burn_throughput(opts, &cfg, &opt);
-    if !(burn.loss_last.is_finite()) {
-        bail!(
-            "burn training diverged on random data (loss {})",
-            burn.loss_last
-        );
+    let [fast, burn] = trainer_throughputs(opts, &cfg, &opt);
+    for (name, t) in [("fast", &fast), ("burn", &burn)] {
+        if !(t.loss_last.is_finite()) {
+            bail!(
+                "{name} training diverged on random data (loss {})",
+                t.loss_last
+            );
+        }
     }
     let torch = torch_throughput(opts, &cfg, &opt);
+    let fast_breakdown = fast_breakdown(opts, &cfg, &opt);
     let burn_breakdown = burn_breakdown(opts, &cfg, &opt);
-    let ratio = torch
-        .measured()
-        .map(|t| burn.best_samples_per_s / t.throughput.best_samples_per_s);
+    let over_torch = |t: &Throughput| {
+        torch
+            .measured()
+            .map(|p| t.best_samples_per_s / p.throughput.best_samples_per_s)
+    };
     Ok(TrainingBench {
         model: model_name(&cfg),
         optimizer: format!(
@@ -836,10 +921,14 @@ fn training_bench(opts: &BenchOptions) -> Result<TrainingBench> {
         ),
         loss: "L1 (relative encoding)".into(),
         warmup_steps: opts.warmup_steps,
+        ratio_fast_over_torch: over_torch(&fast),
+        ratio_burn_over_torch: over_torch(&burn),
+        fast,
+        fast_kernel: Isa::best().to_string(),
+        fast_breakdown,
         burn,
         burn_breakdown,
         torch,
-        ratio_burn_over_torch: ratio,
     })
 }
 
@@ -857,6 +946,24 @@ fn best_and_median(mut rates: Vec<f64>) -> (f64, f64) {
         Some(&best) => (best, rates[rates.len() / 2]),
         None => (f64::NAN, f64::NAN),
     }
+}
+
+/// GFLOP/s of each of `reps` timed n×n×n f32 matmuls (after one untimed) through the fast
+/// trainer's sgemm ([`crate::mlp_fast::sgemm`], the kernel [`Isa::best`] picks).
+pub fn fast_matmul_rates(n: usize, reps: usize, seed: u64) -> Vec<f64> {
+    let mut rng = StdRng::seed_from_u64(seed ^ 0x6d6d);
+    let unit = Normal::new(0.0f32, 1.0).expect("valid normal");
+    let mut mat = || -> Vec<f32> { (0..n * n).map(|_| unit.sample(&mut rng)).collect() };
+    let (a, b) = (mat(), mat());
+    let mut c = vec![0.0f32; n * n];
+    let isa = Isa::best();
+    let flops = 2.0 * (n as f64).powi(3);
+    let mut run = || {
+        crate::mlp_fast::sgemm(isa, n, n, n, &a, &b, &mut c);
+        black_box(&c);
+    };
+    run();
+    (0..reps).map(|_| flops / secs(&mut run) / 1e9).collect()
 }
 
 /// GFLOP/s of each of `reps` timed n×n×n f32 matmuls (after one untimed) through burn flex.
@@ -878,33 +985,43 @@ pub fn matmul_rates(n: usize, reps: usize, seed: u64) -> Vec<f64> {
     (0..reps).map(|_| flops / secs(run) / 1e9).collect()
 }
 
-/// `early`: matmul rates measured before the training section (the rest are measured now,
-/// so the reference spans the training run's load).
+/// `early`: matmul rates (fast sgemm, burn flex) measured before the training section (the
+/// rest are measured now, so the reference spans the training run's load).
 fn flops_bench(
     opts: &BenchOptions,
     training: Option<&TrainingBench>,
-    mut early: Vec<f64>,
+    early: (Vec<f64>, Vec<f64>),
 ) -> FlopsBench {
     let (cfg, _) = default_model();
     let flops_per_step = train_step_flops(&cfg, opts.batch);
-    let late = opts.matmul_reps.max(1).saturating_sub(early.len()).max(1);
-    early.extend(matmul_rates(opts.matmul_n, late, opts.seed));
-    let matmul_reps = early.len();
-    let (best, median) = best_and_median(early);
-    let train_gflops = training.map(|t| flops_per_step / (t.burn.ms_per_step * 1e-3) / 1e9);
+    let (mut fast, mut burn) = early;
+    let late = opts.matmul_reps.max(1).saturating_sub(fast.len()).max(1);
+    fast.extend(fast_matmul_rates(opts.matmul_n, late, opts.seed));
+    burn.extend(matmul_rates(opts.matmul_n, late, opts.seed));
+    let matmul_reps = fast.len();
+    let (best, median) = best_and_median(fast);
+    let (burn_best, burn_median) = best_and_median(burn);
+    let gflops = |t: &Throughput| flops_per_step / (t.ms_per_step * 1e-3) / 1e9;
+    let train_gflops = training.map(|t| gflops(&t.fast));
+    let burn_train_gflops = training.map(|t| gflops(&t.burn));
     let torch_gflops = training
         .and_then(|t| t.torch.measured())
-        .map(|t| flops_per_step / (t.throughput.ms_per_step * 1e-3) / 1e9);
+        .map(|t| gflops(&t.throughput));
     FlopsBench {
         weights: weight_count(&cfg),
         flops_per_step,
         train_gflops,
+        burn_train_gflops,
         torch_gflops,
         matmul_n: opts.matmul_n,
         matmul_reps,
+        matmul_kernel: Isa::best().to_string(),
         matmul_gflops_best: best,
         matmul_gflops_median: median,
+        burn_matmul_gflops_best: burn_best,
+        burn_matmul_gflops_median: burn_median,
         train_fraction_of_matmul: train_gflops.map(|g| g / best),
+        burn_train_fraction_of_matmul: burn_train_gflops.map(|g| g / burn_best),
     }
 }
 
@@ -1368,10 +1485,10 @@ pub fn render(r: &BenchReport) -> String {
                 t.model,
                 t.optimizer,
                 t.loss,
-                t.burn.batch,
+                t.fast.batch,
                 t.warmup_steps,
-                t.burn.steps,
-                t.burn.rounds
+                t.fast.steps,
+                t.fast.rounds
             );
             let _ = writeln!(
                 o,
@@ -1391,7 +1508,12 @@ pub fn render(r: &BenchReport) -> String {
                     cpu_note(&t.timing)
                 );
             };
-            row(&mut o, "burn flex".into(), &t.burn);
+            row(
+                &mut o,
+                format!("sim-eval fast ({})", t.fast_kernel),
+                &t.fast,
+            );
+            row(&mut o, "burn flex (reference)".into(), &t.burn);
             match &t.torch {
                 Outcome::Measured(p) => row(
                     &mut o,
@@ -1402,9 +1524,23 @@ pub fn render(r: &BenchReport) -> String {
                     let _ = writeln!(o, "   PyTorch: not available ({why})");
                 }
             }
-            if let Some(ratio) = t.ratio_burn_over_torch {
-                let _ = writeln!(o, "   burn / PyTorch = {ratio:.2} (best chunks)");
+            if let (Some(f), Some(b)) = (t.ratio_fast_over_torch, t.ratio_burn_over_torch) {
+                let _ = writeln!(
+                    o,
+                    "   fast / PyTorch = {f:.2} (goal ≥ {GOAL_TRAIN_OVER_TORCH}), burn / PyTorch = {b:.2} (best chunks)"
+                );
             }
+            let _ = writeln!(
+                o,
+                "   fast / burn = {:.2} (best chunks)",
+                t.fast.best_samples_per_s / t.burn.best_samples_per_s
+            );
+            let f = &t.fast_breakdown;
+            let _ = writeln!(
+                o,
+                "   fast step breakdown (medians of {} steps): forward+loss {:.3} ms, backward+AdamW {:.3} ms",
+                f.steps, f.forward_ms, f.backward_update_ms
+            );
             let b = &t.burn_breakdown;
             let _ = writeln!(
                 o,
@@ -1422,24 +1558,37 @@ pub fn render(r: &BenchReport) -> String {
         Outcome::Measured(f) => {
             let _ = writeln!(
                 o,
-                "   {:.1} MFLOP per step; f32 matmul {n}×{n}×{n} (burn flex, 1 thread): best {:.1} GFLOP/s, median {:.1}",
+                "   {:.1} MFLOP per step; f32 matmul {n}×{n}×{n}, 1 thread: fast sgemm ({}) best {:.1} GFLOP/s, median {:.1}; burn flex (gemm) best {:.1}, median {:.1}",
                 f.flops_per_step / 1e6,
+                f.matmul_kernel,
                 f.matmul_gflops_best,
                 f.matmul_gflops_median,
+                f.burn_matmul_gflops_best,
+                f.burn_matmul_gflops_median,
                 n = f.matmul_n
             );
             if let Some(g) = f.train_gflops {
                 let _ = writeln!(
                     o,
-                    "   burn training step: {g:.2} GFLOP/s = {:.0} % of the matmul rate",
-                    100.0 * f.train_fraction_of_matmul.unwrap_or(f64::NAN)
+                    "   fast training step: {g:.2} GFLOP/s = {:.0} % of its sgemm's rate (goal ≥ {:.0} %), {:.0} % of burn flex's",
+                    100.0 * f.train_fraction_of_matmul.unwrap_or(f64::NAN),
+                    100.0 * GOAL_TRAIN_FRACTION_OF_MATMUL,
+                    100.0 * g / f.burn_matmul_gflops_best
+                );
+            }
+            if let Some(g) = f.burn_train_gflops {
+                let _ = writeln!(
+                    o,
+                    "   burn training step: {g:.2} GFLOP/s = {:.0} % of the burn flex matmul rate",
+                    100.0 * f.burn_train_fraction_of_matmul.unwrap_or(f64::NAN)
                 );
             }
             if let Some(g) = f.torch_gflops {
                 let _ = writeln!(
                     o,
-                    "   PyTorch training step: {g:.2} GFLOP/s = {:.0} % of the burn matmul rate",
-                    100.0 * g / f.matmul_gflops_best
+                    "   PyTorch training step: {g:.2} GFLOP/s = {:.0} % of the fast sgemm rate, {:.0} % of burn flex's",
+                    100.0 * g / f.matmul_gflops_best,
+                    100.0 * g / f.burn_matmul_gflops_best
                 );
             }
         }
@@ -1631,17 +1780,26 @@ mod tests {
     }
 
     #[test]
-    fn quick_bench_without_data_reports_burn_and_renders() {
+    fn quick_bench_without_data_reports_both_trainers_and_renders() {
         let r = run_bench(&quick()).unwrap();
         let t = r.training.measured().expect("training measured");
-        assert!(t.burn.samples_per_s > 0.0 && t.burn.loss_last.is_finite());
-        assert!(t.ratio_burn_over_torch.is_none());
+        for x in [&t.fast, &t.burn] {
+            assert!(x.samples_per_s > 0.0 && x.loss_last.is_finite());
+        }
+        // Same data, same initial weights: the two trainers start from the same loss.
+        assert!((t.fast.loss_first - t.burn.loss_first).abs() < 1e-5 * t.burn.loss_first);
+        assert!(t.ratio_burn_over_torch.is_none() && t.ratio_fast_over_torch.is_none());
+        assert!(t.fast_breakdown.forward_ms > 0.0 && t.fast_breakdown.backward_update_ms > 0.0);
         let f = r.flops.measured().expect("flops measured");
-        assert!(f.matmul_gflops_best > 0.0 && f.train_gflops.unwrap() > 0.0);
+        assert!(f.matmul_gflops_best > 0.0 && f.burn_matmul_gflops_best > 0.0);
+        assert!(f.train_gflops.unwrap() > 0.0 && f.burn_train_gflops.unwrap() > 0.0);
+        assert_eq!(f.matmul_reps, 2);
         let text = render(&r);
         assert!(text.contains("PyTorch: not available ("), "{text}");
         assert!(
-            text.contains("burn flex") && text.contains("GFLOP/s"),
+            text.contains("sim-eval fast (")
+                && text.contains("burn flex (reference)")
+                && text.contains("GFLOP/s"),
             "{text}"
         );
         assert!(
@@ -1683,6 +1841,26 @@ mod tests {
         let r = run_bench(&opts).unwrap();
         println!("{}", render(&r));
         println!("{}", serde_json::to_string_pretty(&r).unwrap());
+    }
+
+    /// Sections 1 and 2 alone, printed: `cargo test --release --lib
+    /// bench::tests::training_sections -- --ignored --nocapture`, with `SIM_EVAL_TORCH_PYTHON`
+    /// naming a Python with torch (optional).
+    #[test]
+    #[ignore = "a minute of benchmarking; run by hand"]
+    fn training_sections_print_their_table() {
+        let opts = BenchOptions {
+            torch_python: std::env::var_os("SIM_EVAL_TORCH_PYTHON").map(PathBuf::from),
+            sections: Sections {
+                training: true,
+                flops: true,
+                closed_loop: false,
+                run: false,
+            },
+            ..BenchOptions::default()
+        };
+        let r = run_bench(&opts).unwrap();
+        println!("{}", render(&r));
     }
 
     /// With the mini data present: a tiny scenario (2 epochs, one encoding) through sections

@@ -52,7 +52,11 @@ impl Isa {
     pub fn is_available(self) -> bool {
         match self {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            Isa::Avx512 => {
+                std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
             #[cfg(target_arch = "x86_64")]
             Isa::Avx2 => {
                 std::arch::is_x86_feature_detected!("avx2")
@@ -315,7 +319,7 @@ macro_rules! simd_kernels {
         wide = ($mrw:literal, $nvw:literal),
         narrow = ($mrn:literal, $nvn:literal)
     ) => {
-        use super::{Epi, Gemm, KC, Scratch, pack_b};
+        use super::{Epi, Gemm, KC, Scratch};
 
         /// One MR × (NV·L) tile of C over `kc` steps of k.
         struct Tile {
@@ -418,65 +422,187 @@ macro_rules! simd_kernels {
             }
         }
 
+        /// `B` rows `k0..k0+kc` into panels of `nrf` columns, `[panel][q][nrf]`, zero-padded.
+        /// A transposed `B` (`rs_b == 1`) goes through 8 × 8 register transposes.
+        #[target_feature(enable = $feat)]
+        unsafe fn pack_b(g: &Gemm, k0: usize, kc: usize, nrf: usize, out: &mut Vec<f32>) -> usize {
+            unsafe {
+                if g.cs_b == 1 || g.rs_b != 1 {
+                    return super::pack_b(g, k0, kc, nrf, out);
+                }
+                let panels = g.n.div_ceil(nrf);
+                let need = panels * kc * nrf;
+                if out.len() < need {
+                    out.resize(need, 0.0);
+                }
+                let k8 = kc - kc % 8;
+                for p in 0..panels {
+                    let n0 = p * nrf;
+                    let nr = nrf.min(g.n - n0);
+                    let dst = out.as_mut_ptr().add(p * kc * nrf);
+                    let j8 = nr - nr % 8;
+                    // Element (q, j) of the panel is b[(k0 + q) + (n0 + j)·cs_b].
+                    let src = |q: usize, j: usize| g.b.add(k0 + q + (n0 + j) * g.cs_b);
+                    for j in (0..j8).step_by(8) {
+                        for q in (0..k8).step_by(8) {
+                            let mut r = [_mm256_setzero_ps(); 8];
+                            for (i, v) in r.iter_mut().enumerate() {
+                                *v = _mm256_loadu_ps(src(q, j + i));
+                            }
+                            let t = transpose8(r);
+                            for (i, v) in t.iter().enumerate() {
+                                _mm256_storeu_ps(dst.add((q + i) * nrf + j), *v);
+                            }
+                        }
+                        for q in k8..kc {
+                            for i in 0..8 {
+                                *dst.add(q * nrf + j + i) = *src(q, j + i);
+                            }
+                        }
+                    }
+                    for j in j8..nr {
+                        for q in 0..kc {
+                            *dst.add(q * nrf + j) = *src(q, j);
+                        }
+                    }
+                    if nr < nrf {
+                        for q in 0..kc {
+                            std::ptr::write_bytes(dst.add(q * nrf + nr), 0, nrf - nr);
+                        }
+                    }
+                }
+                panels
+            }
+        }
+
+        /// Rows of `r` become columns.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
+            let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+            let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+            let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+            let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+            let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+            let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+            let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+            let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+            let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+            let s1 = _mm256_shuffle_ps::<0xee>(t0, t2);
+            let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+            let s3 = _mm256_shuffle_ps::<0xee>(t1, t3);
+            let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+            let s5 = _mm256_shuffle_ps::<0xee>(t4, t6);
+            let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+            let s7 = _mm256_shuffle_ps::<0xee>(t5, t7);
+            [
+                _mm256_permute2f128_ps::<0x20>(s0, s4),
+                _mm256_permute2f128_ps::<0x20>(s1, s5),
+                _mm256_permute2f128_ps::<0x20>(s2, s6),
+                _mm256_permute2f128_ps::<0x20>(s3, s7),
+                _mm256_permute2f128_ps::<0x31>(s0, s4),
+                _mm256_permute2f128_ps::<0x31>(s1, s5),
+                _mm256_permute2f128_ps::<0x31>(s2, s6),
+                _mm256_permute2f128_ps::<0x31>(s3, s7),
+            ]
+        }
+
+        /// Loop nest: k blocks of KC (B packed once per block), row blocks of about
+        /// 256 (A packed per block so it stays in L2), B panels, MR-row tiles.
         #[target_feature(enable = $feat)]
         unsafe fn gemm_tiles<const MR: usize, const NV: usize>(g: &Gemm, s: &mut Scratch) {
             unsafe {
                 let nrf = NV * L;
+                let mc = (256 / MR).max(1) * MR;
                 let mut k0 = 0;
                 loop {
                     let kc = KC.min(g.k - k0);
                     let first = k0 == 0;
                     let last = k0 + kc == g.k;
                     let panels = pack_b(g, k0, kc, nrf, &mut s.pack);
-                    // The rows of a last, partial M tile, copied into a zero-padded MR × kc
-                    // block (its padding rows are computed and never stored).
-                    let m_full = g.m - g.m % MR;
-                    if m_full < g.m {
-                        if s.apad.len() < MR * kc {
-                            s.apad.resize(MR * kc, 0.0);
-                        }
-                        s.apad[..MR * kc].fill(0.0);
-                        for r in 0..g.m - m_full {
-                            for q in 0..kc {
-                                s.apad[r * kc + q] =
-                                    *g.a.add((m_full + r) * g.rs_a + (k0 + q) * g.cs_a);
+                    // A with a row stride (row-major A) that several panels reuse is copied
+                    // into MR-row micro-panels, `[tile][q][MR]`, so a tile's broadcasts are
+                    // contiguous; otherwise only a last, partial tile is. Padding rows are
+                    // zero, computed, and never stored.
+                    let pack_a = g.rs_a != 1 && panels > 1;
+                    let mut mb = 0;
+                    while mb < g.m {
+                        let mlen = mc.min(g.m - mb);
+                        let m_full = mlen - mlen % MR;
+                        if pack_a {
+                            let tiles = mlen.div_ceil(MR);
+                            if s.apad.len() < tiles * MR * kc {
+                                s.apad.resize(tiles * MR * kc, 0.0);
+                            }
+                            for t in 0..tiles {
+                                let dst = &mut s.apad[t * MR * kc..(t + 1) * MR * kc];
+                                let rows = MR.min(mlen - t * MR);
+                                for r in 0..rows {
+                                    let src = g.a.add((mb + t * MR + r) * g.rs_a + k0 * g.cs_a);
+                                    for q in 0..kc {
+                                        dst[q * MR + r] = *src.add(q * g.cs_a);
+                                    }
+                                }
+                                if rows < MR {
+                                    for q in 0..kc {
+                                        dst[q * MR + rows..(q + 1) * MR].fill(0.0);
+                                    }
+                                }
+                            }
+                        } else if m_full < mlen {
+                            if s.apad.len() < MR * kc {
+                                s.apad.resize(MR * kc, 0.0);
+                            }
+                            let dst = &mut s.apad[..MR * kc];
+                            dst.fill(0.0);
+                            for r in 0..mlen - m_full {
+                                for q in 0..kc {
+                                    dst[q * MR + r] =
+                                        *g.a.add((mb + m_full + r) * g.rs_a + (k0 + q) * g.cs_a);
+                                }
                             }
                         }
-                    }
-                    for p in 0..panels {
-                        let n0 = p * nrf;
-                        let nr = nrf.min(g.n - n0);
-                        let bp = s.pack.as_ptr().add(p * kc * nrf);
-                        let mut m0 = 0;
-                        while m0 < g.m {
-                            let mr = MR.min(g.m - m0);
-                            let (a, rs_a, cs_a) = if mr == MR {
-                                (g.a.add(m0 * g.rs_a + k0 * g.cs_a), g.rs_a, g.cs_a)
-                            } else {
-                                (s.apad.as_ptr(), kc, 1)
-                            };
-                            let epi = match g.epi {
-                                Epi::None => Epi::None,
-                                Epi::Bias(b) => Epi::Bias(b.add(n0)),
-                                Epi::BiasRelu(b) => Epi::BiasRelu(b.add(n0)),
-                                Epi::ReluMask(h, ldh) => Epi::ReluMask(h.add(m0 * ldh + n0), ldh),
-                            };
-                            tile::<MR, NV>(&Tile {
-                                kc,
-                                a,
-                                rs_a,
-                                cs_a,
-                                b: bp,
-                                c: g.c.add(m0 * g.ldc + n0),
-                                ldc: g.ldc,
-                                mr,
-                                nr,
-                                first,
-                                last,
-                                epi,
-                            });
-                            m0 += MR;
+                        for p in 0..panels {
+                            let n0 = p * nrf;
+                            let nr = nrf.min(g.n - n0);
+                            let bp = s.pack.as_ptr().add(p * kc * nrf);
+                            let mut m0 = 0;
+                            while m0 < mlen {
+                                let mr = MR.min(mlen - m0);
+                                let (a, rs_a, cs_a) = if pack_a {
+                                    (s.apad.as_ptr().add(m0 * kc), 1, MR)
+                                } else if mr == MR {
+                                    (g.a.add((mb + m0) * g.rs_a + k0 * g.cs_a), g.rs_a, g.cs_a)
+                                } else {
+                                    (s.apad.as_ptr(), 1, MR)
+                                };
+                                let row = mb + m0;
+                                let epi = match g.epi {
+                                    Epi::None => Epi::None,
+                                    Epi::Bias(b) => Epi::Bias(b.add(n0)),
+                                    Epi::BiasRelu(b) => Epi::BiasRelu(b.add(n0)),
+                                    Epi::ReluMask(h, ldh) => {
+                                        Epi::ReluMask(h.add(row * ldh + n0), ldh)
+                                    }
+                                };
+                                tile::<MR, NV>(&Tile {
+                                    kc,
+                                    a,
+                                    rs_a,
+                                    cs_a,
+                                    b: bp,
+                                    c: g.c.add(row * g.ldc + n0),
+                                    ldc: g.ldc,
+                                    mr,
+                                    nr,
+                                    first,
+                                    last,
+                                    epi,
+                                });
+                                m0 += MR;
+                            }
                         }
+                        mb += mlen;
                     }
                     k0 += kc;
                     if k0 >= g.k {
@@ -559,7 +685,11 @@ mod avx512 {
         _mm512_mask_mov_ps(v, le, _mm512_setzero_ps())
     }
 
-    simd_kernels!(feature = "avx512f", wide = (12, 2), narrow = (24, 1));
+    simd_kernels!(
+        feature = "avx512f,avx2,fma",
+        wide = (8, 2),
+        narrow = (16, 1)
+    );
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -656,9 +786,10 @@ struct AdamStep {
     /// 1 − β₁, 1 − β₂ (in f32, as burn computes them).
     f1: f32,
     f2: f32,
-    /// Bias corrections 1 − βᵗ.
-    c1: f32,
-    c2: f32,
+    /// Reciprocal bias corrections 1 / (1 − βᵗ) (burn divides by 1 − βᵗ; multiplying
+    /// saves two divisions per weight and moves the update by at most an ulp or so).
+    r1: f32,
+    r2: f32,
     eps: f32,
     lr: f32,
     /// `1 − lr·wd` (computed in f64, as burn does), `None` when `lr·wd == 0`.
@@ -675,7 +806,7 @@ fn adamw_body(s: &AdamStep, w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f3
         let vi = v[i] * s.beta2 + (gi * gi) * s.f2;
         m[i] = mi;
         v[i] = vi;
-        let delta = (mi / s.c1) / ((vi / s.c2).sqrt() + s.eps);
+        let delta = (mi * s.r1) / ((vi * s.r2).sqrt() + s.eps);
         let wd = match s.keep {
             Some(k) => w[i] * k,
             None => w[i],
@@ -1052,8 +1183,8 @@ impl FastTrainer {
             beta2: self.beta2,
             f1: 1.0 - self.beta1,
             f2: 1.0 - self.beta2,
-            c1: 1.0 - self.beta1.powi(t),
-            c2: 1.0 - self.beta2.powi(t),
+            r1: 1.0 / (1.0 - self.beta1.powi(t)),
+            r2: 1.0 / (1.0 - self.beta2.powi(t)),
             eps: self.eps,
             lr: self.lr as f32,
             keep: (decay != 0.0).then(|| (1.0 - decay) as f32),
@@ -1624,5 +1755,101 @@ mod tests {
                 break;
             }
         }
+    }
+
+    #[test]
+    #[ignore = "timing probe"]
+    fn probe_shapes() {
+        let mut rng = StdRng::seed_from_u64(0);
+        let big = randn(1 << 20, 1.0, &mut rng);
+        let bias = randn(1024, 1.0, &mut rng);
+        let shapes: [(&str, usize, usize, usize, u8); 9] = [
+            ("F1 nn", 256, 256, 16, 0),
+            ("F2 nn", 256, 256, 256, 0),
+            ("F3 nn", 256, 12, 256, 0),
+            ("B3w tn", 256, 12, 256, 2),
+            ("B3x nt", 256, 256, 12, 1),
+            ("B2w tn", 256, 256, 256, 2),
+            ("B2x nt", 256, 256, 256, 1),
+            ("B1w tn", 16, 256, 256, 2),
+            ("512 nn", 512, 512, 512, 0),
+        ];
+        for isa in [Isa::Avx512, Isa::Avx2] {
+            let mut sc = Scratch::default();
+            let mut c = vec![0.0; 1 << 20];
+            for &(name, m, n, k, lay) in &shapes {
+                let (av, bv) = match lay {
+                    0 => (rm(&big, k), rm(&big[1 << 19..], n)),
+                    1 => (rm(&big, k), tr(&big[1 << 19..], k)),
+                    _ => (tr(&big, m), rm(&big[1 << 19..], n)),
+                };
+                let epi = if lay == 1 {
+                    EpiRef::ReluMask(&big[..m * n], n)
+                } else {
+                    EpiRef::Bias(&bias)
+                };
+                let reps = if m == 1024 { 3 } else { 200 };
+                let mut best = f64::MAX;
+                for _ in 0..reps {
+                    let t0 = Instant::now();
+                    gemm(isa, &mut sc, m, n, k, av, bv, &mut c, n, epi);
+                    best = best.min(t0.elapsed().as_secs_f64());
+                }
+                eprintln!(
+                    "{isa} {name}: {:.1} us, {:.1} GFLOP/s",
+                    best * 1e6,
+                    2.0 * (m * n * k) as f64 / best / 1e9
+                );
+            }
+            let s = AdamStep {
+                beta1: 0.9,
+                beta2: 0.999,
+                f1: 0.1,
+                f2: 0.001,
+                r1: 2.0,
+                r2: 2.0,
+                eps: 1e-5,
+                lr: 1e-3,
+                keep: Some(0.9999),
+            };
+            let (mut w, g, mut m, mut v) = (
+                randn(65536, 1.0, &mut rng),
+                randn(65536, 1.0, &mut rng),
+                vec![0.0; 65536],
+                vec![0.0; 65536],
+            );
+            let mut best = f64::MAX;
+            for _ in 0..200 {
+                let t0 = Instant::now();
+                adamw(isa, &s, &mut w, &g, &mut m, &mut v);
+                best = best.min(t0.elapsed().as_secs_f64());
+            }
+            eprintln!("{isa} adamw 65536: {:.1} us", best * 1e6);
+            let mut out = vec![0.0; 256];
+            let mut best = f64::MAX;
+            for _ in 0..200 {
+                let t0 = Instant::now();
+                colsum(isa, &big, 256, 256, &mut out);
+                best = best.min(t0.elapsed().as_secs_f64());
+            }
+            eprintln!("{isa} colsum 256x256: {:.1} us", best * 1e6);
+        }
+        let y = randn(256 * 12, 5.0, &mut rng);
+        let mut d = vec![0.0; 256 * 12];
+        let mut best = f64::MAX;
+        for _ in 0..200 {
+            let t0 = Instant::now();
+            encoding_loss_grad(
+                Encoding::Relative,
+                Loss::L1,
+                &big[..3072],
+                &y,
+                256,
+                12,
+                &mut d,
+            );
+            best = best.min(t0.elapsed().as_secs_f64());
+        }
+        eprintln!("loss: {:.1} us", best * 1e6);
     }
 }
