@@ -786,10 +786,11 @@ struct AdamStep {
     /// 1 − β₁, 1 − β₂ (in f32, as burn computes them).
     f1: f32,
     f2: f32,
-    /// Reciprocal bias corrections 1 / (1 − βᵗ) (burn divides by 1 − βᵗ; multiplying
-    /// saves two divisions per weight and moves the update by at most an ulp or so).
-    r1: f32,
-    r2: f32,
+    /// Bias corrections 1 − βᵗ. (Dividing by them, as burn does, costs two divisions per
+    /// weight more than multiplying by their reciprocals, about 2 % of a step, but keeps
+    /// the weights burn's to the bit.)
+    c1: f32,
+    c2: f32,
     eps: f32,
     lr: f32,
     /// `1 − lr·wd` (computed in f64, as burn does), `None` when `lr·wd == 0`.
@@ -806,7 +807,7 @@ fn adamw_body(s: &AdamStep, w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f3
         let vi = v[i] * s.beta2 + (gi * gi) * s.f2;
         m[i] = mi;
         v[i] = vi;
-        let delta = (mi * s.r1) / ((vi * s.r2).sqrt() + s.eps);
+        let delta = (mi / s.c1) / ((vi / s.c2).sqrt() + s.eps);
         let wd = match s.keep {
             Some(k) => w[i] * k,
             None => w[i],
@@ -885,8 +886,9 @@ fn sign(e: f32) -> f32 {
 
 /// The batch loss of [`crate::model::encoding_loss`] (mean over every element) and its
 /// gradient with respect to `out`, written to `dout`. `out`, `truth`, `dout` are
-/// `rows × n` row-major with `n = 2m` (x, y per step). The error terms are computed in
-/// burn's order of operations.
+/// `rows × n` row-major with `n = 2m` (x, y per step). Everything is computed in burn flex's
+/// order of operations, so loss and gradient are burn's to the bit: the error terms, the
+/// f32 sum in memory order divided by the count, `sign(e)·(1/N)` or `2e·(1/N)`.
 fn encoding_loss_grad(
     encoding: Encoding,
     loss: Loss,
@@ -896,57 +898,55 @@ fn encoding_loss_grad(
     n: usize,
     dout: &mut [f32],
 ) -> f32 {
-    let m = n / 2;
     let count = rows * n;
     let inv = (1.0f64 / count as f64) as f32;
-    let chain = encoding == Encoding::ResidualChain;
-    let mut sum = 0.0f64;
+    let mut sum = -0.0f32; // as `Iterator::sum` for f32 starts
     for r in 0..rows {
         let o = &out[r * n..(r + 1) * n];
         let p = &truth[r * n..(r + 1) * n];
         let d = &mut dout[r * n..(r + 1) * n];
-        for axis in 0..2 {
-            let mut cum = 0.0f32;
-            for t in 0..m {
-                let i = 2 * t + axis;
-                let e = match encoding {
-                    Encoding::Relative => p[i] - o[i],
-                    Encoding::Delta => {
-                        let prev = if t == 0 { 0.0 } else { p[i - 2] };
-                        (p[i] - prev) - o[i]
-                    }
-                    Encoding::ResidualChain | Encoding::ResidualChainDetached => {
-                        cum = if t == 0 { o[i] } else { cum + o[i] };
-                        let before = cum - o[i];
-                        (p[i] - before) - o[i]
-                    }
-                };
-                // dℓ/de (scaled by the mean).
-                let s = match loss {
-                    Loss::L1 => {
-                        sum += e.abs() as f64;
-                        sign(e) * inv
-                    }
-                    Loss::L2 => {
-                        sum += (e * e) as f64;
-                        2.0 * e * inv
-                    }
-                };
-                // e = … − o_t: dℓ/do_t = −s_t; the chain adds −Σ_{t' > t} s_t' below.
-                d[i] = -s;
-            }
-            if chain {
-                // Gradient through Σ_{i<t} o_i: dℓ/do_t = −Σ_{t' ≥ t} s_t', summed from the end.
+        // Σ_{i ≤ t} o_i per axis (burn's cumsum).
+        let mut cum = [0.0f32; 2];
+        for i in 0..n {
+            let e = match encoding {
+                Encoding::Relative => p[i] - o[i],
+                Encoding::Delta => {
+                    let prev = if i < 2 { 0.0 } else { p[i - 2] };
+                    (p[i] - prev) - o[i]
+                }
+                Encoding::ResidualChain | Encoding::ResidualChainDetached => {
+                    let c = &mut cum[i % 2];
+                    *c = if i < 2 { o[i] } else { *c + o[i] };
+                    let before = *c - o[i];
+                    (p[i] - before) - o[i]
+                }
+            };
+            // dℓ/de, scaled by the mean's 1/N.
+            let s = match loss {
+                Loss::L1 => {
+                    sum += e.abs();
+                    sign(e) * inv
+                }
+                Loss::L2 => {
+                    sum += e * e;
+                    2.0 * e * inv
+                }
+            };
+            // e = … − o_t: dℓ/do_t = −s_t.
+            d[i] = -s;
+        }
+        if encoding == Encoding::ResidualChain {
+            // And through Σ_{i<t} o_i: dℓ/do_t = −Σ_{t' ≥ t} s_t', summed from the end.
+            for axis in 0..2 {
                 let mut acc = 0.0f32;
-                for t in (0..m).rev() {
-                    let i = 2 * t + axis;
+                for i in (axis..n).step_by(2).rev() {
                     acc += -d[i];
                     d[i] = -acc;
                 }
             }
         }
     }
-    (sum / count as f64) as f32
+    sum / count as f32
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1183,8 +1183,8 @@ impl FastTrainer {
             beta2: self.beta2,
             f1: 1.0 - self.beta1,
             f2: 1.0 - self.beta2,
-            r1: 1.0 / (1.0 - self.beta1.powi(t)),
-            r2: 1.0 / (1.0 - self.beta2.powi(t)),
+            c1: 1.0 - self.beta1.powi(t),
+            c2: 1.0 - self.beta2.powi(t),
             eps: self.eps,
             lr: self.lr as f32,
             keep: (decay != 0.0).then(|| (1.0 - decay) as f32),
@@ -1806,8 +1806,8 @@ mod tests {
                 beta2: 0.999,
                 f1: 0.1,
                 f2: 0.001,
-                r1: 2.0,
-                r2: 2.0,
+                c1: 0.5,
+                c2: 0.5,
                 eps: 1e-5,
                 lr: 1e-3,
                 keep: Some(0.9999),
