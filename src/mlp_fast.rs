@@ -328,6 +328,8 @@ macro_rules! simd_kernels {
             rs_a: usize,
             cs_a: usize,
             b: *const f32,
+            /// Distance between B rows: NV·L when packed, the source's row stride when not.
+            ldb: usize,
             c: *mut f32,
             ldc: usize,
             mr: usize,
@@ -371,7 +373,7 @@ macro_rules! simd_kernels {
                         }
                     }
                     a = a.add(t.cs_a);
-                    b = b.add(NV * L);
+                    b = b.add(t.ldb);
                 }
                 if t.last {
                     match t.epi {
@@ -519,7 +521,21 @@ macro_rules! simd_kernels {
                     let kc = KC.min(g.k - k0);
                     let first = k0 == 0;
                     let last = k0 + kc == g.k;
-                    let panels = pack_b(g, k0, kc, nrf, &mut s.pack);
+                    // B is packed unless few row tiles would reuse it: then full panels are
+                    // read in place (row-major B) and only a last, partial one is packed.
+                    let direct_b = g.cs_b == 1 && g.m <= 3 * MR;
+                    let panels = g.n.div_ceil(nrf);
+                    if !direct_b {
+                        pack_b(g, k0, kc, nrf, &mut s.pack);
+                    } else if g.n % nrf != 0 {
+                        let n0 = (panels - 1) * nrf;
+                        let edge = Gemm {
+                            b: g.b.add(n0),
+                            n: g.n - n0,
+                            ..*g
+                        };
+                        pack_b(&edge, k0, kc, nrf, &mut s.pack);
+                    }
                     // A with a row stride (row-major A) that several panels reuse is copied
                     // into MR-row micro-panels, `[tile][q][MR]`, so a tile's broadcasts are
                     // contiguous; otherwise only a last, partial tile is. Padding rows are
@@ -565,7 +581,13 @@ macro_rules! simd_kernels {
                         for p in 0..panels {
                             let n0 = p * nrf;
                             let nr = nrf.min(g.n - n0);
-                            let bp = s.pack.as_ptr().add(p * kc * nrf);
+                            let (bp, ldb) = if !direct_b {
+                                (s.pack.as_ptr().add(p * kc * nrf), nrf)
+                            } else if nr == nrf {
+                                (g.b.add(k0 * g.rs_b + n0), g.rs_b)
+                            } else {
+                                (s.pack.as_ptr(), nrf)
+                            };
                             let mut m0 = 0;
                             while m0 < mlen {
                                 let mr = MR.min(mlen - m0);
@@ -591,6 +613,7 @@ macro_rules! simd_kernels {
                                     rs_a,
                                     cs_a,
                                     b: bp,
+                                    ldb,
                                     c: g.c.add(row * g.ldc + n0),
                                     ldc: g.ldc,
                                     mr,
@@ -797,22 +820,39 @@ struct AdamStep {
     keep: Option<f32>,
 }
 
+/// One AdamW update of `w`, in burn's order of operations. `C1_IS_ONE`: `1 − β₁ᵗ` has
+/// rounded to exactly 1 (from t ≈ 165 on), so dividing by it is the identity and is skipped.
 #[inline(always)]
-fn adamw_body(s: &AdamStep, w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+fn adamw_loop<const C1_IS_ONE: bool, const DECAY: bool>(
+    s: &AdamStep,
+    w: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+) {
     let n = w.len();
     let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
+    let keep = s.keep.unwrap_or(1.0);
     for i in 0..n {
         let gi = g[i];
         let mi = m[i] * s.beta1 + gi * s.f1;
         let vi = v[i] * s.beta2 + (gi * gi) * s.f2;
         m[i] = mi;
         v[i] = vi;
-        let delta = (mi / s.c1) / ((vi / s.c2).sqrt() + s.eps);
-        let wd = match s.keep {
-            Some(k) => w[i] * k,
-            None => w[i],
-        };
+        let mh = if C1_IS_ONE { mi } else { mi / s.c1 };
+        let delta = mh / ((vi / s.c2).sqrt() + s.eps);
+        let wd = if DECAY { w[i] * keep } else { w[i] };
         w[i] = wd - delta * s.lr;
+    }
+}
+
+#[inline(always)]
+fn adamw_body(s: &AdamStep, w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+    match (s.c1 == 1.0, s.keep.is_some()) {
+        (true, true) => adamw_loop::<true, true>(s, w, g, m, v),
+        (true, false) => adamw_loop::<true, false>(s, w, g, m, v),
+        (false, true) => adamw_loop::<false, true>(s, w, g, m, v),
+        (false, false) => adamw_loop::<false, false>(s, w, g, m, v),
     }
 }
 
@@ -1045,7 +1085,7 @@ impl FastTrainer {
             "the {isa} kernel needs a CPU feature this one lacks"
         );
         assert!(
-            cfg.n_out > 0 && cfg.n_out % 2 == 0 && cfg.n_in > 0,
+            cfg.n_out > 0 && cfg.n_out.is_multiple_of(2) && cfg.n_in > 0,
             "the planner MLP maps n_in > 0 inputs to (x, y) pairs, got {} → {}",
             cfg.n_in,
             cfg.n_out
@@ -1187,7 +1227,7 @@ impl FastTrainer {
             c2: 1.0 - self.beta2.powi(t),
             eps: self.eps,
             lr: self.lr as f32,
-            keep: (decay != 0.0).then(|| (1.0 - decay) as f32),
+            keep: (decay != 0.0).then_some((1.0 - decay) as f32),
         };
         for l in (0..self.layers.len()).rev() {
             let (n_in, n_out) = (self.layers[l].n_in, self.layers[l].n_out);
@@ -1360,6 +1400,8 @@ mod tests {
             (37, 65, 300), // k spans two blocks
             (7, 12, 513),
             (64, 256, 48),
+            (24, 70, 300), // few row tiles: B read in place, last panel packed
+            (18, 40, 20),
         ];
         for &(m, n, k) in &shapes {
             for layout in 0..3 {
@@ -1560,6 +1602,61 @@ mod tests {
         eprintln!(
             "fast vs burn, worst: loss {worst_loss:e} relative, gradients {worst_grad:e} of the largest element, weights {worst_w:e} absolute"
         );
+    }
+
+    /// 200 steps, past the point where 1 − β₁ᵗ rounds to 1 (the update then skips that
+    /// division), against burn.
+    #[test]
+    fn a_long_run_stays_with_burn() {
+        let cfg = ModelConfig {
+            n_in: 16,
+            hidden: vec![24, 20],
+            n_out: 12,
+        };
+        let opt = OptimConfig {
+            lr: 3e-3,
+            weight_decay: 1e-4,
+        };
+        let rows = 21;
+        let mut rng = StdRng::seed_from_u64(8);
+        let batches: Vec<(Vec<f32>, Vec<f32>)> = (0..4)
+            .map(|_| {
+                (
+                    randn(rows * 16, 1.0, &mut rng),
+                    randn(rows * 12, 5.0, &mut rng),
+                )
+            })
+            .collect();
+        let device = training_device();
+        let (encoding, loss) = (Encoding::ResidualChain, Loss::L1);
+        let mut fast = FastTrainer::new(&cfg, &opt, encoding, loss, 3);
+        let mut model = Mlp::new(&cfg, 3, &device);
+        let mut optim = AdamWConfig::new()
+            .with_weight_decay(opt.weight_decay as f32)
+            .init();
+        for step in 0..200 {
+            let (x, y) = &batches[step % batches.len()];
+            let xt = Tensor::<2>::from_data(TensorData::new(x.clone(), [rows, 16]), &device);
+            let yt = Tensor::<2>::from_data(TensorData::new(y.clone(), [rows, 12]), &device);
+            let l = encoding_loss(encoding, loss, model.forward(xt), yt);
+            let burn_loss = l.clone().into_scalar::<f32>();
+            let grads = GradientsParams::from_grads(l.backward(), &model);
+            model = optim.step(opt.lr, model, grads);
+            let fast_loss = fast.step(x, y);
+            assert!(
+                ((fast_loss - burn_loss) / burn_loss).abs() < 1e-5,
+                "step {step}: loss {fast_loss} vs {burn_loss}"
+            );
+        }
+        let (f, b) = (fast.to_inference(), model.to_inference().unwrap());
+        let mut worst = 0.0f64;
+        for (f, b) in f.layers.iter().zip(&b.layers) {
+            worst = worst
+                .max(max_abs(&f.weight, &b.weight))
+                .max(max_abs(&f.bias, &b.bias));
+        }
+        assert!(worst < 1e-5, "weights differ by {worst:e} after 200 steps");
+        eprintln!("after 200 steps the weights differ from burn's by at most {worst:e}");
     }
 
     fn train_bytes(isa: Isa, encoding: Encoding, loss: Loss, seed: u64) -> (Vec<u8>, f32, f32) {

@@ -247,7 +247,7 @@ pub struct Trainer {
 
 enum Engine {
     Fast(FastTrainer),
-    Burn(BurnTrainer),
+    Burn(Box<BurnTrainer>),
 }
 
 /// The trainer's current weights.
@@ -296,7 +296,9 @@ impl Trainer {
     ) -> Self {
         let engine = match backend {
             TrainBackend::Fast => Engine::Fast(FastTrainer::new(cfg, opt, encoding, loss, seed)),
-            TrainBackend::Burn => Engine::Burn(BurnTrainer::new(cfg, opt, encoding, loss, seed)),
+            TrainBackend::Burn => {
+                Engine::Burn(Box::new(BurnTrainer::new(cfg, opt, encoding, loss, seed)))
+            }
         };
         Trainer { engine }
     }
