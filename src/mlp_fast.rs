@@ -217,6 +217,11 @@ fn gemm(
     assert!(isa.is_available(), "gemm: {isa} kernel on a CPU without it");
     // SAFETY: the views were bounds-checked above and the kernel's CPU features are present.
     unsafe {
+        if k == 0 {
+            // Only the epilogue of +0.0, identical in every kernel; the SIMD drivers would
+            // form pointers into an empty B.
+            return gemm_scalar(&g);
+        }
         match isa {
             #[cfg(target_arch = "x86_64")]
             Isa::Avx512 => avx512::gemm(&g, scratch),
@@ -1090,6 +1095,11 @@ impl FastTrainer {
             cfg.n_in,
             cfg.n_out
         );
+        assert!(
+            cfg.hidden.iter().all(|&h| h > 0),
+            "hidden widths must be positive, got {:?}",
+            cfg.hidden
+        );
         let layers = init_layers(cfg, seed)
             .into_iter()
             .map(|l| {
@@ -1520,11 +1530,17 @@ mod tests {
     /// flex + autodiff + AdamW: loss, every gradient, every updated weight.
     #[test]
     fn steps_match_burn_for_every_encoding_and_loss() {
-        let cfg = ModelConfig {
-            n_in: 16,
-            hidden: vec![40, 23],
-            n_out: 12,
-        };
+        for hidden in [vec![40, 23], vec![]] {
+            steps_match_burn(&ModelConfig {
+                n_in: 16,
+                hidden,
+                n_out: 12,
+            });
+        }
+    }
+
+    fn steps_match_burn(cfg: &ModelConfig) {
+        let cfg = cfg.clone();
         let opt = OptimConfig {
             lr: 1e-2,
             weight_decay: 1e-2,
@@ -1794,159 +1810,5 @@ mod tests {
         c.time = a.time;
         assert_eq!(a.step(&x, &y).to_bits(), c.step(&x, &y).to_bits());
         assert_eq!(a.to_safetensors(), c.to_safetensors());
-    }
-
-    #[test]
-    #[ignore = "timing probe"]
-    fn probe_step_time() {
-        let cfg = ModelConfig {
-            n_in: 16,
-            hidden: vec![256, 256],
-            n_out: 12,
-        };
-        let opt = OptimConfig {
-            lr: 1e-3,
-            weight_decay: 1e-4,
-        };
-        let mut rng = StdRng::seed_from_u64(0);
-        let (x, y) = (
-            randn(256 * 16, 1.0, &mut rng),
-            randn(256 * 12, 5.0, &mut rng),
-        );
-        for isa in available() {
-            let mut t = FastTrainer::with_isa(&cfg, &opt, Encoding::Relative, Loss::L1, 0, isa);
-            for _ in 0..20 {
-                t.step(&x, &y);
-            }
-            let mut best = f64::MAX;
-            let (mut bf, mut bb) = (f64::MAX, f64::MAX);
-            for _ in 0..10 {
-                let t0 = Instant::now();
-                for _ in 0..30 {
-                    let (_, f, b) = t.step_timed(&x, &y);
-                    bf = bf.min(f);
-                    bb = bb.min(b);
-                }
-                best = best.min(t0.elapsed().as_secs_f64() / 30.0);
-            }
-            let n = 1024;
-            let a = randn(n * n, 1.0, &mut rng);
-            let b = randn(n * n, 1.0, &mut rng);
-            let mut c = vec![0.0; n * n];
-            let mut mm = f64::MAX;
-            for _ in 0..4 {
-                let t0 = Instant::now();
-                sgemm(isa, n, n, n, &a, &b, &mut c);
-                mm = mm.min(t0.elapsed().as_secs_f64());
-            }
-            let gf = 6.0 * 256.0 * 72704.0 / best / 1e9;
-            let mg = 2.0 * (n as f64).powi(3) / mm / 1e9;
-            eprintln!(
-                "{isa}: {:.3} ms/step (fwd {:.3} bwd {:.3}), {gf:.1} GFLOP/s; 1024^3 {mg:.1} GFLOP/s ({:.0}%)",
-                best * 1e3,
-                bf * 1e3,
-                bb * 1e3,
-                100.0 * gf / mg
-            );
-            if isa == Isa::Scalar {
-                break;
-            }
-        }
-    }
-
-    #[test]
-    #[ignore = "timing probe"]
-    fn probe_shapes() {
-        let mut rng = StdRng::seed_from_u64(0);
-        let big = randn(1 << 20, 1.0, &mut rng);
-        let bias = randn(1024, 1.0, &mut rng);
-        let shapes: [(&str, usize, usize, usize, u8); 9] = [
-            ("F1 nn", 256, 256, 16, 0),
-            ("F2 nn", 256, 256, 256, 0),
-            ("F3 nn", 256, 12, 256, 0),
-            ("B3w tn", 256, 12, 256, 2),
-            ("B3x nt", 256, 256, 12, 1),
-            ("B2w tn", 256, 256, 256, 2),
-            ("B2x nt", 256, 256, 256, 1),
-            ("B1w tn", 16, 256, 256, 2),
-            ("512 nn", 512, 512, 512, 0),
-        ];
-        for isa in [Isa::Avx512, Isa::Avx2] {
-            let mut sc = Scratch::default();
-            let mut c = vec![0.0; 1 << 20];
-            for &(name, m, n, k, lay) in &shapes {
-                let (av, bv) = match lay {
-                    0 => (rm(&big, k), rm(&big[1 << 19..], n)),
-                    1 => (rm(&big, k), tr(&big[1 << 19..], k)),
-                    _ => (tr(&big, m), rm(&big[1 << 19..], n)),
-                };
-                let epi = if lay == 1 {
-                    EpiRef::ReluMask(&big[..m * n], n)
-                } else {
-                    EpiRef::Bias(&bias)
-                };
-                let reps = if m == 1024 { 3 } else { 200 };
-                let mut best = f64::MAX;
-                for _ in 0..reps {
-                    let t0 = Instant::now();
-                    gemm(isa, &mut sc, m, n, k, av, bv, &mut c, n, epi);
-                    best = best.min(t0.elapsed().as_secs_f64());
-                }
-                eprintln!(
-                    "{isa} {name}: {:.1} us, {:.1} GFLOP/s",
-                    best * 1e6,
-                    2.0 * (m * n * k) as f64 / best / 1e9
-                );
-            }
-            let s = AdamStep {
-                beta1: 0.9,
-                beta2: 0.999,
-                f1: 0.1,
-                f2: 0.001,
-                c1: 0.5,
-                c2: 0.5,
-                eps: 1e-5,
-                lr: 1e-3,
-                keep: Some(0.9999),
-            };
-            let (mut w, g, mut m, mut v) = (
-                randn(65536, 1.0, &mut rng),
-                randn(65536, 1.0, &mut rng),
-                vec![0.0; 65536],
-                vec![0.0; 65536],
-            );
-            let mut best = f64::MAX;
-            for _ in 0..200 {
-                let t0 = Instant::now();
-                adamw(isa, &s, &mut w, &g, &mut m, &mut v);
-                best = best.min(t0.elapsed().as_secs_f64());
-            }
-            eprintln!("{isa} adamw 65536: {:.1} us", best * 1e6);
-            let mut out = vec![0.0; 256];
-            let mut best = f64::MAX;
-            for _ in 0..200 {
-                let t0 = Instant::now();
-                colsum(isa, &big, 256, 256, &mut out);
-                best = best.min(t0.elapsed().as_secs_f64());
-            }
-            eprintln!("{isa} colsum 256x256: {:.1} us", best * 1e6);
-        }
-        let y = randn(256 * 12, 5.0, &mut rng);
-        let mut d = vec![0.0; 256 * 12];
-        let mut best = f64::MAX;
-        for _ in 0..200 {
-            let t0 = Instant::now();
-            encoding_loss_grad(
-                Encoding::Relative,
-                Loss::L1,
-                &big[..3072],
-                &y,
-                256,
-                12,
-                &mut d,
-            );
-            best = best.min(t0.elapsed().as_secs_f64());
-        }
-        eprintln!("loss: {:.1} us", best * 1e6);
     }
 }
