@@ -1412,6 +1412,7 @@ mod tests {
             (64, 256, 48),
             (24, 70, 300), // few row tiles: B read in place, last panel packed
             (18, 40, 20),
+            (4, 20, 0), // empty sums: only the epilogue
         ];
         for &(m, n, k) in &shapes {
             for layout in 0..3 {
