@@ -106,6 +106,9 @@ pub struct BenchOptions {
     pub torch_python: Option<PathBuf>,
     /// Run this file instead of the embedded copy of `python/bench_torch.py`.
     pub torch_script: Option<PathBuf>,
+    /// The fast trainer's sgemm kernel; `None`: the fastest this CPU has (what `Trainer`
+    /// uses). Every kernel gives the same bits, so another one only changes the speed.
+    pub fast_kernel: Option<Isa>,
     /// Timed training steps (each trainer and PyTorch alike).
     pub train_steps: usize,
     /// Untimed steps before them.
@@ -138,6 +141,7 @@ impl Default for BenchOptions {
             scenario: "nuscenes-mini-val".into(),
             torch_python: None,
             torch_script: None,
+            fast_kernel: None,
             train_steps: 300,
             warmup_steps: 20,
             rounds: 5,
@@ -150,6 +154,13 @@ impl Default for BenchOptions {
             sections: Sections::default(),
             seed: 0,
         }
+    }
+}
+
+impl BenchOptions {
+    /// The fast trainer's kernel: [`Self::fast_kernel`] or the best available.
+    pub fn kernel(&self) -> Isa {
+        self.fast_kernel.unwrap_or_else(Isa::best)
     }
 }
 
@@ -391,7 +402,12 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
     // Half the reference matmuls before the training section, half after it.
     let early_matmuls = if opts.sections.flops {
         (
-            fast_matmul_rates(opts.matmul_n, opts.matmul_reps / 2, opts.seed),
+            fast_matmul_rates(
+                opts.matmul_n,
+                opts.matmul_reps / 2,
+                opts.seed,
+                opts.kernel(),
+            ),
             matmul_rates(opts.matmul_n, opts.matmul_reps / 2, opts.seed),
         )
     } else {
@@ -571,7 +587,19 @@ fn trainer_throughputs(
 ) -> [Throughput; 2] {
     let pool = random_batches(opts.batch, 8, opts.seed);
     let mut trainers = [TrainBackend::Fast, TrainBackend::Burn].map(|b| {
-        let mut t = Trainer::with_backend(cfg, opt, Encoding::Relative, Loss::L1, opts.seed, b);
+        let mut t = match b {
+            TrainBackend::Fast => Trainer::from_fast(FastTrainer::with_isa(
+                cfg,
+                opt,
+                Encoding::Relative,
+                Loss::L1,
+                opts.seed,
+                opts.kernel(),
+            )),
+            TrainBackend::Burn => {
+                Trainer::with_backend(cfg, opt, Encoding::Relative, Loss::L1, opts.seed, b)
+            }
+        };
         for i in 0..opts.warmup_steps {
             let (x, y) = &pool[i % pool.len()];
             black_box(t.step(x.clone(), y.clone()));
@@ -650,7 +678,14 @@ fn throughput(
 fn fast_breakdown(opts: &BenchOptions, cfg: &ModelConfig, opt: &OptimConfig) -> FastBreakdown {
     let steps = opts.train_steps.div_ceil(3).max(1);
     let pool = random_batches(opts.batch, 8, opts.seed);
-    let mut t = FastTrainer::new(cfg, opt, Encoding::Relative, Loss::L1, opts.seed);
+    let mut t = FastTrainer::with_isa(
+        cfg,
+        opt,
+        Encoding::Relative,
+        Loss::L1,
+        opts.seed,
+        opts.kernel(),
+    );
     let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
     for i in 0..opts.warmup_steps.min(5) + steps {
         let (x, y) = &pool[i % pool.len()];
@@ -924,7 +959,7 @@ fn training_bench(opts: &BenchOptions) -> Result<TrainingBench> {
         ratio_fast_over_torch: over_torch(&fast),
         ratio_burn_over_torch: over_torch(&burn),
         fast,
-        fast_kernel: Isa::best().to_string(),
+        fast_kernel: opts.kernel().to_string(),
         fast_breakdown,
         burn,
         burn_breakdown,
@@ -949,14 +984,13 @@ fn best_and_median(mut rates: Vec<f64>) -> (f64, f64) {
 }
 
 /// GFLOP/s of each of `reps` timed n×n×n f32 matmuls (after one untimed) through the fast
-/// trainer's sgemm ([`crate::mlp_fast::sgemm`], the kernel [`Isa::best`] picks).
-pub fn fast_matmul_rates(n: usize, reps: usize, seed: u64) -> Vec<f64> {
+/// trainer's sgemm ([`crate::mlp_fast::sgemm`]) with kernel `isa`.
+pub fn fast_matmul_rates(n: usize, reps: usize, seed: u64, isa: Isa) -> Vec<f64> {
     let mut rng = StdRng::seed_from_u64(seed ^ 0x6d6d);
     let unit = Normal::new(0.0f32, 1.0).expect("valid normal");
     let mut mat = || -> Vec<f32> { (0..n * n).map(|_| unit.sample(&mut rng)).collect() };
     let (a, b) = (mat(), mat());
     let mut c = vec![0.0f32; n * n];
-    let isa = Isa::best();
     let flops = 2.0 * (n as f64).powi(3);
     let mut run = || {
         crate::mlp_fast::sgemm(isa, n, n, n, &a, &b, &mut c);
@@ -996,7 +1030,12 @@ fn flops_bench(
     let flops_per_step = train_step_flops(&cfg, opts.batch);
     let (mut fast, mut burn) = early;
     let late = opts.matmul_reps.max(1).saturating_sub(fast.len()).max(1);
-    fast.extend(fast_matmul_rates(opts.matmul_n, late, opts.seed));
+    fast.extend(fast_matmul_rates(
+        opts.matmul_n,
+        late,
+        opts.seed,
+        opts.kernel(),
+    ));
     burn.extend(matmul_rates(opts.matmul_n, late, opts.seed));
     let matmul_reps = fast.len();
     let (best, median) = best_and_median(fast);
@@ -1015,7 +1054,7 @@ fn flops_bench(
         torch_gflops,
         matmul_n: opts.matmul_n,
         matmul_reps,
-        matmul_kernel: Isa::best().to_string(),
+        matmul_kernel: opts.kernel().to_string(),
         matmul_gflops_best: best,
         matmul_gflops_median: median,
         burn_matmul_gflops_best: burn_best,
@@ -1846,21 +1885,29 @@ mod tests {
     /// Sections 1 and 2 alone, printed: `cargo test --release --lib
     /// bench::tests::training_sections -- --ignored --nocapture`, with `SIM_EVAL_TORCH_PYTHON`
     /// naming a Python with torch (optional).
+    /// With every SIMD kernel the CPU has (AVX2 on an AVX-512 machine shows what an
+    /// AVX2-only CPU runs, with the same bits).
     #[test]
-    #[ignore = "a minute of benchmarking; run by hand"]
+    #[ignore = "a minute of benchmarking per kernel; run by hand"]
     fn training_sections_print_their_table() {
-        let opts = BenchOptions {
-            torch_python: std::env::var_os("SIM_EVAL_TORCH_PYTHON").map(PathBuf::from),
-            sections: Sections {
-                training: true,
-                flops: true,
-                closed_loop: false,
-                run: false,
-            },
-            ..BenchOptions::default()
-        };
-        let r = run_bench(&opts).unwrap();
-        println!("{}", render(&r));
+        for isa in [Isa::Avx512, Isa::Avx2]
+            .into_iter()
+            .filter(|i| i.is_available())
+        {
+            let opts = BenchOptions {
+                torch_python: std::env::var_os("SIM_EVAL_TORCH_PYTHON").map(PathBuf::from),
+                fast_kernel: Some(isa),
+                sections: Sections {
+                    training: true,
+                    flops: true,
+                    closed_loop: false,
+                    run: false,
+                },
+                ..BenchOptions::default()
+            };
+            let r = run_bench(&opts).unwrap();
+            println!("{}", render(&r));
+        }
     }
 
     /// With the mini data present: a tiny scenario (2 epochs, one encoding) through sections

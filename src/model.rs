@@ -303,6 +303,13 @@ impl Trainer {
         Trainer { engine }
     }
 
+    /// A trainer around a given fast trainer (e.g. one with a chosen kernel).
+    pub fn from_fast(t: FastTrainer) -> Self {
+        Trainer {
+            engine: Engine::Fast(t),
+        }
+    }
+
     pub fn backend(&self) -> TrainBackend {
         match self.engine {
             Engine::Fast(_) => TrainBackend::Fast,
