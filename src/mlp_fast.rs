@@ -1812,4 +1812,52 @@ mod tests {
         assert_eq!(a.step(&x, &y).to_bits(), c.step(&x, &y).to_bits());
         assert_eq!(a.to_safetensors(), c.to_safetensors());
     }
+
+    /// The whole pipeline (`train::train` on mini_train, 3 epochs, early stopping off and on):
+    /// the same seed writes the same `model.safetensors` bytes. Skipped without the data.
+    #[test]
+    fn same_seed_same_checkpoint_bytes_through_train() {
+        use crate::data::nuscenes::{LoadOptions, load_nuscenes};
+        use crate::train::{DataSpec, TrainSpec, train};
+        let Some(root) = std::env::var_os("NUSCENES_DATAROOT")
+            .map(std::path::PathBuf::from)
+            .filter(|p| p.join("v1.0-mini").is_dir())
+        else {
+            eprintln!("skipped: NUSCENES_DATAROOT does not hold v1.0-mini");
+            return;
+        };
+        let scenes = crate::data::splits::split_scenes("v1.0-mini", "mini_train").unwrap();
+        let logs = load_nuscenes(
+            &root,
+            &LoadOptions {
+                scenes: Some(scenes.clone()),
+                load_maps: false,
+                ..LoadOptions::default()
+            },
+        )
+        .unwrap();
+        let data = DataSpec {
+            version: "v1.0-mini".into(),
+            train_scenes: scenes,
+            val_scenes: Vec::new(),
+        };
+        for early_stopping in [None, Some(2)] {
+            let spec = TrainSpec {
+                epochs: 3,
+                seed: 6,
+                hidden: vec![64, 64],
+                encoding: Encoding::ResidualChain,
+                early_stopping,
+                ..TrainSpec::default()
+            };
+            let a = train(&spec, &logs, data.clone(), None).unwrap();
+            let b = train(&spec, &logs, data.clone(), None).unwrap();
+            assert!(
+                a.weights == b.weights,
+                "{early_stopping:?}: same seed, other bytes"
+            );
+            let c = train(&TrainSpec { seed: 7, ..spec }, &logs, data.clone(), None).unwrap();
+            assert!(a.weights != c.weights);
+        }
+    }
 }
