@@ -236,7 +236,10 @@ pub enum TrainBackend {
     /// [`crate::mlp_fast`]: our own kernels, the same bytes on every CPU. The default.
     #[default]
     Fast,
-    /// burn 0.22 flex with autodiff and burn's AdamW: the reference.
+    /// burn 0.22 flex with autodiff and burn's AdamW: the reference. Its matmuls are the
+    /// `gemm` crate's, built here without `x86-v4`, so AVX-512 and AVX2 CPUs both run its
+    /// AVX2+FMA kernel; for sums longer than 512 terms its k blocking follows the L1 cache
+    /// geometry, so its rounding can then differ between CPU kinds (the fast path's cannot).
     Burn,
 }
 
