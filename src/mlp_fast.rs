@@ -14,8 +14,10 @@
 //!
 //! The semantics follow the burn reference in [`crate::model`] (same initialisation from
 //! our seeded RNG, [`crate::model::encoding_loss`], burn 0.22's AdamW: β = (0.9, 0.999),
-//! ε = 1e-5 added to √v̂, bias-corrected moments, decoupled decay `w·(1 − lr·wd)`); a test
-//! checks one step against burn for every encoding × loss.
+//! ε = 1e-5 added to √v̂, bias-corrected moments, decoupled decay `w·(1 − lr·wd)`), in
+//! burn flex's order of operations: tests check steps against burn for every encoding ×
+//! loss, and on the shapes tested (and every planner the shipped scenarios train) the
+//! weights come out equal to burn's bit for bit.
 
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
