@@ -131,8 +131,8 @@ fn the_open_loop_counterpart_ignores_the_future() {
         let changed = change_after(&log, t);
         let mut obs = Vec::new();
         for l in [&log, &changed] {
-            let mut w = OpenLoopReplay::new(l, t, 1, DynamicsKind::Kinematic, Limits::default())
-                .unwrap();
+            let mut w =
+                OpenLoopReplay::new(l, t, 1, DynamicsKind::Kinematic, Limits::default()).unwrap();
             w.begin_replan().unwrap();
             obs.push(world_observation(&w));
         }
@@ -161,8 +161,14 @@ fn the_closed_loop_ignores_the_future_beyond_its_commands() {
     let mut finals = Vec::new();
     for l in [&log, &changed] {
         let mut w = LogReplay::new(l, t0, &cfg).unwrap();
-        let tr = rollout(&mut w, &planner, &controller, &RolloutOptions::default(), &mut NoProbe)
-            .unwrap();
+        let tr = rollout(
+            &mut w,
+            &planner,
+            &controller,
+            &RolloutOptions::default(),
+            &mut NoProbe,
+        )
+        .unwrap();
         finals.push(world_observation(&w));
         traces.push(tr);
     }

@@ -43,6 +43,8 @@ max_starts_per_scene = 2
 
 [planner]
 train_split = "mini_train"
+# One row per scenario keeps these tests' row counts simple.
+baselines = false
 
 [planner.train]
 encoding = "relative"
@@ -132,8 +134,8 @@ impl Ws {
 /// Multiply one metric of every planner row of a baseline.
 fn scale_metric(v: &mut Value, metric: &str, factor: f64) {
     for (_, p) in v["planners"].as_object_mut().expect("planners object") {
-        let x = p[metric].as_f64().expect("metric value");
-        p[metric] = (x * factor).into();
+        let x = p["metrics"][metric].as_f64().expect("metric value");
+        p["metrics"][metric] = (x * factor).into();
     }
 }
 
@@ -303,8 +305,8 @@ fn higher_time_to_divergence_is_an_improvement_lower_a_failure() {
     // A collision rate recorded lower than now by more than rate_abs fails; within it passes.
     let mut v = v0.clone();
     for (_, p) in v["planners"].as_object_mut().unwrap() {
-        let c = p["collision_rate"].as_f64().unwrap();
-        p["collision_rate"] = (c - 0.5).into(); // may go negative: only the difference matters
+        let c = p["metrics"]["collision_rate"].as_f64().unwrap();
+        p["metrics"]["collision_rate"] = (c - 0.5).into(); // may go negative: only the difference matters
     }
     ws.write_json("ttd", &v);
     let o = run_check(&ws.ctx(), &ws.opts(&sc, false)).unwrap();
@@ -317,8 +319,8 @@ fn higher_time_to_divergence_is_an_improvement_lower_a_failure() {
     assert_eq!(rows(&o, "collision_rate")[0].tolerance, "abs 0.02");
     let mut v = v0;
     for (_, p) in v["planners"].as_object_mut().unwrap() {
-        let c = p["collision_rate"].as_f64().unwrap();
-        p["collision_rate"] = (c - 0.01).into();
+        let c = p["metrics"]["collision_rate"].as_f64().unwrap();
+        p["metrics"]["collision_rate"] = (c - 0.01).into();
     }
     ws.write_json("ttd", &v);
     let o = run_check(&ws.ctx(), &ws.opts(&sc, false)).unwrap();
@@ -395,12 +397,12 @@ fn missing_malformed_and_foreign_baselines_give_clear_errors() {
     // Another schema version.
     std::fs::write(
         ws.baseline_file("broken"),
-        good.replace(BASELINE_FORMAT, "sim-eval-baseline-v2"),
+        good.replace(BASELINE_FORMAT, "sim-eval-baseline-v1"),
     )
     .unwrap();
     let e = err_text(run_check(&ws.no_data_ctx(), &ws.opts(&sc, false)));
     assert!(
-        e.contains(&file) && e.contains("sim-eval-baseline-v2") && e.contains(BASELINE_FORMAT),
+        e.contains(&file) && e.contains("sim-eval-baseline-v1") && e.contains(BASELINE_FORMAT),
         "{e}"
     );
 
@@ -530,8 +532,10 @@ fn update_writes_atomically_and_recheck_is_exactly_unchanged() {
         "time_to_divergence_s",
         "collision_rate",
         "offroad_rate",
+        "stall_rate",
     ] {
-        assert!(p[m].is_f64() || p[m].is_u64(), "{m}: {p}");
+        let v = &p["metrics"][m];
+        assert!(v.is_f64() || v.is_u64(), "{m}: {p}");
     }
 
     // Same machine, retrained from scratch in a fresh cache: identical numbers.

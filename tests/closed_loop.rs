@@ -5,6 +5,7 @@ mod common;
 use common::{ctx, write_scenario};
 
 use sim_eval::eval::run::run_scenario;
+use sim_eval::metrics::Metric;
 use sim_eval::eval::scenario;
 
 const SMALL_TRAIN: &str = r#"
@@ -79,12 +80,12 @@ fn rapier_and_kinematic_agree_on_the_expert_replay() {
     let (k, r) = (&reports[0].planners[0], &reports[1].planners[0]);
     for (a, b) in k.episodes.iter().zip(&r.episodes) {
         assert!(
-            (a.drift.d_mean - b.drift.d_mean).abs() < 0.3,
+            (a.values[&Metric::DMean] - b.values[&Metric::DMean]).abs() < 0.3,
             "{} {}: kinematic {} vs rapier {}",
             a.scene,
             a.t0_us,
-            a.drift.d_mean,
-            b.drift.d_mean
+            a.values[&Metric::DMean],
+            b.values[&Metric::DMean]
         );
     }
     assert!(
@@ -193,5 +194,40 @@ fn perturbed_start_begins_offset_from_the_log() {
         assert!((d - 1.0).abs() < 1e-9, "initial offset {d}");
         let dyaw = sim_eval::data::types::wrap_angle(s.sim.pose.yaw - s.log.yaw);
         assert!((dyaw - 5f64.to_radians()).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn disjoint_seed_lists_never_flip_a_verdict() {
+    // The shipped comparison scenario, run with training seeds 0–4 and again with 5–9: no
+    // paired difference may "hold" in one direction with one list and in the other with the
+    // other (with one seed per row, verdicts flipped with the seed).
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string("scenarios/nuscenes-mini-val.toml").unwrap();
+    assert!(text.contains("seeds = [0, 1, 2, 3, 4]"), "{text}");
+    let mut verdicts = Vec::new();
+    for (name, seeds) in [("lo", "[0, 1, 2, 3, 4]"), ("hi", "[5, 6, 7, 8, 9]")] {
+        let body = text.replace("seeds = [0, 1, 2, 3, 4]", &format!("seeds = {seeds}"));
+        let path = write_scenario(dir.path(), name, &body);
+        let out = run_scenario(&ctx(&dir.path().join("cache")), &scenario::load(&path).unwrap())
+            .unwrap();
+        assert_eq!(out.report.planners[0].seeds.len(), 5);
+        verdicts.push(
+            out.report
+                .paired
+                .iter()
+                .map(|p| ((p.planner.clone(), p.metric), p.verdict))
+                .collect::<Vec<_>>(),
+        );
+    }
+    assert_eq!(verdicts[0].len(), verdicts[1].len());
+    assert!(!verdicts[0].is_empty());
+    use sim_eval::util::stats::Verdict::{HoldsHigher, HoldsLower};
+    for ((key, a), (key2, b)) in verdicts[0].iter().zip(&verdicts[1]) {
+        assert_eq!(key, key2);
+        assert!(
+            !matches!((a, b), (HoldsHigher, HoldsLower) | (HoldsLower, HoldsHigher)),
+            "{key:?}: {a:?} with seeds 0–4, {b:?} with seeds 5–9"
+        );
     }
 }

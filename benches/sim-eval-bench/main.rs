@@ -3,13 +3,15 @@
 //! outside the library (`src/`): it only calls the library's public API.
 //!
 //! 1. **Training throughput** of the default MLP (16 → 256 → 256 → 12, ReLU, AdamW, L1 loss,
-//!    relative encoding, batch 256) on seeded random data: burn flex (single-threaded: this
-//!    build enables neither burn-flex's `rayon` nor its `simd` feature) against PyTorch on the
-//!    CPU with one thread, run as a subprocess (`python/bench_torch.py`, embedded in the
-//!    binary and fed to the interpreter on stdin, or a file given in
+//!    relative encoding, batch 256) on seeded random data: the default trainer
+//!    ([`sim_eval::learn::mlp_fast`]) and burn flex (single-threaded: this build enables neither
+//!    burn-flex's `rayon` nor its `simd` feature), their timed chunks interleaved, against
+//!    PyTorch on the CPU with one thread, run as a subprocess (`python/bench_torch.py`,
+//!    embedded in the binary and fed to the interpreter on stdin, or a file given in
 //!    [`BenchOptions::torch_script`]).
-//! 2. **Achieved FLOP/s** of the training step (≈ 6·batch·Σ in·out per step: forward 2, backward
-//!    4) against a square f32 matmul through burn flex (gemm, one thread) in the same run.
+//! 2. **Achieved FLOP/s** of the training steps (≈ 6·batch·Σ in·out per step: forward 2,
+//!    backward 4) against a square f32 matmul on one thread in the same run, through the fast
+//!    trainer's own sgemm and through burn flex (the `gemm` crate).
 //! 3. **Closed-loop simulated steps per second**, kinematic and rapier2d, with the scenario's
 //!    learned planner replanning at 2 Hz on one thread, open-loop counterpart off; plus a
 //!    per-component profile with plain timers (each part replayed alone over the recorded
@@ -38,17 +40,19 @@ use std::time::{Duration, Instant};
 
 use sim_eval::data::types::DrivingLog;
 use sim_eval::eval::RunContext;
-use sim_eval::eval::planners::build_planners;
+use sim_eval::eval::planners::{Driver, SharedPlanner, build_planners};
 use sim_eval::eval::run::run_scenario;
 use sim_eval::eval::scenario;
 use sim_eval::eval::sources::{SCENARIONET_VERSION, source_logs};
+use sim_eval::learn::mlp_fast::{FastTrainer, Isa};
+use sim_eval::learn::model::TrainBackend;
 use sim_eval::learn::model::{
     Mlp, ModelConfig, OptimConfig, Trainer, encoding_loss, training_device,
 };
 use sim_eval::learn::train::TrainSpec;
 use sim_eval::observation::{N_FEATURES, N_OUT};
 use sim_eval::planner::encoding::{Encoding, Loss};
-use sim_eval::planner::{LearnedPlanner, LogExpert, Planner};
+use sim_eval::planner::{LogExpert, Planner};
 use sim_eval::sim::dynamics::DynamicsKind;
 use sim_eval::sim::log_replay::{
     LoopConfig, agents_at, drive_log, drive_log_probed, episode_starts,
@@ -57,7 +61,11 @@ use sim_eval::sim::rollout::{Probe, Stage};
 use sim_eval::sim::trace::{SIM_DT, SIM_DT_US, STEPS_PER_REPLAN};
 
 /// Report format tag.
-pub const BENCH_FORMAT: &str = "sim-eval-bench-v1";
+pub const BENCH_FORMAT: &str = "sim-eval-bench-v2";
+/// Goal for the default trainer's throughput over PyTorch's (one thread).
+pub const GOAL_TRAIN_OVER_TORCH: f64 = 1.2;
+/// Goal for the training step's FLOP/s as a fraction of the 1024³ matmul rate.
+pub const GOAL_TRAIN_FRACTION_OF_MATMUL: f64 = 0.85;
 /// Goal for closed-loop throughput on one core with the kinematic backend.
 pub const GOAL_SIM_STEPS_PER_S: f64 = 100_000.0;
 /// Goal for `sim-eval run nuscenes-mini-val` with a warm planner cache, seconds.
@@ -103,7 +111,10 @@ pub struct BenchOptions {
     pub torch_python: Option<PathBuf>,
     /// Run this file instead of the embedded copy of `python/bench_torch.py`.
     pub torch_script: Option<PathBuf>,
-    /// Timed training steps (burn and PyTorch alike).
+    /// The fast trainer's sgemm kernel; `None`: the fastest this CPU has (what `Trainer`
+    /// uses). Every kernel gives the same bits, so another one only changes the speed.
+    pub fast_kernel: Option<Isa>,
+    /// Timed training steps (each trainer and PyTorch alike).
     pub train_steps: usize,
     /// Untimed steps before them.
     pub warmup_steps: usize,
@@ -135,6 +146,7 @@ impl Default for BenchOptions {
             scenario: "nuscenes-mini-val".into(),
             torch_python: None,
             torch_script: None,
+            fast_kernel: None,
             train_steps: 300,
             warmup_steps: 20,
             rounds: 5,
@@ -147,6 +159,13 @@ impl Default for BenchOptions {
             sections: Sections::default(),
             seed: 0,
         }
+    }
+}
+
+impl BenchOptions {
+    /// The fast trainer's kernel: [`Self::fast_kernel`] or the best available.
+    pub fn kernel(&self) -> Isa {
+        self.fast_kernel.unwrap_or_else(Isa::best)
     }
 }
 
@@ -215,6 +234,16 @@ pub struct Throughput {
     pub loss_last: f64,
 }
 
+/// Where a fast training step's time goes (each phase's median over the steps).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FastBreakdown {
+    pub steps: usize,
+    /// Forward (fused bias + ReLU) and the loss with its gradient.
+    pub forward_ms: f64,
+    /// Backward with each layer's AdamW update fused in as soon as its gradients are ready.
+    pub backward_update_ms: f64,
+}
+
 /// Where a burn training step's time goes (same steps, each phase's median over the steps).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StepBreakdown {
@@ -244,9 +273,16 @@ pub struct TrainingBench {
     pub optimizer: String,
     pub loss: String,
     pub warmup_steps: usize,
+    /// The default trainer ([`sim_eval::learn::mlp_fast`]), and the sgemm kernel it ran.
+    pub fast: Throughput,
+    pub fast_kernel: String,
+    pub fast_breakdown: FastBreakdown,
+    /// The burn reference trainer ([`TrainBackend::Burn`]).
     pub burn: Throughput,
     pub burn_breakdown: StepBreakdown,
     pub torch: Outcome<TorchThroughput>,
+    /// Fast samples/s ÷ PyTorch samples/s (best chunks; goal [`GOAL_TRAIN_OVER_TORCH`]).
+    pub ratio_fast_over_torch: Option<f64>,
     /// burn samples/s ÷ PyTorch samples/s.
     pub ratio_burn_over_torch: Option<f64>,
 }
@@ -258,17 +294,27 @@ pub struct FlopsBench {
     pub weights: usize,
     /// 6·batch·Σ in·out.
     pub flops_per_step: f64,
-    /// Achieved by the burn training step of section 1 (`None` when it did not run).
+    /// Achieved by the default (fast) training step of section 1 (`None` when it did not run).
     pub train_gflops: Option<f64>,
+    /// Achieved by the burn training step.
+    pub burn_train_gflops: Option<f64>,
     /// Achieved by the PyTorch step.
     pub torch_gflops: Option<f64>,
     pub matmul_n: usize,
     pub matmul_reps: usize,
-    /// Best and median f32 matmul rate (2·n³ per matmul), burn flex, one thread.
+    /// The fast trainer's sgemm kernel (`avx512`, `avx2+fma`, `scalar`).
+    pub matmul_kernel: String,
+    /// Best and median f32 matmul rate (2·n³ per matmul), one thread, through the fast
+    /// trainer's sgemm.
     pub matmul_gflops_best: f64,
     pub matmul_gflops_median: f64,
-    /// train_gflops ÷ matmul_gflops_best.
+    /// The same through burn flex (the `gemm` crate).
+    pub burn_matmul_gflops_best: f64,
+    pub burn_matmul_gflops_median: f64,
+    /// train_gflops ÷ matmul_gflops_best (goal [`GOAL_TRAIN_FRACTION_OF_MATMUL`]).
     pub train_fraction_of_matmul: Option<f64>,
+    /// burn_train_gflops ÷ burn_matmul_gflops_best.
+    pub burn_train_fraction_of_matmul: Option<f64>,
 }
 
 /// One part of a closed-loop step.
@@ -360,9 +406,17 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
     let load_avg_start = load_avg();
     // Half the reference matmuls before the training section, half after it.
     let early_matmuls = if opts.sections.flops {
-        matmul_rates(opts.matmul_n, opts.matmul_reps / 2, opts.seed)
+        (
+            fast_matmul_rates(
+                opts.matmul_n,
+                opts.matmul_reps / 2,
+                opts.seed,
+                opts.kernel(),
+            ),
+            matmul_rates(opts.matmul_n, opts.matmul_reps / 2, opts.seed),
+        )
     } else {
-        Vec::new()
+        (Vec::new(), Vec::new())
     };
     let training = if opts.sections.training {
         Outcome::Measured(training_bench(opts)?)
@@ -529,32 +583,62 @@ fn random_batches(batch: usize, n: usize, seed: u64) -> Vec<(Vec<f32>, Vec<f32>)
         .collect()
 }
 
-fn burn_throughput(opts: &BenchOptions, cfg: &ModelConfig, opt: &OptimConfig) -> Throughput {
+/// The default (fast) and the burn trainer on the same batches, each round's chunk of one
+/// right after the other's so both see the same machine load.
+fn trainer_throughputs(
+    opts: &BenchOptions,
+    cfg: &ModelConfig,
+    opt: &OptimConfig,
+) -> [Throughput; 2] {
     let pool = random_batches(opts.batch, 8, opts.seed);
-    let mut trainer = Trainer::new(cfg, opt, Encoding::Relative, Loss::L1, opts.seed);
-    for i in 0..opts.warmup_steps {
-        let (x, y) = &pool[i % pool.len()];
-        black_box(trainer.step(x.clone(), y.clone()));
-    }
-    let mut first = f64::NAN;
-    let mut last = f64::NAN;
-    let mut chunks = Vec::new();
-    let mut i = 0;
-    let sw = Stopwatch::start();
-    for n in round_sizes(opts.train_steps, opts.rounds) {
-        let t = Instant::now();
-        for _ in 0..n {
-            let (x, y) = &pool[i % pool.len()];
-            last = trainer.step(x.clone(), y.clone()) as f64;
-            if i == 0 {
-                first = last;
+    let mut trainers = [TrainBackend::Fast, TrainBackend::Burn].map(|b| {
+        let mut t = match b {
+            TrainBackend::Fast => Trainer::from_fast(FastTrainer::with_isa(
+                cfg,
+                opt,
+                Encoding::Relative,
+                Loss::L1,
+                opts.seed,
+                opts.kernel(),
+            )),
+            TrainBackend::Burn => {
+                Trainer::with_backend(cfg, opt, Encoding::Relative, Loss::L1, opts.seed, b)
             }
-            i += 1;
+        };
+        for i in 0..opts.warmup_steps {
+            let (x, y) = &pool[i % pool.len()];
+            black_box(t.step(x.clone(), y.clone()));
         }
-        chunks.push((n, t.elapsed().as_secs_f64()));
+        t
+    });
+    let mut first = [f64::NAN; 2];
+    let mut last = [f64::NAN; 2];
+    let mut chunks: [Vec<(usize, f64)>; 2] = [Vec::new(), Vec::new()];
+    let mut cpu: [Option<f64>; 2] = [Some(0.0); 2];
+    let mut i = 0;
+    for n in round_sizes(opts.train_steps, opts.rounds) {
+        for (k, trainer) in trainers.iter_mut().enumerate() {
+            let sw = Stopwatch::start();
+            for j in i..i + n {
+                let (x, y) = &pool[j % pool.len()];
+                last[k] = trainer.step(x.clone(), y.clone()) as f64;
+                if j == 0 {
+                    first[k] = last[k];
+                }
+            }
+            let t = sw.stop();
+            chunks[k].push((n, t.wall_s));
+            cpu[k] = cpu[k].zip(t.cpu_s).map(|(a, b)| a + b);
+        }
+        i += n;
     }
-    let timing = sw.stop();
-    throughput(opts.batch, &chunks, timing, first, last)
+    std::array::from_fn(|k| {
+        let timing = Timing {
+            wall_s: chunks[k].iter().map(|c| c.1).sum(),
+            cpu_s: cpu[k],
+        };
+        throughput(opts.batch, &chunks[k], timing, first[k], last[k])
+    })
 }
 
 /// `steps` split into `rounds` chunks as evenly as possible (as `bench_torch.py` does).
@@ -595,6 +679,41 @@ fn throughput(
     }
 }
 
+/// The fast trainer's step with its phase timers.
+fn fast_breakdown(opts: &BenchOptions, cfg: &ModelConfig, opt: &OptimConfig) -> FastBreakdown {
+    let steps = opts.train_steps.div_ceil(3).max(1);
+    let pool = random_batches(opts.batch, 8, opts.seed);
+    let mut t = FastTrainer::with_isa(
+        cfg,
+        opt,
+        Encoding::Relative,
+        Loss::L1,
+        opts.seed,
+        opts.kernel(),
+    );
+    let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
+    for i in 0..opts.warmup_steps.min(5) + steps {
+        let (x, y) = &pool[i % pool.len()];
+        let (loss, f, b) = t.step_timed(x, y);
+        black_box(loss);
+        if i >= opts.warmup_steps.min(5) {
+            fwd.push(f);
+            bwd.push(b);
+        }
+    }
+    FastBreakdown {
+        steps,
+        forward_ms: median_ms(fwd),
+        backward_update_ms: median_ms(bwd),
+    }
+}
+
+/// Median of seconds, in ms: robust to the steps that other load on the machine delayed.
+fn median_ms(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    1e3 * v[v.len() / 2]
+}
+
 /// The same step as [`Trainer::step`], with a timer between its phases.
 fn burn_breakdown(opts: &BenchOptions, cfg: &ModelConfig, opt: &OptimConfig) -> StepBreakdown {
     let steps = opts.train_steps.div_ceil(3).max(1);
@@ -626,16 +745,11 @@ fn burn_breakdown(opts: &BenchOptions, cfg: &ModelConfig, opt: &OptimConfig) -> 
             upd.push((t3 - t2).as_secs_f64());
         }
     }
-    // Medians: robust to the steps that other load on the machine delayed.
-    let ms = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        1e3 * v[v.len() / 2]
-    };
     StepBreakdown {
         steps,
-        forward_ms: ms(fwd),
-        backward_ms: ms(bwd),
-        optimizer_ms: ms(upd),
+        forward_ms: median_ms(fwd),
+        backward_ms: median_ms(bwd),
+        optimizer_ms: median_ms(upd),
     }
 }
 
@@ -822,18 +936,23 @@ fn torch_throughput(
 
 fn training_bench(opts: &BenchOptions) -> Result<TrainingBench> {
     let (cfg, opt) = default_model();
-    let burn = burn_throughput(opts, &cfg, &opt);
-    if !(burn.loss_last.is_finite()) {
-        bail!(
-            "burn training diverged on random data (loss {})",
-            burn.loss_last
-        );
+    let [fast, burn] = trainer_throughputs(opts, &cfg, &opt);
+    for (name, t) in [("fast", &fast), ("burn", &burn)] {
+        if !(t.loss_last.is_finite()) {
+            bail!(
+                "{name} training diverged on random data (loss {})",
+                t.loss_last
+            );
+        }
     }
     let torch = torch_throughput(opts, &cfg, &opt);
+    let fast_breakdown = fast_breakdown(opts, &cfg, &opt);
     let burn_breakdown = burn_breakdown(opts, &cfg, &opt);
-    let ratio = torch
-        .measured()
-        .map(|t| burn.best_samples_per_s / t.throughput.best_samples_per_s);
+    let over_torch = |t: &Throughput| {
+        torch
+            .measured()
+            .map(|p| t.best_samples_per_s / p.throughput.best_samples_per_s)
+    };
     Ok(TrainingBench {
         model: model_name(&cfg),
         optimizer: format!(
@@ -842,10 +961,14 @@ fn training_bench(opts: &BenchOptions) -> Result<TrainingBench> {
         ),
         loss: "L1 (relative encoding)".into(),
         warmup_steps: opts.warmup_steps,
+        ratio_fast_over_torch: over_torch(&fast),
+        ratio_burn_over_torch: over_torch(&burn),
+        fast,
+        fast_kernel: opts.kernel().to_string(),
+        fast_breakdown,
         burn,
         burn_breakdown,
         torch,
-        ratio_burn_over_torch: ratio,
     })
 }
 
@@ -863,6 +986,23 @@ fn best_and_median(mut rates: Vec<f64>) -> (f64, f64) {
         Some(&best) => (best, rates[rates.len() / 2]),
         None => (f64::NAN, f64::NAN),
     }
+}
+
+/// GFLOP/s of each of `reps` timed n×n×n f32 matmuls (after one untimed) through the fast
+/// trainer's sgemm ([`sim_eval::learn::mlp_fast::sgemm`]) with kernel `isa`.
+pub fn fast_matmul_rates(n: usize, reps: usize, seed: u64, isa: Isa) -> Vec<f64> {
+    let mut rng = StdRng::seed_from_u64(seed ^ 0x6d6d);
+    let unit = Normal::new(0.0f32, 1.0).expect("valid normal");
+    let mut mat = || -> Vec<f32> { (0..n * n).map(|_| unit.sample(&mut rng)).collect() };
+    let (a, b) = (mat(), mat());
+    let mut c = vec![0.0f32; n * n];
+    let flops = 2.0 * (n as f64).powi(3);
+    let mut run = || {
+        sim_eval::learn::mlp_fast::sgemm(isa, n, n, n, &a, &b, &mut c);
+        black_box(&c);
+    };
+    run();
+    (0..reps).map(|_| flops / secs(&mut run) / 1e9).collect()
 }
 
 /// GFLOP/s of each of `reps` timed n×n×n f32 matmuls (after one untimed) through burn flex.
@@ -884,33 +1024,48 @@ pub fn matmul_rates(n: usize, reps: usize, seed: u64) -> Vec<f64> {
     (0..reps).map(|_| flops / secs(run) / 1e9).collect()
 }
 
-/// `early`: matmul rates measured before the training section (the rest are measured now,
-/// so the reference spans the training run's load).
+/// `early`: matmul rates (fast sgemm, burn flex) measured before the training section (the
+/// rest are measured now, so the reference spans the training run's load).
 fn flops_bench(
     opts: &BenchOptions,
     training: Option<&TrainingBench>,
-    mut early: Vec<f64>,
+    early: (Vec<f64>, Vec<f64>),
 ) -> FlopsBench {
     let (cfg, _) = default_model();
     let flops_per_step = train_step_flops(&cfg, opts.batch);
-    let late = opts.matmul_reps.max(1).saturating_sub(early.len()).max(1);
-    early.extend(matmul_rates(opts.matmul_n, late, opts.seed));
-    let matmul_reps = early.len();
-    let (best, median) = best_and_median(early);
-    let train_gflops = training.map(|t| flops_per_step / (t.burn.ms_per_step * 1e-3) / 1e9);
+    let (mut fast, mut burn) = early;
+    let late = opts.matmul_reps.max(1).saturating_sub(fast.len()).max(1);
+    fast.extend(fast_matmul_rates(
+        opts.matmul_n,
+        late,
+        opts.seed,
+        opts.kernel(),
+    ));
+    burn.extend(matmul_rates(opts.matmul_n, late, opts.seed));
+    let matmul_reps = fast.len();
+    let (best, median) = best_and_median(fast);
+    let (burn_best, burn_median) = best_and_median(burn);
+    let gflops = |t: &Throughput| flops_per_step / (t.ms_per_step * 1e-3) / 1e9;
+    let train_gflops = training.map(|t| gflops(&t.fast));
+    let burn_train_gflops = training.map(|t| gflops(&t.burn));
     let torch_gflops = training
         .and_then(|t| t.torch.measured())
-        .map(|t| flops_per_step / (t.throughput.ms_per_step * 1e-3) / 1e9);
+        .map(|t| gflops(&t.throughput));
     FlopsBench {
         weights: weight_count(&cfg),
         flops_per_step,
         train_gflops,
+        burn_train_gflops,
         torch_gflops,
         matmul_n: opts.matmul_n,
         matmul_reps,
+        matmul_kernel: opts.kernel().to_string(),
         matmul_gflops_best: best,
         matmul_gflops_median: median,
+        burn_matmul_gflops_best: burn_best,
+        burn_matmul_gflops_median: burn_median,
         train_fraction_of_matmul: train_gflops.map(|g| g / best),
+        burn_train_fraction_of_matmul: burn_train_gflops.map(|g| g / burn_best),
     }
 }
 
@@ -932,7 +1087,7 @@ fn scenario_logs(
     ctx: &RunContext,
     sc: &scenario::LoadedScenario,
 ) -> Result<(Vec<DrivingLog>, String)> {
-    let (_, logs) = source_logs(ctx, sc)?;
+    let logs = source_logs(ctx, sc)?.logs;
     let src = &sc.scenario.source;
     let version = if src.scenarionet.is_some() {
         SCENARIONET_VERSION.to_string()
@@ -942,19 +1097,28 @@ fn scenario_logs(
     Ok((logs, version))
 }
 
-/// The scenario's first planner (what `sim-eval run` drives in its first row).
+/// The planner of the scenario's first row and seed (what `sim-eval run` drives first);
+/// `None` for the log expert.
 fn scenario_planner(
     ctx: &RunContext,
     sc: &scenario::LoadedScenario,
     logs: &[DrivingLog],
     version: &str,
-) -> Result<Option<LearnedPlanner>> {
-    let groups = build_planners(ctx, sc, logs, version)?;
-    let first = groups
+) -> Result<Option<SharedPlanner>> {
+    let scenes: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
+    let rows = build_planners(ctx, sc, &scenes, logs, version)?;
+    let first = rows
         .into_iter()
         .next()
         .context("the scenario builds no planner")?;
-    Ok(first.by_scene.into_values().next().flatten())
+    let driver = first
+        .seeds
+        .first()
+        .and_then(|s| s.by_scene.values().next().cloned());
+    Ok(match driver {
+        Some(Driver::Planner(p)) => Some(p),
+        _ => None,
+    })
 }
 
 fn loop_config(horizon_s: f64, dynamics: DynamicsKind) -> LoopConfig {
@@ -1058,13 +1222,13 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
 fn drive(
     log: &DrivingLog,
     t0: i64,
-    planner: Option<&LearnedPlanner>,
+    planner: Option<&SharedPlanner>,
     cfg: &LoopConfig,
     probe: Option<&mut StageTimes>,
 ) -> Result<sim_eval::sim::trace::EpisodeTrace> {
     let expert = LogExpert { log };
     let p: &dyn Planner = match planner {
-        Some(p) => p,
+        Some(p) => p.as_ref(),
         None => &expert,
     };
     match probe {
@@ -1094,7 +1258,7 @@ impl Probe for StageTimes {
 fn profile_parts(
     logs: &[DrivingLog],
     episodes: &[(usize, i64)],
-    planner: Option<&LearnedPlanner>,
+    planner: Option<&SharedPlanner>,
     cfg: &LoopConfig,
     min_s: f64,
 ) -> Result<Vec<ProfilePart>> {
@@ -1152,7 +1316,8 @@ fn run_bench_section(opts: &BenchOptions, root: &Path, cache_warmed: bool) -> Re
     if !cache_warmed {
         // Warm the planner cache; training time is not part of the number.
         let (logs, version) = scenario_logs(&ctx, &sc)?;
-        build_planners(&ctx, &sc, &logs, &version)?;
+        let scenes: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
+        build_planners(&ctx, &sc, &scenes, &logs, &version)?;
     }
     let t = Instant::now();
     let out = run_scenario(&ctx, &sc)?;
@@ -1161,8 +1326,9 @@ fn run_bench_section(opts: &BenchOptions, root: &Path, cache_warmed: bool) -> Re
     let t = Instant::now();
     let (logs, version) = scenario_logs(&ctx, &sc)?;
     let load_logs_s = t.elapsed().as_secs_f64();
+    let scenes: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
     let build_planners_s = secs(|| {
-        black_box(build_planners(&ctx, &sc, &logs, &version)).ok();
+        black_box(build_planners(&ctx, &sc, &scenes, &logs, &version)).ok();
     });
     Ok(RunBench {
         scenario: sc.name.clone(),
@@ -1215,10 +1381,10 @@ pub fn render(r: &BenchReport) -> String {
                 t.model,
                 t.optimizer,
                 t.loss,
-                t.burn.batch,
+                t.fast.batch,
                 t.warmup_steps,
-                t.burn.steps,
-                t.burn.rounds
+                t.fast.steps,
+                t.fast.rounds
             );
             let _ = writeln!(
                 o,
@@ -1238,7 +1404,12 @@ pub fn render(r: &BenchReport) -> String {
                     cpu_note(&t.timing)
                 );
             };
-            row(&mut o, "burn flex".into(), &t.burn);
+            row(
+                &mut o,
+                format!("sim-eval fast ({})", t.fast_kernel),
+                &t.fast,
+            );
+            row(&mut o, "burn flex (reference)".into(), &t.burn);
             match &t.torch {
                 Outcome::Measured(p) => row(
                     &mut o,
@@ -1249,9 +1420,23 @@ pub fn render(r: &BenchReport) -> String {
                     let _ = writeln!(o, "   PyTorch: not available ({why})");
                 }
             }
-            if let Some(ratio) = t.ratio_burn_over_torch {
-                let _ = writeln!(o, "   burn / PyTorch = {ratio:.2} (best chunks)");
+            if let (Some(f), Some(b)) = (t.ratio_fast_over_torch, t.ratio_burn_over_torch) {
+                let _ = writeln!(
+                    o,
+                    "   fast / PyTorch = {f:.2} (goal ≥ {GOAL_TRAIN_OVER_TORCH}), burn / PyTorch = {b:.2} (best chunks)"
+                );
             }
+            let _ = writeln!(
+                o,
+                "   fast / burn = {:.2} (best chunks)",
+                t.fast.best_samples_per_s / t.burn.best_samples_per_s
+            );
+            let f = &t.fast_breakdown;
+            let _ = writeln!(
+                o,
+                "   fast step breakdown (medians of {} steps): forward+loss {:.3} ms, backward+AdamW {:.3} ms",
+                f.steps, f.forward_ms, f.backward_update_ms
+            );
             let b = &t.burn_breakdown;
             let _ = writeln!(
                 o,
@@ -1269,24 +1454,37 @@ pub fn render(r: &BenchReport) -> String {
         Outcome::Measured(f) => {
             let _ = writeln!(
                 o,
-                "   {:.1} MFLOP per step; f32 matmul {n}×{n}×{n} (burn flex, 1 thread): best {:.1} GFLOP/s, median {:.1}",
+                "   {:.1} MFLOP per step; f32 matmul {n}×{n}×{n}, 1 thread: fast sgemm ({}) best {:.1} GFLOP/s, median {:.1}; burn flex (gemm) best {:.1}, median {:.1}",
                 f.flops_per_step / 1e6,
+                f.matmul_kernel,
                 f.matmul_gflops_best,
                 f.matmul_gflops_median,
+                f.burn_matmul_gflops_best,
+                f.burn_matmul_gflops_median,
                 n = f.matmul_n
             );
             if let Some(g) = f.train_gflops {
                 let _ = writeln!(
                     o,
-                    "   burn training step: {g:.2} GFLOP/s = {:.0} % of the matmul rate",
-                    100.0 * f.train_fraction_of_matmul.unwrap_or(f64::NAN)
+                    "   fast training step: {g:.2} GFLOP/s = {:.0} % of its sgemm's rate (goal ≥ {:.0} %), {:.0} % of burn flex's",
+                    100.0 * f.train_fraction_of_matmul.unwrap_or(f64::NAN),
+                    100.0 * GOAL_TRAIN_FRACTION_OF_MATMUL,
+                    100.0 * g / f.burn_matmul_gflops_best
+                );
+            }
+            if let Some(g) = f.burn_train_gflops {
+                let _ = writeln!(
+                    o,
+                    "   burn training step: {g:.2} GFLOP/s = {:.0} % of the burn flex matmul rate",
+                    100.0 * f.burn_train_fraction_of_matmul.unwrap_or(f64::NAN)
                 );
             }
             if let Some(g) = f.torch_gflops {
                 let _ = writeln!(
                     o,
-                    "   PyTorch training step: {g:.2} GFLOP/s = {:.0} % of the burn matmul rate",
-                    100.0 * g / f.matmul_gflops_best
+                    "   PyTorch training step: {g:.2} GFLOP/s = {:.0} % of the fast sgemm rate, {:.0} % of burn flex's",
+                    100.0 * g / f.matmul_gflops_best,
+                    100.0 * g / f.burn_matmul_gflops_best
                 );
             }
         }
@@ -1478,17 +1676,26 @@ mod tests {
     }
 
     #[test]
-    fn quick_bench_without_data_reports_burn_and_renders() {
+    fn quick_bench_without_data_reports_both_trainers_and_renders() {
         let r = run_bench(&quick()).unwrap();
         let t = r.training.measured().expect("training measured");
-        assert!(t.burn.samples_per_s > 0.0 && t.burn.loss_last.is_finite());
-        assert!(t.ratio_burn_over_torch.is_none());
+        for x in [&t.fast, &t.burn] {
+            assert!(x.samples_per_s > 0.0 && x.loss_last.is_finite());
+        }
+        // Same data, same initial weights: the two trainers start from the same loss.
+        assert!((t.fast.loss_first - t.burn.loss_first).abs() < 1e-5 * t.burn.loss_first);
+        assert!(t.ratio_burn_over_torch.is_none() && t.ratio_fast_over_torch.is_none());
+        assert!(t.fast_breakdown.forward_ms > 0.0 && t.fast_breakdown.backward_update_ms > 0.0);
         let f = r.flops.measured().expect("flops measured");
-        assert!(f.matmul_gflops_best > 0.0 && f.train_gflops.unwrap() > 0.0);
+        assert!(f.matmul_gflops_best > 0.0 && f.burn_matmul_gflops_best > 0.0);
+        assert!(f.train_gflops.unwrap() > 0.0 && f.burn_train_gflops.unwrap() > 0.0);
+        assert_eq!(f.matmul_reps, 2);
         let text = render(&r);
         assert!(text.contains("PyTorch: not available ("), "{text}");
         assert!(
-            text.contains("burn flex") && text.contains("GFLOP/s"),
+            text.contains("sim-eval fast (")
+                && text.contains("burn flex (reference)")
+                && text.contains("GFLOP/s"),
             "{text}"
         );
         assert!(
@@ -1532,6 +1739,34 @@ mod tests {
         println!("{}", serde_json::to_string_pretty(&r).unwrap());
     }
 
+    /// Sections 1 and 2 alone, printed: `cargo test --release --lib
+    /// bench::tests::training_sections -- --ignored --nocapture`, with `SIM_EVAL_TORCH_PYTHON`
+    /// naming a Python with torch (optional).
+    /// With every SIMD kernel the CPU has (AVX2 on an AVX-512 machine shows what an
+    /// AVX2-only CPU runs, with the same bits).
+    #[test]
+    #[ignore = "a minute of benchmarking per kernel; run by hand"]
+    fn training_sections_print_their_table() {
+        for isa in [Isa::Avx512, Isa::Avx2]
+            .into_iter()
+            .filter(|i| i.is_available())
+        {
+            let opts = BenchOptions {
+                torch_python: std::env::var_os("SIM_EVAL_TORCH_PYTHON").map(PathBuf::from),
+                fast_kernel: Some(isa),
+                sections: Sections {
+                    training: true,
+                    flops: true,
+                    closed_loop: false,
+                    run: false,
+                },
+                ..BenchOptions::default()
+            };
+            let r = run_bench(&opts).unwrap();
+            println!("{}", render(&r));
+        }
+    }
+
     /// With the mini data present: a tiny scenario (2 epochs, one encoding) through sections
     /// 3 and 4 into a temporary cache.
     #[test]
@@ -1573,7 +1808,8 @@ mod tests {
             assert!(b.profile.len() >= 7, "{:?}", b.profile);
         }
         let x = r.run.measured().expect("run measured");
-        assert_eq!((x.planners, x.episodes_per_planner), (1, 4));
+        // The learned row and the two baselines.
+        assert_eq!((x.planners, x.episodes_per_planner), (3, 4));
         let text = render(&r);
         assert!(
             text.contains("kinematic") && text.contains("rapier2d") && text.contains("off-road"),

@@ -77,7 +77,7 @@ pub fn compare(a: CompareArgs) -> Result<()> {
         base,
         encodings: a.encodings.clone(),
         losses: a.losses.clone(),
-        seeds: a.seeds,
+        seeds: (a.seed..a.seed + a.seeds as u64).collect(),
         cv_folds: a.cv,
         bootstrap: a.bootstrap,
         threads: a.threads,

@@ -1095,7 +1095,10 @@ mod tests {
         let back = read_baseline(&p, "x").unwrap();
         assert_eq!(back, b);
         assert_eq!(
-            back.planners["relative"].get(Metric::DMean).unwrap().to_bits(),
+            back.planners["relative"]
+                .get(Metric::DMean)
+                .unwrap()
+                .to_bits(),
             (0.1f64 + 0.2).to_bits()
         );
     }

@@ -1,5 +1,14 @@
-//! `sim-eval compare`: every encoding × loss over K seeds, on the official val split and by
-//! scene-level cross-validation, with paired bootstrap comparisons against `relative`.
+//! `sim-eval compare`: every encoding × loss over K training seeds, on the official val split
+//! and by scene-level cross-validation, beside the constant-velocity and linear-regression
+//! baselines, with paired comparisons against `relative`.
+//!
+//! Statistics (the project's standard):
+//! - each window's figure for a row is its mean over the seeds;
+//! - a paired difference is computed per window (row − relative, seed means) and
+//!   bootstrapped **by scene** (all of a scene's overlapping windows resampled together);
+//! - the same mean difference is also reported seed by seed, and a difference "holds" only if
+//!   its 95% interval excludes 0 and at least 4 of 5 seeds agree in sign
+//!   ([`Verdict::judge`]); otherwise it is "not distinguishable on this data".
 
 use anyhow::Result;
 use rand::SeedableRng;
@@ -12,12 +21,12 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
-use crate::learn::openloop::{OpenLoopMetrics, WindowScore, aggregate, evaluate, window_metric};
+use crate::learn::openloop::{OlMetric, WindowScore, aggregate, evaluate};
 use crate::learn::train::{DataSpec, TrainSpec, train, training_windows};
 use crate::observation::{WindowOptions, build_windows};
 use crate::planner::encoding::{Encoding, Loss};
-use crate::planner::{ConstantVelocity, LinearRegression};
-use crate::util::stats::{bootstrap_mean_ci, mean, std};
+use crate::planner::{ConstantVelocity, LinearRegression, Planner};
+use crate::util::stats::{Verdict, cluster_bootstrap_mean_ci, mean, std};
 
 /// Scene folds for cross-validation: scene names sorted, shuffled with a fixed seed, dealt
 /// round-robin into `k` folds. Fixed across training seeds, so comparisons stay paired.
@@ -41,7 +50,8 @@ pub struct CompareOptions {
     pub base: TrainSpec,
     pub encodings: Vec<Encoding>,
     pub losses: Vec<Loss>,
-    pub seeds: usize,
+    /// Training seeds.
+    pub seeds: Vec<u64>,
     /// Folds of the scene-level cross-validation; 0 turns it off.
     pub cv_folds: usize,
     pub bootstrap: usize,
@@ -51,44 +61,55 @@ pub struct CompareOptions {
     pub version: String,
 }
 
-/// Test set of one job.
-#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
-pub enum Split {
-    Val,
-    Fold(usize),
-}
+/// Metrics compared pairwise (the trained loss first).
+pub const PAIRED_METRICS: [Option<OlMetric>; 6] = [
+    None, // the row's own trained loss
+    Some(OlMetric::Ade),
+    Some(OlMetric::Fde),
+    Some(OlMetric::L2At1s),
+    Some(OlMetric::L2At2s),
+    Some(OlMetric::L2At3s),
+];
 
-#[derive(Clone, Debug)]
-struct Job {
-    split: Split,
-    encoding: Encoding,
-    loss: Loss,
-    seed: u64,
-}
-
-/// Mean ± std over seeds of each headline metric, per (encoding, loss).
+/// One row of a table: mean ± std over seeds of each metric.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Row {
     pub planner: String,
+    /// The trained loss (`-` for the baselines).
     pub loss: String,
-    pub mean: BTreeMap<String, f64>,
-    pub std: BTreeMap<String, f64>,
-    /// Change of the mean relative to `relative` with the same loss, %.
-    pub change_vs_relative_pct: BTreeMap<String, f64>,
+    pub seeds: usize,
+    pub mean: BTreeMap<OlMetric, f64>,
+    pub std: BTreeMap<OlMetric, f64>,
 }
 
-/// A paired difference e − relative on the same windows, pooled over seeds (and folds).
+/// A paired difference row − relative on the same windows.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Paired {
-    pub encoding: String,
+    pub planner: String,
+    /// The loss both rows were trained with (the baselines are compared against `relative`
+    /// trained with it).
     pub loss: String,
-    pub metric: String,
-    pub n_pairs: usize,
+    pub metric: OlMetric,
+    pub windows: usize,
+    pub scenes: usize,
     pub mean_diff: f64,
+    /// Scene-bootstrap 95% interval.
     pub ci95: [f64; 2],
     /// mean_diff relative to relative's mean, %.
     pub change_pct: f64,
     pub change_pct_ci95: [f64; 2],
+    /// The mean difference seed by seed.
+    pub per_seed: Vec<f64>,
+    pub verdict: Verdict,
+}
+
+/// One test set: the official val split, or all scenes by cross-validation.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SplitReport {
+    pub windows: usize,
+    pub scenes: usize,
+    pub rows: Vec<Row>,
+    pub paired: Vec<Paired>,
 }
 
 /// The whole comparison, as written to `reports/open-loop.json`.
@@ -96,41 +117,218 @@ pub struct Paired {
 pub struct CompareReport {
     pub attribution: String,
     pub data: String,
-    pub seeds: usize,
+    pub seeds: Vec<u64>,
     pub spec: TrainSpec,
-    pub val_rows: Vec<Row>,
-    pub val_paired: Vec<Paired>,
+    pub val: SplitReport,
     pub cv_folds: Vec<Vec<String>>,
-    pub cv_rows: Vec<Row>,
-    pub cv_paired: Vec<Paired>,
-    pub val_windows: usize,
-    pub cv_windows: usize,
+    pub cv: Option<SplitReport>,
 }
 
-/// Metrics shown in tables.
-pub const TABLE_METRICS: [&str; 9] = [
-    "loss_l1",
-    "loss_l2",
-    "ade",
-    "fde",
-    "l2_1s",
-    "l2_2s",
-    "l2_3s",
-    "l2_uniad_3s",
-    "col_3s",
-];
-/// Metrics compared pairwise.
-pub const PAIRED_METRICS: [&str; 3] = ["loss", "ade", "fde"];
+/// Train/test parts of a test set: the val split, or one per fold.
+type Parts = Vec<(Vec<DrivingLog>, Vec<DrivingLog>)>;
 
-fn paired_metric_name(metric: &str, loss: Loss) -> &str {
-    if metric == "loss" {
-        match loss {
-            Loss::L1 => "loss_l1",
-            Loss::L2 => "loss_l2",
-        }
-    } else {
-        metric
+/// Window scores of one row on a test set, per seed (folds concatenated in fold order).
+type SeedScores = Vec<Vec<WindowScore>>;
+
+fn eval_opts(o: &CompareOptions) -> WindowOptions {
+    WindowOptions {
+        agent_vehicles: false,
+        ..o.base.window_options()
     }
+}
+
+/// Train every (encoding, loss, seed, part) of `parts` on the worker threads and score it.
+fn learned_scores(
+    o: &CompareOptions,
+    parts: &Parts,
+    bar: &indicatif::ProgressBar,
+) -> Result<BTreeMap<(Encoding, Loss), SeedScores>> {
+    let mut jobs = Vec::new();
+    for &e in &o.encodings {
+        for &l in &o.losses {
+            for &seed in &o.seeds {
+                for part in 0..parts.len() {
+                    jobs.push((e, l, seed, part));
+                }
+            }
+        }
+    }
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<Vec<WindowScore>>>>> =
+        Mutex::new((0..jobs.len()).map(|_| None).collect());
+    std::thread::scope(|scope| {
+        for _ in 0..o.threads.max(1) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    if i >= jobs.len() {
+                        break;
+                    }
+                    let (encoding, loss, seed, part) = jobs[i];
+                    let (tr, te) = &parts[part];
+                    let r = (|| {
+                        let spec = TrainSpec {
+                            encoding,
+                            loss,
+                            seed,
+                            ..o.base.clone()
+                        };
+                        let data = DataSpec {
+                            version: o.version.clone(),
+                            train_scenes: tr.iter().map(|l| l.name.clone()).collect(),
+                            val_scenes: te.iter().map(|l| l.name.clone()).collect(),
+                        };
+                        let trained = train(&spec, tr, data, Some(bar))?;
+                        let windows = build_windows(te, &eval_opts(o))?;
+                        Ok(evaluate(&trained.planner, &windows, te))
+                    })();
+                    results.lock().expect("no worker panics holding the lock")[i] = Some(r);
+                }
+            });
+        }
+    });
+    let mut out: BTreeMap<(Encoding, Loss), SeedScores> = BTreeMap::new();
+    for (&(e, l, seed, part), r) in jobs
+        .iter()
+        .zip(results.into_inner().expect("workers finished"))
+    {
+        let scores = r.expect("every job ran")?;
+        let per_seed = out.entry((e, l)).or_default();
+        let k = o.seeds.iter().position(|s| *s == seed).expect("a listed seed");
+        if per_seed.len() <= k {
+            per_seed.resize(k + 1, Vec::new());
+        }
+        debug_assert!(part == 0 || !per_seed[k].is_empty());
+        per_seed[k].extend(scores);
+    }
+    Ok(out)
+}
+
+/// The two baselines' scores on every part (fitted on its training logs).
+fn baseline_scores(o: &CompareOptions, parts: &Parts) -> Result<[Vec<WindowScore>; 2]> {
+    let mut cv = Vec::new();
+    let mut lr = Vec::new();
+    for (tr, te) in parts {
+        let windows = build_windows(te, &eval_opts(o))?;
+        let (fit, norm) = training_windows(&o.base, tr)?;
+        let linear = LinearRegression::fit(&fit, &norm)?;
+        let constant = ConstantVelocity {
+            frame: o.base.frame,
+        };
+        cv.extend(evaluate(&constant as &dyn Planner, &windows, te));
+        lr.extend(evaluate(&linear, &windows, te));
+    }
+    Ok([cv, lr])
+}
+
+/// Mean ± std over seeds of every table metric.
+fn row(planner: &str, loss: &str, per_seed: &SeedScores) -> Row {
+    let aggs: Vec<_> = per_seed.iter().map(|s| aggregate(s)).collect();
+    let mut r = Row {
+        planner: planner.into(),
+        loss: loss.into(),
+        seeds: aggs.len(),
+        mean: BTreeMap::new(),
+        std: BTreeMap::new(),
+    };
+    for m in OlMetric::TABLE {
+        let v: Vec<f64> = aggs.iter().map(|a| m.of_aggregate(a)).collect();
+        r.mean.insert(m, mean(&v));
+        r.std.insert(m, std(&v));
+    }
+    r
+}
+
+/// Each window's value of `m`, averaged over the seeds.
+fn window_means(per_seed: &SeedScores, m: OlMetric) -> Vec<f64> {
+    let n = per_seed.first().map_or(0, Vec::len);
+    (0..n)
+        .map(|w| {
+            let v: Vec<f64> = per_seed.iter().filter_map(|s| m.of_window(&s[w])).collect();
+            mean(&v)
+        })
+        .collect()
+}
+
+/// The paired comparison of `row` (per seed) against relative (per seed) for `m`.
+fn paired(
+    o: &CompareOptions,
+    planner: &str,
+    loss: Loss,
+    m: OlMetric,
+    row: &SeedScores,
+    rel: &SeedScores,
+) -> Paired {
+    let (a, b) = (window_means(row, m), window_means(rel, m));
+    let diffs: Vec<f64> = a.iter().zip(&b).map(|(x, y)| x - y).collect();
+    let scenes: Vec<&str> = rel[0].iter().map(|w| w.scene.as_str()).collect();
+    let (md, lo, hi) = cluster_bootstrap_mean_ci(&diffs, &scenes, o.bootstrap, 0xb007, 0.95);
+    let seed_mean = |s: &Vec<WindowScore>| mean(&s.iter().filter_map(|w| m.of_window(w)).collect::<Vec<_>>());
+    let per_seed: Vec<f64> = if row.len() == rel.len() {
+        row.iter().zip(rel).map(|(x, y)| seed_mean(x) - seed_mean(y)).collect()
+    } else {
+        // A deterministic baseline against each seed of relative.
+        rel.iter().map(|y| seed_mean(&row[0]) - seed_mean(y)).collect()
+    };
+    let base = mean(&b);
+    let mut distinct = scenes.clone();
+    distinct.sort_unstable();
+    distinct.dedup();
+    Paired {
+        planner: planner.into(),
+        loss: loss.name().into(),
+        metric: m,
+        windows: diffs.len(),
+        scenes: distinct.len(),
+        mean_diff: md,
+        ci95: [lo, hi],
+        change_pct: 100.0 * md / base,
+        change_pct_ci95: [100.0 * lo / base, 100.0 * hi / base],
+        verdict: Verdict::judge([lo, hi], &per_seed),
+        per_seed,
+    }
+}
+
+/// Rows and paired differences of one test set.
+fn split_report(o: &CompareOptions, parts: &Parts, bar: &indicatif::ProgressBar) -> Result<SplitReport> {
+    let learned = learned_scores(o, parts, bar)?;
+    let [cv, lr] = baseline_scores(o, parts)?;
+    let mut rows = Vec::new();
+    let mut pairs = Vec::new();
+    for &l in &o.losses {
+        for &e in &o.encodings {
+            rows.push(row(e.name(), l.name(), &learned[&(e, l)]));
+        }
+        let Some(rel) = learned.get(&(Encoding::Relative, l)) else {
+            continue;
+        };
+        let others = o
+            .encodings
+            .iter()
+            .filter(|e| **e != Encoding::Relative)
+            .map(|e| (e.name(), &learned[&(*e, l)]));
+        let baselines = [
+            ("constant-velocity", vec![cv.clone()]),
+            ("linear-regression", vec![lr.clone()]),
+        ];
+        for (name, scores) in others.chain(baselines.iter().map(|(n, s)| (*n, s))) {
+            for m in PAIRED_METRICS {
+                let m = m.unwrap_or(OlMetric::loss(l));
+                pairs.push(paired(o, name, l, m, scores, rel));
+            }
+        }
+    }
+    rows.push(row("constant-velocity", "-", &vec![cv.clone()]));
+    rows.push(row("linear-regression", "-", &vec![lr]));
+    let mut scenes: Vec<&str> = cv.iter().map(|w| w.scene.as_str()).collect();
+    scenes.sort_unstable();
+    scenes.dedup();
+    Ok(SplitReport {
+        windows: cv.len(),
+        scenes: scenes.len(),
+        rows,
+        paired: pairs,
+    })
 }
 
 /// Run the comparison. `train_logs`/`val_logs` are the official splits; CV uses both.
@@ -139,290 +337,69 @@ pub fn run_compare(
     train_logs: &[DrivingLog],
     val_logs: &[DrivingLog],
 ) -> Result<CompareReport> {
-    let all_logs: Vec<DrivingLog> = train_logs.iter().chain(val_logs).cloned().collect();
-    let names: Vec<String> = all_logs.iter().map(|l| l.name.clone()).collect();
+    let all: Vec<DrivingLog> = train_logs.iter().chain(val_logs).cloned().collect();
+    let names: Vec<String> = all.iter().map(|l| l.name.clone()).collect();
     let folds = if opts.cv_folds > 0 {
         scene_folds(&names, opts.cv_folds)
     } else {
         Vec::new()
     };
-    let mut jobs = Vec::new();
-    let splits: Vec<Split> = std::iter::once(Split::Val)
-        .chain((0..folds.len()).map(Split::Fold))
-        .collect();
-    for split in &splits {
-        for &encoding in &opts.encodings {
-            for &loss in &opts.losses {
-                for s in 0..opts.seeds {
-                    jobs.push(Job {
-                        split: split.clone(),
-                        encoding,
-                        loss,
-                        seed: opts.base.seed + s as u64,
-                    });
-                }
-            }
-        }
-    }
-    let subset = |names: &[String], keep: bool| -> Vec<DrivingLog> {
-        all_logs
-            .iter()
-            .filter(|l| names.contains(&l.name) == keep)
-            .cloned()
-            .collect()
-    };
-    let val_names: Vec<String> = val_logs.iter().map(|l| l.name.clone()).collect();
-    let split_data = |split: &Split| -> (Vec<DrivingLog>, Vec<DrivingLog>) {
-        match split {
-            Split::Val => (subset(&val_names, false), subset(&val_names, true)),
-            Split::Fold(f) => (subset(&folds[*f], false), subset(&folds[*f], true)),
-        }
-    };
+    let trainings = opts.encodings.len() * opts.losses.len() * opts.seeds.len() * (1 + folds.len());
     let bar = crate::util::progress::bar(
-        jobs.len() as u64 * opts.base.epochs as u64,
+        (trainings * opts.base.epochs) as u64,
         "compare",
         "epochs",
         true,
     );
-    let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<Vec<WindowScore>>>>> =
-        Mutex::new((0..jobs.len()).map(|_| None).collect());
-    let eval_opts = WindowOptions {
-        agent_vehicles: false,
-        ..opts.base.window_options()
+    let val = split_report(opts, &vec![(train_logs.to_vec(), val_logs.to_vec())], &bar)?;
+    let cv = if folds.is_empty() {
+        None
+    } else {
+        let parts: Parts = folds
+            .iter()
+            .map(|f| {
+                let (te, tr): (Vec<DrivingLog>, Vec<DrivingLog>) =
+                    all.iter().cloned().partition(|l| f.contains(&l.name));
+                (tr, te)
+            })
+            .collect();
+        Some(split_report(opts, &parts, &bar)?)
     };
-    std::thread::scope(|scope| {
-        for _ in 0..opts.threads.max(1) {
-            scope.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, Ordering::SeqCst);
-                    if i >= jobs.len() {
-                        break;
-                    }
-                    let job = &jobs[i];
-                    let r = (|| {
-                        let (tr, te) = split_data(&job.split);
-                        let spec = TrainSpec {
-                            encoding: job.encoding,
-                            loss: job.loss,
-                            seed: job.seed,
-                            ..opts.base.clone()
-                        };
-                        let data = DataSpec {
-                            version: opts.version.clone(),
-                            train_scenes: tr.iter().map(|l| l.name.clone()).collect(),
-                            val_scenes: te.iter().map(|l| l.name.clone()).collect(),
-                        };
-                        let trained = train(&spec, &tr, data, Some(&bar))?;
-                        let windows = build_windows(&te, &eval_opts)?;
-                        Ok(evaluate(&trained.planner, &windows, &te))
-                    })();
-                    results
-                        .lock()
-                        .expect("no worker panics while holding the lock")[i] = Some(r);
-                }
-            });
-        }
-    });
     bar.finish_and_clear();
-    let mut scores: Vec<Vec<WindowScore>> = Vec::new();
-    for r in results.into_inner().expect("workers finished") {
-        scores.push(r.expect("every job ran")?);
-    }
-    // Baselines: deterministic, one run per split.
-    let mut baseline_scores: BTreeMap<(Split, &str), Vec<WindowScore>> = BTreeMap::new();
-    for split in &splits {
-        let (tr, te) = split_data(split);
-        let windows = build_windows(&te, &eval_opts)?;
-        let (fit, norm) = training_windows(&opts.base, &tr)?;
-        let lr = LinearRegression::fit(&fit, &norm)?;
-        baseline_scores.insert(
-            (split.clone(), "constant-velocity"),
-            evaluate(
-                &ConstantVelocity {
-                    frame: opts.base.frame,
-                },
-                &windows,
-                &te,
-            ),
-        );
-        baseline_scores.insert(
-            (split.clone(), "linear-regression"),
-            evaluate(&lr, &windows, &te),
-        );
-    }
-
-    // Group job scores: key (is_val, encoding, loss, seed) → pooled window scores (CV folds concatenated).
-    let mut grouped: BTreeMap<(bool, Encoding, Loss, u64), Vec<WindowScore>> = BTreeMap::new();
-    for (job, s) in jobs.iter().zip(scores) {
-        grouped
-            .entry((job.split == Split::Val, job.encoding, job.loss, job.seed))
-            .or_default()
-            .extend(s);
-    }
-    let mut report = CompareReport {
+    Ok(CompareReport {
         attribution: NUSCENES_ATTRIBUTION.into(),
         data: opts.data_label.clone(),
-        seeds: opts.seeds,
+        seeds: opts.seeds.clone(),
         spec: opts.base.clone(),
-        val_rows: Vec::new(),
-        val_paired: Vec::new(),
-        cv_folds: folds.clone(),
-        cv_rows: Vec::new(),
-        cv_paired: Vec::new(),
-        val_windows: 0,
-        cv_windows: 0,
-    };
-    for is_val in [true, false] {
-        if !is_val && folds.is_empty() {
-            continue;
-        }
-        let mut rows = Vec::new();
-        let mut paired = Vec::new();
-        let metrics_of = |e: Encoding, l: Loss| -> Vec<OpenLoopMetrics> {
-            (0..opts.seeds)
-                .filter_map(|s| grouped.get(&(is_val, e, l, opts.base.seed + s as u64)))
-                .map(|w| aggregate(w))
-                .collect()
-        };
-        for &l in &opts.losses {
-            let rel = metrics_of(Encoding::Relative, l);
-            for &e in &opts.encodings {
-                let ms = metrics_of(e, l);
-                let mut row = Row {
-                    planner: e.name().into(),
-                    loss: l.name().into(),
-                    mean: BTreeMap::new(),
-                    std: BTreeMap::new(),
-                    change_vs_relative_pct: BTreeMap::new(),
-                };
-                for name in TABLE_METRICS {
-                    let v: Vec<f64> = ms.iter().filter_map(|m| m.get(name)).collect();
-                    row.mean.insert(name.into(), mean(&v));
-                    row.std.insert(name.into(), std(&v));
-                    let r: Vec<f64> = rel.iter().filter_map(|m| m.get(name)).collect();
-                    if !r.is_empty() && mean(&r) != 0.0 {
-                        row.change_vs_relative_pct
-                            .insert(name.into(), 100.0 * (mean(&v) - mean(&r)) / mean(&r));
-                    }
-                }
-                rows.push(row);
-                if e == Encoding::Relative || !opts.encodings.contains(&Encoding::Relative) {
-                    continue;
-                }
-                for metric in PAIRED_METRICS {
-                    let name = paired_metric_name(metric, l);
-                    let mut diffs = Vec::new();
-                    let mut base = Vec::new();
-                    for s in 0..opts.seeds {
-                        let seed = opts.base.seed + s as u64;
-                        let (Some(a), Some(b)) = (
-                            grouped.get(&(is_val, e, l, seed)),
-                            grouped.get(&(is_val, Encoding::Relative, l, seed)),
-                        ) else {
-                            continue;
-                        };
-                        for (x, y) in a.iter().zip(b) {
-                            debug_assert_eq!((x.t0_us, &x.scene), (y.t0_us, &y.scene));
-                            let (vx, vy) = (
-                                window_metric(x, name).unwrap_or(0.0),
-                                window_metric(y, name).unwrap_or(0.0),
-                            );
-                            diffs.push(vx - vy);
-                            base.push(vy);
-                        }
-                    }
-                    let (md, lo, hi) = bootstrap_mean_ci(&diffs, opts.bootstrap, 0xb007, 0.95);
-                    let bm = mean(&base);
-                    paired.push(Paired {
-                        encoding: e.name().into(),
-                        loss: l.name().into(),
-                        metric: name.into(),
-                        n_pairs: diffs.len(),
-                        mean_diff: md,
-                        ci95: [lo, hi],
-                        change_pct: 100.0 * md / bm,
-                        change_pct_ci95: [100.0 * lo / bm, 100.0 * hi / bm],
-                    });
-                }
-            }
-        }
-        for planner in ["constant-velocity", "linear-regression"] {
-            let pooled: Vec<WindowScore> = baseline_scores
-                .iter()
-                .filter(|((split, p), _)| *p == planner && ((*split == Split::Val) == is_val))
-                .flat_map(|(_, s)| s.clone())
-                .collect();
-            let m = aggregate(&pooled);
-            let mut row = Row {
-                planner: planner.into(),
-                loss: "-".into(),
-                mean: BTreeMap::new(),
-                std: BTreeMap::new(),
-                change_vs_relative_pct: BTreeMap::new(),
-            };
-            for name in TABLE_METRICS {
-                row.mean
-                    .insert(name.into(), m.get(name).unwrap_or(f64::NAN));
-                row.std.insert(name.into(), 0.0);
-            }
-            rows.push(row);
-            if is_val {
-                report.val_windows = pooled.len();
-            } else {
-                report.cv_windows = pooled.len();
-            }
-        }
-        if is_val {
-            report.val_rows = rows;
-            report.val_paired = paired;
-        } else {
-            report.cv_rows = rows;
-            report.cv_paired = paired;
-        }
-    }
-    Ok(report)
+        val,
+        cv_folds: folds,
+        cv,
+    })
 }
 
 fn table(out: &mut String, rows: &[Row]) {
     let _ = writeln!(
         out,
-        "| planner | loss | L1 loss | L2 loss | ADE | FDE | L2@1s | L2@2s | L2@3s | L2@3s (UniAD) | col@3s % | Δ loss vs relative |"
+        "| planner | loss | seeds | L1 loss | L2 loss | ADE | FDE | L2@1s | L2@2s | L2@3s | L2@3s (UniAD) | col@3s % |"
     );
     let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|---|");
     for r in rows {
-        let cell = |m: &str| {
-            let (mu, sd) = (r.mean[m], r.std[m]);
+        let cell = |m: OlMetric| {
+            let (mu, sd) = (r.mean[&m], r.std[&m]);
             if sd > 0.0 {
                 format!("{mu:.3} ± {sd:.3}")
             } else {
                 format!("{mu:.3}")
             }
         };
-        let own = match r.loss.as_str() {
-            "l1" => "loss_l1",
-            "l2" => "loss_l2",
-            _ => "",
-        };
-        let change = r
-            .change_vs_relative_pct
-            .get(own)
-            .map_or("-".to_string(), |c| format!("{c:+.1}%"));
+        let cells: Vec<String> = OlMetric::TABLE.iter().map(|m| cell(*m)).collect();
         let _ = writeln!(
             out,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} |",
             r.planner,
             r.loss,
-            cell("loss_l1"),
-            cell("loss_l2"),
-            cell("ade"),
-            cell("fde"),
-            cell("l2_1s"),
-            cell("l2_2s"),
-            cell("l2_3s"),
-            cell("l2_uniad_3s"),
-            cell("col_3s"),
-            change
+            if r.loss == "-" { "-".to_string() } else { r.seeds.to_string() },
+            cells.join(" | ")
         );
     }
 }
@@ -430,54 +407,72 @@ fn table(out: &mut String, rows: &[Row]) {
 fn paired_table(out: &mut String, rows: &[Paired]) {
     let _ = writeln!(
         out,
-        "| encoding | trained loss | metric | pairs | mean diff (m or loss units) | 95% CI | change vs relative | 95% CI |"
+        "| row vs relative | trained loss | metric | windows / scenes | mean diff | scene-bootstrap 95% CI | change | 95% CI | per-seed diffs | verdict |"
     );
-    let _ = writeln!(out, "|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|");
     for p in rows {
+        let seeds: Vec<String> = p.per_seed.iter().map(|v| format!("{v:+.3}")).collect();
         let _ = writeln!(
             out,
-            "| {} | {} | {} | {} | {:+.4} | [{:+.4}, {:+.4}] | {:+.1}% | [{:+.1}%, {:+.1}%] |",
-            p.encoding,
+            "| {} | {} | {} | {} / {} | {:+.4} | [{:+.4}, {:+.4}] | {:+.1}% | [{:+.1}%, {:+.1}%] | {} | {} |",
+            p.planner,
             p.loss,
-            p.metric,
-            p.n_pairs,
+            p.metric.name(),
+            p.windows,
+            p.scenes,
             p.mean_diff,
             p.ci95[0],
             p.ci95[1],
             p.change_pct,
             p.change_pct_ci95[0],
-            p.change_pct_ci95[1]
+            p.change_pct_ci95[1],
+            seeds.join(" "),
+            p.verdict.as_str()
         );
     }
 }
 
-/// Verdict on the paper's claim (15 % lower loss than relative) from paired CV results.
+/// The paper's claim (15% lower loss than relative) against the paired results.
 pub fn claim_verdict(paired: &[Paired]) -> String {
     let mut out = String::new();
-    for p in paired
-        .iter()
-        .filter(|p| p.encoding == "residual-chain" && p.metric.starts_with("loss_"))
-    {
-        let verdict = if p.change_pct_ci95[1] <= -15.0 {
-            "holds: the whole 95% interval is at or below −15%"
-        } else if p.change_pct_ci95[1] < 0.0 {
-            "partly holds: the loss is lower with 95% confidence, but by less than the claimed 15%"
-        } else if p.change_pct_ci95[0] > 0.0 {
-            "does not hold: the loss is higher than relative's, with 95% confidence"
+    for p in paired.iter().filter(|p| {
+        p.planner == "residual-chain"
+            && matches!(p.metric, OlMetric::LossL1 | OlMetric::LossL2)
+    }) {
+        let claim = if p.verdict == Verdict::HoldsLower && p.change_pct_ci95[1] <= -15.0 {
+            "the claim holds: 15% or more lower, with 95% confidence and the seeds agreeing"
+        } else if p.verdict == Verdict::HoldsLower {
+            "lower, but by less than the claimed 15%"
+        } else if p.verdict == Verdict::HoldsHigher {
+            "the claim does not hold: the loss is higher than relative's"
         } else {
-            "does not hold: the difference from relative is within noise (the 95% interval contains 0)"
+            "the claim does not hold: residual-chain and relative are not distinguishable on this data"
         };
+        let seeds: Vec<String> = p.per_seed.iter().map(|v| format!("{v:+.4}")).collect();
         let _ = writeln!(
             out,
-            "- {} loss: residual-chain vs relative {:+.1}% (95% CI [{:+.1}%, {:+.1}%], {} paired windows). The paper claims −15%. Verdict: {verdict}.",
+            "- {} loss: residual-chain vs relative {:+.1}% (scene-bootstrap 95% CI [{:+.1}%, {:+.1}%]; {} windows from {} scenes; per-seed differences {}). The paper claims −15%: {claim}.",
             p.loss.to_uppercase(),
             p.change_pct,
             p.change_pct_ci95[0],
             p.change_pct_ci95[1],
-            p.n_pairs
+            p.windows,
+            p.scenes,
+            seeds.join(", ")
         );
     }
     out
+}
+
+fn split_section(out: &mut String, title: &str, s: &SplitReport) {
+    let _ = writeln!(
+        out,
+        "\n## {title} ({} windows from {} scenes)\n",
+        s.windows, s.scenes
+    );
+    table(out, &s.rows);
+    let _ = writeln!(out, "\nPaired differences vs `relative` on the same windows:\n");
+    paired_table(out, &s.paired);
 }
 
 /// The Markdown report (`reports/open-loop.md`).
@@ -488,13 +483,11 @@ pub fn render_markdown(r: &CompareReport, command: &str) -> String {
     let _ = writeln!(out, "Data: {}. Attribution: {}.\n", r.data, r.attribution);
     let _ = writeln!(
         out,
-        "This is nuScenes **mini**: 8 train scenes and 2 val scenes ({} val windows). The numbers are not comparable with tables on the full nuScenes val split.\n",
-        r.val_windows
+        "This is nuScenes **mini** (10 scenes): the numbers are not comparable with tables on the full val split. Produced by `{command}`.\n"
     );
-    let _ = writeln!(out, "Produced by `{command}`.\n");
     let _ = writeln!(
         out,
-        "Training: MLP {:?} ReLU, AdamW lr {} weight decay {}, batch {}, {} epochs, frame {:?}, stride {}, mirror augmentation {}, agent vehicles {}, early stopping {:?}; {} seeds (mean ± std over seeds).\n",
+        "Training: MLP {:?} ReLU, AdamW lr {} weight decay {}, batch {}, {} epochs, frame {:?}, stride {}, mirror augmentation {}, agent vehicles {}, early stopping {:?}; seeds {:?} (tables: mean ± std over seeds). Inputs: causal kinematics (backward differences).\n",
         s.hidden,
         s.lr,
         s.weight_decay,
@@ -507,39 +500,18 @@ pub fn render_markdown(r: &CompareReport, command: &str) -> String {
         s.early_stopping,
         r.seeds
     );
+    let _ = writeln!(
+        out,
+        "Statistics: each window's figure is its mean over the seeds; paired differences are bootstrapped by scene (a scene's overlapping windows are resampled together); a difference holds only if its 95% interval excludes 0 and at least 4 of 5 seeds agree in sign.\n"
+    );
     let _ = writeln!(out, "## The paper's claim\n");
-    let _ = writeln!(
-        out,
-        "Zhou et al. claim residual-chain training gives about 15% lower loss than plain relative coordinates. Measured here (5-fold scene cross-validation, paired on the same windows, bootstrap over windows pooled over seeds and folds):\n"
-    );
-    let verdict = claim_verdict(if r.cv_paired.is_empty() {
-        &r.val_paired
-    } else {
-        &r.cv_paired
-    });
-    let _ = writeln!(out, "{verdict}");
-    let _ = writeln!(out, "## Official mini_val ({} windows)\n", r.val_windows);
-    let _ = writeln!(
-        out,
-        "L2 in metres; L2@T is the ST-P3/AD-MLP/VAD convention (mean over steps up to T), L2@3s (UniAD) the error at 3 s. Losses are on recovered positions (Eq. 1 and Eq. 2). Δ loss is the change of the row's own trained loss vs `relative` with the same loss.\n"
-    );
-    table(&mut out, &r.val_rows);
-    let _ = writeln!(out, "\nPaired differences vs `relative` on mini_val:\n");
-    paired_table(&mut out, &r.val_paired);
-    if !r.cv_rows.is_empty() {
-        let _ = writeln!(
-            out,
-            "\n## 5-fold cross-validation by scene ({} windows over all 10 scenes)\n",
-            r.cv_windows
-        );
+    let source = r.cv.as_ref().unwrap_or(&r.val);
+    let _ = writeln!(out, "{}", claim_verdict(&source.paired));
+    split_section(&mut out, "Official mini_val", &r.val);
+    if let Some(cv) = &r.cv {
         let folds: Vec<String> = r.cv_folds.iter().map(|f| f.join(" + ")).collect();
-        let _ = writeln!(out, "Folds: {}.\n", folds.join("; "));
-        table(&mut out, &r.cv_rows);
-        let _ = writeln!(
-            out,
-            "\nPaired differences vs `relative`, pooled over seeds and folds:\n"
-        );
-        paired_table(&mut out, &r.cv_paired);
+        split_section(&mut out, "5-fold cross-validation by scene", cv);
+        let _ = writeln!(out, "\nFolds: {}.", folds.join("; "));
     }
     out
 }

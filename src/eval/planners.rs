@@ -184,7 +184,10 @@ fn train_all(ctx: &RunContext, jobs: &[Job<'_>]) -> Result<Vec<SharedPlanner>> {
 }
 
 /// The constant-velocity and linear-regression drivers of `spec` fitted on `logs`.
-fn baseline_drivers(spec: &TrainSpec, logs: &[DrivingLog]) -> Result<(SharedPlanner, SharedPlanner)> {
+fn baseline_drivers(
+    spec: &TrainSpec,
+    logs: &[DrivingLog],
+) -> Result<(SharedPlanner, SharedPlanner)> {
     let (windows, norm) = training_windows(spec, logs)?;
     Ok((
         Arc::new(ConstantVelocity { frame: spec.frame }),
@@ -431,7 +434,10 @@ fn checkpoint_rows(
         rows.extend(baseline_rows(
             &cfg.train,
             &parts,
-            &format!("fitted on the checkpoint's {} training scenes", cfg.data.train_scenes.len()),
+            &format!(
+                "fitted on the checkpoint's {} training scenes",
+                cfg.data.train_scenes.len()
+            ),
         )?);
     }
     Ok(rows)

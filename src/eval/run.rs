@@ -16,7 +16,9 @@ use super::planners::{Driver, PlannerRow, build_planners};
 use super::scenario::{HIGHWAY_ENV, LoadedScenario};
 use super::sources::{SCENARIONET_VERSION, source_logs};
 use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
-use crate::metrics::{EpisodeMean, EpisodeMetrics, Metric, aggregate, episode_means, episode_metrics};
+use crate::metrics::{
+    EpisodeMean, EpisodeMetrics, Metric, aggregate, episode_means, episode_metrics,
+};
 use crate::output::report::{
     PairedEpisodes, PlannerResult, REPORT_FORMAT, RunOutput, RunReport, SeedValues,
 };
@@ -63,7 +65,11 @@ fn list_episodes(sc: &LoadedScenario, logs: &[DrivingLog]) -> Result<Vec<(usize,
         );
         if starts.is_empty() {
             let (a, b) = log.time_span();
-            skipped.push(format!("{} ({:.1} s long)", log.name, (b - a) as f64 * 1e-6));
+            skipped.push(format!(
+                "{} ({:.1} s long)",
+                log.name,
+                (b - a) as f64 * 1e-6
+            ));
         }
         episodes.extend(starts.into_iter().map(|t0| (i, t0)));
     }
@@ -112,7 +118,13 @@ fn loop_config(sc: &LoadedScenario, dynamics: DynamicsKind) -> LoopConfig {
 }
 
 /// One episode with the driver of its scene.
-fn drive(row: &PlannerRow, seed: usize, log: &DrivingLog, t0: i64, cfg: &LoopConfig) -> Result<EpisodeTrace> {
+fn drive(
+    row: &PlannerRow,
+    seed: usize,
+    log: &DrivingLog,
+    t0: i64,
+    cfg: &LoopConfig,
+) -> Result<EpisodeTrace> {
     let expert = LogExpert { log };
     let planner: &dyn Planner = match row.seeds[seed].by_scene.get(&log.name) {
         Some(Driver::Planner(p)) => p.as_ref(),
@@ -223,7 +235,8 @@ fn row_result(row: &PlannerRow, metrics: &[Vec<EpisodeMetrics>]) -> PlannerResul
 /// seeds, against the other's only value when one has none, empty when neither has.
 fn per_seed_diffs(row: &PlannerResult, base: &PlannerResult, m: Metric) -> Vec<f64> {
     let mean = |r: &PlannerResult| Metric::of_aggregate(m, &r.aggregate);
-    let at = |r: &PlannerResult, k: usize| r.per_seed.get(k).and_then(|s| s.values.get(&m).copied());
+    let at =
+        |r: &PlannerResult, k: usize| r.per_seed.get(k).and_then(|s| s.values.get(&m).copied());
     match (row.per_seed.is_empty(), base.per_seed.is_empty()) {
         (true, true) => Vec::new(),
         (false, true) => (0..row.per_seed.len())

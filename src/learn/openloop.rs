@@ -55,22 +55,98 @@ pub struct OpenLoopMetrics {
     pub collision_uniad: [f64; 3],
 }
 
-impl OpenLoopMetrics {
-    /// The named metric (as in tables and paired comparisons).
-    pub fn get(&self, name: &str) -> Option<f64> {
-        Some(match name {
-            "loss_l1" => self.loss_l1,
-            "loss_l2" => self.loss_l2,
-            "ade" => self.ade,
-            "fde" => self.fde,
-            "l2_1s" => self.l2_stp3[0],
-            "l2_2s" => self.l2_stp3[1],
-            "l2_3s" => self.l2_stp3[2],
-            "l2_uniad_1s" => self.l2_uniad[0],
-            "l2_uniad_2s" => self.l2_uniad[1],
-            "l2_uniad_3s" => self.l2_uniad[2],
-            "col_3s" => self.collision_stp3[2],
-            _ => return None,
+/// An open-loop metric of the tables and paired comparisons.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OlMetric {
+    LossL1,
+    LossL2,
+    Ade,
+    Fde,
+    /// ST-P3 / AD-MLP / VAD: mean per-step L2 up to T.
+    #[serde(rename = "l2_1s")]
+    L2At1s,
+    #[serde(rename = "l2_2s")]
+    L2At2s,
+    #[serde(rename = "l2_3s")]
+    L2At3s,
+    /// UniAD: the L2 at T.
+    #[serde(rename = "l2_uniad_1s")]
+    L2UniadAt1s,
+    #[serde(rename = "l2_uniad_2s")]
+    L2UniadAt2s,
+    #[serde(rename = "l2_uniad_3s")]
+    L2UniadAt3s,
+    /// Collision rate (%) up to 3 s, ST-P3 convention.
+    #[serde(rename = "col_3s")]
+    CollisionAt3s,
+}
+
+impl OlMetric {
+    /// The metrics of the tables, in column order.
+    pub const TABLE: [OlMetric; 9] = [
+        OlMetric::LossL1,
+        OlMetric::LossL2,
+        OlMetric::Ade,
+        OlMetric::Fde,
+        OlMetric::L2At1s,
+        OlMetric::L2At2s,
+        OlMetric::L2At3s,
+        OlMetric::L2UniadAt3s,
+        OlMetric::CollisionAt3s,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            OlMetric::LossL1 => "loss_l1",
+            OlMetric::LossL2 => "loss_l2",
+            OlMetric::Ade => "ade",
+            OlMetric::Fde => "fde",
+            OlMetric::L2At1s => "l2_1s",
+            OlMetric::L2At2s => "l2_2s",
+            OlMetric::L2At3s => "l2_3s",
+            OlMetric::L2UniadAt1s => "l2_uniad_1s",
+            OlMetric::L2UniadAt2s => "l2_uniad_2s",
+            OlMetric::L2UniadAt3s => "l2_uniad_3s",
+            OlMetric::CollisionAt3s => "col_3s",
+        }
+    }
+    /// The loss a model was trained with.
+    pub fn loss(l: Loss) -> OlMetric {
+        match l {
+            Loss::L1 => OlMetric::LossL1,
+            Loss::L2 => OlMetric::LossL2,
+        }
+    }
+    /// Over a set of windows.
+    pub fn of_aggregate(self, m: &OpenLoopMetrics) -> f64 {
+        match self {
+            OlMetric::LossL1 => m.loss_l1,
+            OlMetric::LossL2 => m.loss_l2,
+            OlMetric::Ade => m.ade,
+            OlMetric::Fde => m.fde,
+            OlMetric::L2At1s => m.l2_stp3[0],
+            OlMetric::L2At2s => m.l2_stp3[1],
+            OlMetric::L2At3s => m.l2_stp3[2],
+            OlMetric::L2UniadAt1s => m.l2_uniad[0],
+            OlMetric::L2UniadAt2s => m.l2_uniad[1],
+            OlMetric::L2UniadAt3s => m.l2_uniad[2],
+            OlMetric::CollisionAt3s => m.collision_stp3[2],
+        }
+    }
+    /// Of one window; `None` for the collision rate (not a per-window figure).
+    pub fn of_window(self, s: &WindowScore) -> Option<f64> {
+        Some(match self {
+            OlMetric::LossL1 => s.loss_l1,
+            OlMetric::LossL2 => s.loss_l2,
+            OlMetric::Ade => s.ade,
+            OlMetric::Fde => s.fde,
+            OlMetric::L2At1s => s.err[..2].iter().sum::<f64>() / 2.0,
+            OlMetric::L2At2s => s.err[..4].iter().sum::<f64>() / 4.0,
+            OlMetric::L2At3s => s.err.iter().sum::<f64>() / 6.0,
+            OlMetric::L2UniadAt1s => s.err[1],
+            OlMetric::L2UniadAt2s => s.err[3],
+            OlMetric::L2UniadAt3s => s.err[5],
+            OlMetric::CollisionAt3s => return None,
         })
     }
 }
@@ -203,20 +279,6 @@ pub fn aggregate(scores: &[WindowScore]) -> OpenLoopMetrics {
         collision_stp3: std::array::from_fn(|t| upto(&col_rate, 2 * (t + 1))),
         collision_uniad: std::array::from_fn(|t| col_rate(2 * (t + 1) - 1)),
     }
-}
-
-/// Per-window value of a named metric (for paired comparisons).
-pub fn window_metric(s: &WindowScore, name: &str) -> Option<f64> {
-    Some(match name {
-        "loss_l1" => s.loss_l1,
-        "loss_l2" => s.loss_l2,
-        "ade" => s.ade,
-        "fde" => s.fde,
-        "l2_1s" => s.err[..2].iter().sum::<f64>() / 2.0,
-        "l2_2s" => s.err[..4].iter().sum::<f64>() / 4.0,
-        "l2_3s" => s.err.iter().sum::<f64>() / 6.0,
-        _ => return None,
-    })
 }
 
 #[cfg(test)]

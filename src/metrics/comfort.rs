@@ -65,7 +65,9 @@ pub fn savgol(y: &[f64], dt: f64, window: usize, order: usize, deriv: usize) -> 
     (0..n)
         .map(|i| {
             let start = i.saturating_sub(half).min(n - w);
-            let xs: Vec<f64> = (start..start + w).map(|j| (j as f64 - i as f64) * dt).collect();
+            let xs: Vec<f64> = (start..start + w)
+                .map(|j| (j as f64 - i as f64) * dt)
+                .collect();
             let c = polyfit(&xs, &y[start..start + w], order);
             // The deriv-th derivative of Σ c_k x^k at x = 0 is deriv!·c_deriv.
             c[deriv] * (1..=deriv).product::<usize>() as f64
@@ -183,7 +185,9 @@ pub const BOUNDS: [&str; 6] = [
 fn violations(sig: &ComfortSignals) -> Vec<String> {
     let any = |v: &[f64], bad: &dyn Fn(f64) -> bool| v.iter().any(|&x| bad(x));
     let broken = [
-        any(&sig.lon_accel, &|a| !(LON_ACCEL_MIN..=LON_ACCEL_MAX).contains(&a)),
+        any(&sig.lon_accel, &|a| {
+            !(LON_ACCEL_MIN..=LON_ACCEL_MAX).contains(&a)
+        }),
         any(&sig.lat_accel, &|a| a.abs() > LAT_ACCEL_MAX),
         any(&sig.yaw_rate, &|a| a.abs() > YAW_RATE_MAX),
         any(&sig.yaw_accel, &|a| a.abs() > YAW_ACCEL_MAX),
@@ -233,13 +237,15 @@ pub fn comfort(tr: &EpisodeTrace) -> Comfort {
 mod tests {
     use super::*;
     use crate::data::types::Pose2;
-    use crate::metrics::testing::{drive, straight_drive, stopped_drive};
+    use crate::metrics::testing::{drive, stopped_drive, straight_drive};
     use crate::sim::dynamics::VehicleState;
 
     #[test]
     fn savgol_is_exact_on_polynomials_of_its_degree() {
         let dt = 0.1;
-        let y: Vec<f64> = (0..30).map(|k| 1.0 + 2.0 * (k as f64 * dt) + 3.0 * (k as f64 * dt).powi(2)).collect();
+        let y: Vec<f64> = (0..30)
+            .map(|k| 1.0 + 2.0 * (k as f64 * dt) + 3.0 * (k as f64 * dt).powi(2))
+            .collect();
         let d1 = savgol(&y, dt, 5, 2, 1);
         let d2 = savgol(&y, dt, 7, 2, 2);
         for k in 0..30 {

@@ -368,11 +368,18 @@ mod aggregate_tests {
         assert_eq!(m.seeds, 2);
         let want = (a.drift.d_mean + b.drift.d_mean) / 2.0;
         assert!((m.values[&Metric::DMean] - want).abs() < 1e-12);
-        assert!(!m.values.contains_key(&Metric::OffroadRate), "no map, no off-road");
+        assert!(
+            !m.values.contains_key(&Metric::OffroadRate),
+            "no map, no off-road"
+        );
         let agg = aggregate(&[a, b]);
         assert_eq!(Metric::DMean.of_aggregate(&agg), Some(want));
         // Linear drift: d(t) = 0.5 t, α = 1.
-        assert!((agg.compounding.alpha - 1.0).abs() < 0.3, "{:?}", agg.compounding);
+        assert!(
+            (agg.compounding.alpha - 1.0).abs() < 0.3,
+            "{:?}",
+            agg.compounding
+        );
     }
 }
 

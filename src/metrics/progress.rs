@@ -61,7 +61,11 @@ pub fn progress(tr: &EpisodeTrace) -> Progress {
     let s_start = along_extended(&path, log_len, driven[0]);
     let s_end = along_extended(&path, log_len, driven[n]);
     let horizon = n as f64 * SIM_DT;
-    let log_speed = if horizon > 0.0 { log_len / horizon } else { 0.0 };
+    let log_speed = if horizon > 0.0 {
+        log_len / horizon
+    } else {
+        0.0
+    };
     let speed_err: Vec<f64> = steps
         .iter()
         .map(|s| (s.sim.speed - s.log_speed).abs())
@@ -86,13 +90,17 @@ pub fn progress(tr: &EpisodeTrace) -> Progress {
 mod tests {
     use super::*;
     use crate::data::types::Pose2;
-    use crate::metrics::testing::{drive, straight_drive, stopped_drive};
+    use crate::metrics::testing::{drive, stopped_drive, straight_drive};
     use crate::sim::dynamics::VehicleState;
 
     #[test]
     fn following_the_log_is_progress_one() {
         let p = progress(&straight_drive(5.0, 8.0));
-        assert!((p.progress_ratio - 1.0).abs() < 1e-9, "{}", p.progress_ratio);
+        assert!(
+            (p.progress_ratio - 1.0).abs() < 1e-9,
+            "{}",
+            p.progress_ratio
+        );
         assert!((p.route_progress - 1.0).abs() < 1e-9);
         assert!(!p.stalled);
         assert_eq!(p.speed_err_mean, 0.0);
@@ -118,7 +126,11 @@ mod tests {
             VehicleState::new(p, 5.0)
         });
         let p = progress(&tr);
-        assert!((p.progress_ratio - 1.0).abs() < 1e-9, "{}", p.progress_ratio);
+        assert!(
+            (p.progress_ratio - 1.0).abs() < 1e-9,
+            "{}",
+            p.progress_ratio
+        );
         assert!(p.route_progress < 0.3, "{}", p.route_progress);
         assert!(!p.stalled);
     }

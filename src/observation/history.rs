@@ -173,7 +173,12 @@ mod tests {
 
     fn track() -> Vec<(i64, Pose2)> {
         (0..5)
-            .map(|k| (k * 100_000, Pose2::new(k as f64, 2.0 * k as f64, 0.1 * k as f64)))
+            .map(|k| {
+                (
+                    k * 100_000,
+                    Pose2::new(k as f64, 2.0 * k as f64, 0.1 * k as f64),
+                )
+            })
             .collect()
     }
 
@@ -187,7 +192,10 @@ mod tests {
         assert_eq!(s.pose_known_at(200_000, 200_000), Some(h[2].1));
         // Between samples with the later one in the future: extrapolated, not interpolated.
         let p = s.pose_known_at(250_000, 250_000).unwrap();
-        assert!((p.x - 2.5).abs() < 1e-12 && (p.yaw - 0.25).abs() < 1e-12, "{p:?}");
+        assert!(
+            (p.x - 2.5).abs() < 1e-12 && (p.yaw - 0.25).abs() < 1e-12,
+            "{p:?}"
+        );
         let mut moved = h.clone();
         moved[3].1 = Pose2::new(100.0, 100.0, 1.0);
         assert_eq!(

@@ -6,11 +6,11 @@
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
+use super::PoseHistory;
 use super::{
     Command, DT_WP, DT_WP_US, Frame, N_FUT, N_HIST, Observation, PlannerInput, command_towards,
     observe,
 };
-use super::PoseHistory;
 use crate::data::types::{AgentClass, DrivingLog, US_PER_S};
 
 /// Whose trajectory a window follows.

@@ -360,6 +360,8 @@ mod tests {
                 ol_d_mean: mean(&ol),
                 ol_d_final: *ol.last().unwrap_or(&0.0),
                 ol_d_at_s: ol,
+                ol_plan_err_at_s: Vec::new(),
+                d_profile: d.clone(),
                 d_at_s: d,
                 gap_at_s: gap,
             },
@@ -370,6 +372,8 @@ mod tests {
             },
             progress: Progress {
                 progress_ratio: 0.9,
+                route_progress: 0.9,
+                stalled: false,
                 speed_err_mean: 0.3,
             },
             comfort: Comfort {
@@ -401,10 +405,13 @@ mod tests {
         );
         PlannerResult {
             name: name.into(),
+            kind: crate::output::report::RowKind::Baseline,
             encoding: None,
             origin: "synthetic".into(),
+            seeds: Vec::new(),
             aggregate: agg,
-            episodes,
+            per_seed: Vec::new(),
+            episodes: crate::metrics::episode_means(&[episodes]),
         }
     }
 
@@ -418,6 +425,7 @@ mod tests {
             dynamics: "bicycle".into(),
             horizon_s: 8.0,
             episodes_per_planner: planners.first().map_or(0, |p| p.episodes.len()),
+            scenes: planners.first().map_or(0, |p| p.episodes.len()),
             planners,
             paired: Vec::new(),
         }
@@ -467,7 +475,7 @@ mod tests {
         let mut a = row("nan-row", 1.0, 3);
         a.aggregate.d_curve[3] = f64::NAN;
         a.aggregate.ol_d_curve = vec![f64::NAN; 8];
-        a.episodes[0].drift.d_at_s[2] = f64::NAN;
+        a.episodes[0].d_at_s[2] = f64::NAN;
         let b = row("single", 0.5, 1);
         let path = dir.path().join("odd.png");
         plot_drift(&report(vec![a, b]), &path).unwrap();

@@ -10,10 +10,10 @@ use crate::data::types::DrivingLog;
 use crate::learn::openloop::OpenLoopMetrics;
 use crate::learn::train::{MetricsFile, SplitMetrics};
 use crate::metrics::{Aggregate, EpisodeMean, Metric};
-use crate::util::stats::Verdict;
 use crate::planner::encoding::Encoding;
 use crate::sim::trace::EpisodeTrace;
 use crate::util::io::write_json;
+use crate::util::stats::Verdict;
 
 /// Report format tag.
 pub const REPORT_FORMAT: &str = "sim-eval-run-v2";
@@ -110,7 +110,8 @@ fn pct(v: f64) -> String {
     format!("{:.1}", 100.0 * v)
 }
 
-/// The per-row metrics table.
+/// The per-row metrics table (means over episodes and seeds; `prog~` and `route~` are
+/// medians, since a ratio over a log that barely moves can be huge).
 fn metrics_table(out: &mut String, r: &RunReport) {
     let _ = writeln!(
         out,
@@ -125,8 +126,8 @@ fn metrics_table(out: &mut String, r: &RunReport) {
         "coll%",
         "offr%",
         "stall%",
-        "prog",
-        "route",
+        "prog~",
+        "route~",
         "comf%"
     );
     for p in &r.planners {
@@ -135,7 +136,11 @@ fn metrics_table(out: &mut String, r: &RunReport) {
             out,
             "{:<26} {:>5} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.2} {:>6} {:>6} {:>6} {:>6.3} {:>6.3} {:>6}",
             p.name,
-            if p.seeds.is_empty() { "-".into() } else { p.seeds.len().to_string() },
+            if p.seeds.is_empty() {
+                "-".into()
+            } else {
+                p.seeds.len().to_string()
+            },
             a.d_mean.mean,
             a.d_mean.p90,
             a.d_final.mean,
@@ -144,8 +149,8 @@ fn metrics_table(out: &mut String, r: &RunReport) {
             pct(a.collision_rate),
             a.offroad_rate.map_or("-".to_string(), pct),
             pct(a.stall_rate),
-            a.progress_ratio.mean,
-            a.route_progress.mean,
+            a.progress_ratio.median,
+            a.route_progress.median,
             pct(a.comfortable_rate)
         );
     }
@@ -177,7 +182,13 @@ fn compounding_table(out: &mut String, r: &RunReport) {
                 )
             })
             .collect();
-        let _ = writeln!(out, "  {:<24} {}   α {:.2}", p.name, cells.join("  "), c.alpha);
+        let _ = writeln!(
+            out,
+            "  {:<24} {}   α {:.2}",
+            p.name,
+            cells.join("  "),
+            c.alpha
+        );
     }
 }
 

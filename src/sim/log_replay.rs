@@ -16,6 +16,7 @@
 use anyhow::{Result, bail};
 
 use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, Pose2, wrap_angle};
+use crate::observation::kinematics::LOOKBACK_US;
 use crate::observation::{Command, PoseHistory, log_command, log_command_clamped};
 use crate::planner::Planner;
 use crate::sim::control::{Controller, ControllerParams};
@@ -25,7 +26,6 @@ use crate::sim::dynamics::{
 use crate::sim::rollout::{NoProbe, NoiseConfig, Probe, RolloutOptions, Stage, rollout, timed};
 use crate::sim::trace::{EpisodeTrace, HISTORY_US, SIM_DT, SIM_DT_US, StepRecord};
 use crate::sim::world::World;
-use crate::observation::kinematics::LOOKBACK_US;
 use crate::util::geometry::{Obb, pose_to_local, pose_to_world};
 
 /// Off-road tolerance: a box corner further than this outside the drivable area (nuPlan).

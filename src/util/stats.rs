@@ -456,33 +456,65 @@ mod tests {
         let (m, lo, hi) = cluster_bootstrap_mean_ci(&values, &clusters, 2000, 7, 0.95);
         let (m2, lo2, hi2) = bootstrap_mean_ci(&values, 2000, 7, 0.95);
         assert_eq!(m, m2);
-        assert!(hi - lo > 3.0 * (hi2 - lo2), "cluster [{lo}, {hi}] vs iid [{lo2}, {hi2}]");
+        assert!(
+            hi - lo > 3.0 * (hi2 - lo2),
+            "cluster [{lo}, {hi}] vs iid [{lo2}, {hi2}]"
+        );
         // With two clusters the resampled mean is 1, 2 or 3.
         assert!(lo <= 1.0 + 1e-12 && hi >= 3.0 - 1e-12, "[{lo}, {hi}]");
         // Identical rows: every paired difference is 0, and so is the interval.
         let zeros = vec![0.0; 40];
         let c: Vec<&str> = (0..40).map(|i| if i < 20 { "a" } else { "b" }).collect();
-        assert_eq!(cluster_bootstrap_mean_ci(&zeros, &c, 500, 1, 0.95), (0.0, 0.0, 0.0));
+        assert_eq!(
+            cluster_bootstrap_mean_ci(&zeros, &c, 500, 1, 0.95),
+            (0.0, 0.0, 0.0)
+        );
         // Deterministic for a seed; degenerate input gives NaN bounds.
         assert_eq!(
             cluster_bootstrap_mean_ci(&values, &clusters, 500, 3, 0.95),
             cluster_bootstrap_mean_ci(&values, &clusters, 500, 3, 0.95)
         );
-        assert!(cluster_bootstrap_mean_ci(&values, &clusters[..3], 10, 0, 0.95).1.is_nan());
-        assert!(cluster_bootstrap_mean_ci::<usize>(&[], &[], 10, 0, 0.95).1.is_nan());
+        assert!(
+            cluster_bootstrap_mean_ci(&values, &clusters[..3], 10, 0, 0.95)
+                .1
+                .is_nan()
+        );
+        assert!(
+            cluster_bootstrap_mean_ci::<usize>(&[], &[], 10, 0, 0.95)
+                .1
+                .is_nan()
+        );
     }
 
     #[test]
     fn verdict_needs_the_interval_and_the_seeds() {
         let up = [0.2, 0.9];
-        assert_eq!(Verdict::judge(up, &[0.3, 0.5, 0.6, 0.4, 0.1]), Verdict::HoldsHigher);
-        assert_eq!(Verdict::judge(up, &[0.3, 0.5, 0.6, 0.4, -0.1]), Verdict::HoldsHigher);
-        assert_eq!(Verdict::judge(up, &[0.3, 0.5, 0.6, -0.4, -0.1]), Verdict::NotDistinguishable);
-        assert_eq!(Verdict::judge([-0.9, -0.1], &[-1.0; 5]), Verdict::HoldsLower);
-        assert_eq!(Verdict::judge([-0.1, 0.4], &[1.0; 5]), Verdict::NotDistinguishable);
+        assert_eq!(
+            Verdict::judge(up, &[0.3, 0.5, 0.6, 0.4, 0.1]),
+            Verdict::HoldsHigher
+        );
+        assert_eq!(
+            Verdict::judge(up, &[0.3, 0.5, 0.6, 0.4, -0.1]),
+            Verdict::HoldsHigher
+        );
+        assert_eq!(
+            Verdict::judge(up, &[0.3, 0.5, 0.6, -0.4, -0.1]),
+            Verdict::NotDistinguishable
+        );
+        assert_eq!(
+            Verdict::judge([-0.9, -0.1], &[-1.0; 5]),
+            Verdict::HoldsLower
+        );
+        assert_eq!(
+            Verdict::judge([-0.1, 0.4], &[1.0; 5]),
+            Verdict::NotDistinguishable
+        );
         // Too few seeds never hold; no seed variation at all needs only the interval.
         assert_eq!(Verdict::judge(up, &[0.5; 3]), Verdict::NotDistinguishable);
         assert_eq!(Verdict::judge(up, &[]), Verdict::HoldsHigher);
-        assert_eq!(Verdict::judge([f64::NAN, f64::NAN], &[1.0; 5]), Verdict::NotDistinguishable);
+        assert_eq!(
+            Verdict::judge([f64::NAN, f64::NAN], &[1.0; 5]),
+            Verdict::NotDistinguishable
+        );
     }
 }
