@@ -5,8 +5,8 @@ mod common;
 use common::{ctx, write_scenario};
 
 use sim_eval::eval::run::run_scenario;
-use sim_eval::metrics::Metric;
 use sim_eval::eval::scenario;
+use sim_eval::metrics::Metric;
 
 const SMALL_TRAIN: &str = r#"
 [planner.train]
@@ -209,8 +209,11 @@ fn disjoint_seed_lists_never_flip_a_verdict() {
     for (name, seeds) in [("lo", "[0, 1, 2, 3, 4]"), ("hi", "[5, 6, 7, 8, 9]")] {
         let body = text.replace("seeds = [0, 1, 2, 3, 4]", &format!("seeds = {seeds}"));
         let path = write_scenario(dir.path(), name, &body);
-        let out = run_scenario(&ctx(&dir.path().join("cache")), &scenario::load(&path).unwrap())
-            .unwrap();
+        let out = run_scenario(
+            &ctx(&dir.path().join("cache")),
+            &scenario::load(&path).unwrap(),
+        )
+        .unwrap();
         assert_eq!(out.report.planners[0].seeds.len(), 5);
         verdicts.push(
             out.report
@@ -226,7 +229,10 @@ fn disjoint_seed_lists_never_flip_a_verdict() {
     for ((key, a), (key2, b)) in verdicts[0].iter().zip(&verdicts[1]) {
         assert_eq!(key, key2);
         assert!(
-            !matches!((a, b), (HoldsHigher, HoldsLower) | (HoldsLower, HoldsHigher)),
+            !matches!(
+                (a, b),
+                (HoldsHigher, HoldsLower) | (HoldsLower, HoldsHigher)
+            ),
             "{key:?}: {a:?} with seeds 0–4, {b:?} with seeds 5–9"
         );
     }

@@ -194,7 +194,11 @@ fn learned_scores(
     {
         let scores = r.expect("every job ran")?;
         let per_seed = out.entry((e, l)).or_default();
-        let k = o.seeds.iter().position(|s| *s == seed).expect("a listed seed");
+        let k = o
+            .seeds
+            .iter()
+            .position(|s| *s == seed)
+            .expect("a listed seed");
         if per_seed.len() <= k {
             per_seed.resize(k + 1, Vec::new());
         }
@@ -263,12 +267,18 @@ fn paired(
     let diffs: Vec<f64> = a.iter().zip(&b).map(|(x, y)| x - y).collect();
     let scenes: Vec<&str> = rel[0].iter().map(|w| w.scene.as_str()).collect();
     let (md, lo, hi) = cluster_bootstrap_mean_ci(&diffs, &scenes, o.bootstrap, 0xb007, 0.95);
-    let seed_mean = |s: &Vec<WindowScore>| mean(&s.iter().filter_map(|w| m.of_window(w)).collect::<Vec<_>>());
+    let seed_mean =
+        |s: &Vec<WindowScore>| mean(&s.iter().filter_map(|w| m.of_window(w)).collect::<Vec<_>>());
     let per_seed: Vec<f64> = if row.len() == rel.len() {
-        row.iter().zip(rel).map(|(x, y)| seed_mean(x) - seed_mean(y)).collect()
+        row.iter()
+            .zip(rel)
+            .map(|(x, y)| seed_mean(x) - seed_mean(y))
+            .collect()
     } else {
         // A deterministic baseline against each seed of relative.
-        rel.iter().map(|y| seed_mean(&row[0]) - seed_mean(y)).collect()
+        rel.iter()
+            .map(|y| seed_mean(&row[0]) - seed_mean(y))
+            .collect()
     };
     let base = mean(&b);
     let mut distinct = scenes.clone();
@@ -290,7 +300,11 @@ fn paired(
 }
 
 /// Rows and paired differences of one test set.
-fn split_report(o: &CompareOptions, parts: &Parts, bar: &indicatif::ProgressBar) -> Result<SplitReport> {
+fn split_report(
+    o: &CompareOptions,
+    parts: &Parts,
+    bar: &indicatif::ProgressBar,
+) -> Result<SplitReport> {
     let learned = learned_scores(o, parts, bar)?;
     let [cv, lr] = baseline_scores(o, parts)?;
     let mut rows = Vec::new();
@@ -398,7 +412,11 @@ fn table(out: &mut String, rows: &[Row]) {
             "| {} | {} | {} | {} |",
             r.planner,
             r.loss,
-            if r.loss == "-" { "-".to_string() } else { r.seeds.to_string() },
+            if r.loss == "-" {
+                "-".to_string()
+            } else {
+                r.seeds.to_string()
+            },
             cells.join(" | ")
         );
     }
@@ -436,8 +454,7 @@ fn paired_table(out: &mut String, rows: &[Paired]) {
 pub fn claim_verdict(paired: &[Paired]) -> String {
     let mut out = String::new();
     for p in paired.iter().filter(|p| {
-        p.planner == "residual-chain"
-            && matches!(p.metric, OlMetric::LossL1 | OlMetric::LossL2)
+        p.planner == "residual-chain" && matches!(p.metric, OlMetric::LossL1 | OlMetric::LossL2)
     }) {
         let claim = if p.verdict == Verdict::HoldsLower && p.change_pct_ci95[1] <= -15.0 {
             "the claim holds: 15% or more lower, with 95% confidence and the seeds agreeing"
@@ -471,7 +488,10 @@ fn split_section(out: &mut String, title: &str, s: &SplitReport) {
         s.windows, s.scenes
     );
     table(out, &s.rows);
-    let _ = writeln!(out, "\nPaired differences vs `relative` on the same windows:\n");
+    let _ = writeln!(
+        out,
+        "\nPaired differences vs `relative` on the same windows:\n"
+    );
     paired_table(out, &s.paired);
 }
 

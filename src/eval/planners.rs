@@ -23,9 +23,8 @@ use super::compare::scene_folds;
 use super::scenario::{HIGHWAY_ENV, LoadedScenario};
 use super::sources::{SCENARIONET_VERSION, load_logs, training_logs};
 use crate::data::types::DrivingLog;
-use crate::learn::train::{
-    DataSpec, TrainSpec, load_planner, train, training_windows, write_checkpoint_files,
-};
+use crate::learn::checkpoint::{load_planner, write_checkpoint_files};
+use crate::learn::train::{DataSpec, TrainSpec, train, training_windows};
 use crate::output::report::RowKind;
 use crate::planner::encoding::Encoding;
 use crate::planner::{ConstantVelocity, LinearRegression, Planner};

@@ -9,10 +9,8 @@ use std::path::{Path, PathBuf};
 use super::scenario::HIGHWAY_ENV;
 use crate::data::types::DrivingLog;
 use crate::data::{LoadOptions, load_nuscenes, split_scenes};
-use crate::learn::train::{
-    CheckpointConfig, DataSpec, MetricsFile, TrainSpec, load_planner, read_config, split_metrics,
-    train, write_checkpoint,
-};
+use crate::learn::checkpoint::{CheckpointConfig, load_planner, read_config, write_checkpoint};
+use crate::learn::train::{DataSpec, MetricsFile, TrainSpec, split_metrics, train};
 use crate::sim::highway::{HighwayConfig, collect_demos};
 use crate::util::python::PythonEnv;
 

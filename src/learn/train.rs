@@ -5,16 +5,16 @@
 //! rebuild inputs) and `metrics.json` (train and val metrics side by side, with the two
 //! baselines). All three are written atomically.
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use indicatif::ProgressBar;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
-use std::path::Path;
 
-use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
-use crate::learn::model::{ModelConfig, OptimConfig, Trainer, load_checkpoint};
+use super::checkpoint::{CHECKPOINT_FORMAT, CheckpointConfig, data_attribution};
+use crate::data::types::DrivingLog;
+use crate::learn::model::{ModelConfig, OptimConfig, Trainer};
 use crate::learn::openloop::{OpenLoopMetrics, aggregate, evaluate};
 use crate::observation::{
     Frame, N_FEATURES, N_OUT, Normalizer, Window, WindowOptions, build_windows,
@@ -22,7 +22,6 @@ use crate::observation::{
 use crate::planner::InferenceMlp;
 use crate::planner::encoding::{Encoding, Loss};
 use crate::planner::{ConstantVelocity, LearnedPlanner, LinearRegression, Planner};
-use crate::util::io::{write_atomic, write_json};
 
 /// Everything that decides a training run (besides the data).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -121,32 +120,6 @@ pub struct DataSpec {
     pub train_scenes: Vec<String>,
     pub val_scenes: Vec<String>,
 }
-
-/// `config.json` of a checkpoint.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CheckpointConfig {
-    pub format: String,
-    pub train: TrainSpec,
-    pub data: DataSpec,
-    pub model: ModelConfig,
-    pub normalizer: Normalizer,
-    /// Epoch (1-based) whose weights were kept.
-    pub best_epoch: usize,
-    pub attribution: String,
-}
-
-/// Attribution of outputs derived from a data version.
-pub fn data_attribution(version: &str) -> &'static str {
-    if version == "highway-env" {
-        "highway-env (MIT); no nuScenes data"
-    } else {
-        NUSCENES_ATTRIBUTION
-    }
-}
-
-/// The checkpoint format tag in `config.json`.
-pub const CHECKPOINT_FORMAT: &str = "sim-eval-checkpoint-v1";
 
 /// One epoch's losses.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -382,76 +355,4 @@ pub fn split_metrics(
         val: aggregate(&evaluate(p, &val_w, val_logs)),
     };
     Ok((score(planner), score(&cv), score(&lr)))
-}
-
-/// Write `model.safetensors` and `config.json` into `dir` (the weights first, so a folder
-/// with a config always has its weights).
-pub fn write_checkpoint_files(dir: &Path, trained: &TrainedModel) -> Result<()> {
-    write_atomic(&dir.join("model.safetensors"), &trained.weights)?;
-    write_json(&dir.join("config.json"), &trained.config)
-}
-
-/// Write `model.safetensors`, `config.json` and `metrics.json` into `dir`.
-pub fn write_checkpoint(dir: &Path, trained: &TrainedModel, metrics: &MetricsFile) -> Result<()> {
-    write_checkpoint_files(dir, trained)?;
-    write_json(&dir.join("metrics.json"), metrics)
-}
-
-/// Read a checkpoint folder's config.
-pub fn read_config(dir: &Path) -> Result<CheckpointConfig> {
-    if !dir.is_dir() {
-        bail!(
-            "checkpoint {} does not exist (expected a folder with config.json and model.safetensors)",
-            dir.display()
-        );
-    }
-    let path = dir.join("config.json");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("cannot read {}", path.display()))?;
-    let cfg: CheckpointConfig = serde_json::from_str(&text).map_err(|e| {
-        anyhow::anyhow!(
-            "{}: malformed checkpoint config at line {} column {}: {e}",
-            path.display(),
-            e.line(),
-            e.column()
-        )
-    })?;
-    if cfg.format != CHECKPOINT_FORMAT {
-        bail!(
-            "{}: format {:?} is not {CHECKPOINT_FORMAT:?}",
-            path.display(),
-            cfg.format
-        );
-    }
-    cfg.normalizer
-        .check()
-        .with_context(|| format!("{}: bad normalizer", path.display()))?;
-    if cfg.model.n_in != N_FEATURES || cfg.model.n_out != N_OUT {
-        bail!(
-            "{}: the model maps {} features to {} outputs; this build uses {N_FEATURES} → {N_OUT}",
-            path.display(),
-            cfg.model.n_in,
-            cfg.model.n_out
-        );
-    }
-    Ok(cfg)
-}
-
-/// Load a checkpoint folder as a planner.
-pub fn load_planner(dir: &Path) -> Result<(CheckpointConfig, LearnedPlanner)> {
-    let cfg = read_config(dir)?;
-    let mlp = load_checkpoint(&dir.join("model.safetensors"), &cfg.model)?;
-    let label = format!(
-        "{}-{}-s{}",
-        cfg.train.encoding, cfg.train.loss, cfg.train.seed
-    );
-    let planner = LearnedPlanner::new(
-        label,
-        cfg.train.encoding,
-        cfg.train.frame,
-        cfg.normalizer.clone(),
-        mlp,
-    )
-    .with_context(|| format!("checkpoint {}", dir.display()))?;
-    Ok((cfg, planner))
 }
