@@ -21,7 +21,7 @@ use sim_eval::data::types::Pose2;
 use sim_eval::data::{DATAROOT_ENV, LoadOptions, load_nuscenes, split_scenes};
 use sim_eval::learn::model::{OptimConfig, Trainer};
 use sim_eval::learn::train::{DataSpec, TrainSpec, train};
-use sim_eval::observation::{N_FEATURES, N_OUT};
+use sim_eval::observation::{LogScene, N_FEATURES, N_OUT};
 use sim_eval::planner::LearnedPlanner;
 use sim_eval::planner::encoding::{Encoding, Loss};
 use sim_eval::sim::dynamics::DynamicsKind;
@@ -88,6 +88,7 @@ fn closed_loop_episode(c: &mut Criterion) {
                 .map(|&t| (l, t))
         })
         .expect("mini_val has an 8 s episode");
+    let scene = LogScene::new(log);
     let mut group = c.benchmark_group("closed_loop_episode_8s");
     group
         .sample_size(10)
@@ -96,7 +97,7 @@ fn closed_loop_episode(c: &mut Criterion) {
     for kind in DynamicsKind::ALL {
         let cfg = loop_config(kind);
         group.bench_function(kind.as_str(), |b| {
-            b.iter(|| black_box(drive_log(log, t0, &planner, &cfg).expect("episode runs")))
+            b.iter(|| black_box(drive_log(&scene, t0, &planner, &cfg).expect("episode runs")))
         });
     }
     group.finish();

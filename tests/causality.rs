@@ -9,8 +9,8 @@ use common::dataroot;
 use sim_eval::data::types::{DrivingLog, Pose2};
 use sim_eval::data::{LoadOptions, load_nuscenes};
 use sim_eval::observation::{
-    Actor, Frame, Observation, PoseHistory, SampledHistory, WindowOptions, build_windows,
-    ego_window, observe,
+    Actor, Frame, InputSet, LogScene, NoScene, ObsSpec, Observation, PoseHistory, SampledHistory,
+    WindowOptions, build_windows, ego_window, observe,
 };
 use sim_eval::planner::ConstantVelocity;
 use sim_eval::sim::control::Controller;
@@ -47,8 +47,22 @@ fn change_after(log: &DrivingLog, t: i64) -> DrivingLog {
     out
 }
 
-/// Every feature but the command, bit for bit.
+/// Every input group, scene-aware ones included.
+fn all_inputs() -> ObsSpec {
+    ObsSpec {
+        frame: Frame::Ego,
+        inputs: InputSet::all(),
+    }
+}
+
+/// Every feature but the command and the route (the route is the log's whole path on
+/// nuScenes, given by the source), bit for bit: the ego group, the agents and the rays.
 fn assert_same_history_features(a: &Observation, b: &Observation, what: &str) {
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let agents = |o: &Observation| o.scene.agents.map(|a| bits(a.as_flattened()));
+    assert_eq!(agents(a), agents(b), "{what}: agents");
+    let rays = |o: &Observation| o.scene.rays.map(|r| bits(&r));
+    assert_eq!(rays(a), rays(b), "{what}: rays");
     assert_eq!(a.t_us, b.t_us);
     let (x, y) = (&a.input, &b.input);
     for (p, q) in x.past.iter().zip(&y.past) {
@@ -70,19 +84,23 @@ fn assert_same_history_features(a: &Observation, b: &Observation, what: &str) {
 fn ego_windows_ignore_the_future() {
     let log = scene("scene-0103");
     let mut checked = 0;
+    let mut with_agents = 0;
     for &k in &log.keyframes {
         let t = log.ego[k].t_us;
+        let changed = change_after(&log, t);
         let (Some(a), Some(b)) = (
-            ego_window(&log, t, Frame::Ego),
-            ego_window(&change_after(&log, t), t, Frame::Ego),
+            ego_window(&log, t, all_inputs(), &LogScene::new(&log)),
+            ego_window(&changed, t, all_inputs(), &LogScene::new(&changed)),
         ) else {
             continue;
         };
         assert_same_history_features(&a.obs, &b.obs, "ego window");
+        with_agents += a.obs.scene.agents.unwrap().iter().any(|s| s[8] == 1.0) as usize;
         assert_ne!(a.future, b.future, "the labels do see the future");
         checked += 1;
     }
     assert!(checked > 20, "{checked} windows checked");
+    assert!(with_agents > 20, "only {with_agents} windows see an agent");
 }
 
 #[test]
@@ -109,14 +127,15 @@ fn agent_windows_ignore_the_future() {
     }
 }
 
-/// The observation a world builds now (as the rollout does at a replan).
+/// The observation a world builds now (as the rollout does at a replan), every group.
 fn world_observation(world: &dyn World) -> Observation {
     observe(
-        Frame::Ego,
+        all_inputs(),
         world.now(),
         world.ego().pose,
         world.history(),
         world.command(),
+        world.scene(),
     )
     .expect("the history covers the observation")
 }
@@ -131,8 +150,10 @@ fn the_open_loop_counterpart_ignores_the_future() {
         let changed = change_after(&log, t);
         let mut obs = Vec::new();
         for l in [&log, &changed] {
+            let scene = LogScene::new(l);
             let mut w =
-                OpenLoopReplay::new(l, t, 1, DynamicsKind::Kinematic, Limits::default()).unwrap();
+                OpenLoopReplay::new(&scene, t, 1, DynamicsKind::Kinematic, Limits::default())
+                    .unwrap();
             w.begin_replan().unwrap();
             obs.push(world_observation(&w));
         }
@@ -160,7 +181,8 @@ fn the_closed_loop_ignores_the_future_beyond_its_commands() {
     let mut traces = Vec::new();
     let mut finals = Vec::new();
     for l in [&log, &changed] {
-        let mut w = LogReplay::new(l, t0, &cfg).unwrap();
+        let scene = LogScene::new(l);
+        let mut w = LogReplay::new(&scene, t0, &cfg).unwrap();
         let tr = rollout(
             &mut w,
             &planner,
@@ -195,7 +217,16 @@ fn observe_on_a_simulated_history_ignores_samples_after_t() {
     }
     let cmd = sim_eval::observation::Command::Forward;
     let origin = SampledHistory(&h).pose_known_at(t, t).unwrap();
-    let a = observe(Frame::Ego, t, origin, &SampledHistory(&h[..]), cmd).unwrap();
-    let b = observe(Frame::Ego, t, origin, &SampledHistory(&changed[..]), cmd).unwrap();
+    let spec = ObsSpec::default();
+    let a = observe(spec, t, origin, &SampledHistory(&h[..]), cmd, &NoScene).unwrap();
+    let b = observe(
+        spec,
+        t,
+        origin,
+        &SampledHistory(&changed[..]),
+        cmd,
+        &NoScene,
+    )
+    .unwrap();
     assert_same_history_features(&a, &b, "sampled history");
 }

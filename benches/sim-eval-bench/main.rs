@@ -50,7 +50,7 @@ use sim_eval::learn::model::{
     Mlp, ModelConfig, OptimConfig, Trainer, encoding_loss, training_device,
 };
 use sim_eval::learn::train::TrainSpec;
-use sim_eval::observation::{N_FEATURES, N_OUT};
+use sim_eval::observation::{LogScene, N_FEATURES, N_OUT};
 use sim_eval::planner::encoding::{Encoding, Loss};
 use sim_eval::planner::{LogExpert, Planner};
 use sim_eval::sim::dynamics::DynamicsKind;
@@ -1159,19 +1159,20 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
         .collect();
     let mean_agents_per_step =
         agent_counts.iter().sum::<usize>() as f64 / agent_counts.len().max(1) as f64;
+    let log_scenes: Vec<LogScene> = logs.iter().map(LogScene::new).collect();
     let mut backends = Vec::new();
     for kind in DynamicsKind::ALL {
         let cfg = loop_config(s.horizon_s, kind);
         // One untimed pass warms the caches.
         for &(i, t0) in &episodes {
-            black_box(drive(&logs[i], t0, planner.as_ref(), &cfg, None)?);
+            black_box(drive(&log_scenes[i], t0, planner.as_ref(), &cfg, None)?);
         }
         let mut passes = 0;
         let mut steps = 0;
         let sw = Stopwatch::start();
         while passes == 0 || sw.wall.elapsed().as_secs_f64() < opts.closed_loop_min_s {
             for &(i, t0) in &episodes {
-                let tr = drive(&logs[i], t0, planner.as_ref(), &cfg, None)?;
+                let tr = drive(&log_scenes[i], t0, planner.as_ref(), &cfg, None)?;
                 steps += tr.steps.len() - 1;
                 black_box(tr);
             }
@@ -1181,7 +1182,7 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
         let ns_per_step = 1e9 * timing.wall_s / steps as f64;
         let profile = if opts.profile {
             profile_parts(
-                &logs,
+                &log_scenes,
                 &episodes,
                 planner.as_ref(),
                 &cfg,
@@ -1220,20 +1221,20 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
 /// One episode with the scenario's planner, or the log expert when it has none; with a
 /// probe when profiling.
 fn drive(
-    log: &DrivingLog,
+    scene: &LogScene<'_>,
     t0: i64,
     planner: Option<&SharedPlanner>,
     cfg: &LoopConfig,
     probe: Option<&mut StageTimes>,
 ) -> Result<sim_eval::sim::trace::EpisodeTrace> {
-    let expert = LogExpert { log };
+    let expert = LogExpert { log: scene.log };
     let p: &dyn Planner = match planner {
         Some(p) => p.as_ref(),
         None => &expert,
     };
     match probe {
-        Some(probe) => drive_log_probed(log, t0, p, cfg, probe),
-        None => drive_log(log, t0, p, cfg),
+        Some(probe) => drive_log_probed(scene, t0, p, cfg, probe),
+        None => drive_log(scene, t0, p, cfg),
     }
 }
 
@@ -1256,7 +1257,7 @@ impl Probe for StageTimes {
 /// whole loop) and one pass with the rollout's stage probe; the fastest of each is kept
 /// (at least 3 rounds, more until `min_s`), in nanoseconds per simulated step.
 fn profile_parts(
-    logs: &[DrivingLog],
+    logs: &[LogScene<'_>],
     episodes: &[(usize, i64)],
     planner: Option<&SharedPlanner>,
     cfg: &LoopConfig,

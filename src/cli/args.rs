@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use crate::data::resolve_dataroot;
 use crate::eval::RunContext;
 use crate::learn::train::TrainSpec;
-use crate::observation::Frame;
+use crate::observation::{Frame, InputSet};
 use crate::planner::encoding::{Encoding, Loss};
 
 #[derive(Parser, Debug)]
@@ -192,6 +192,10 @@ pub struct SpecArgs {
     /// Train scenes held out for early stopping.
     #[arg(long, default_value_t = 1)]
     pub holdout_scenes: usize,
+    /// State dropout (PlanTF): the probability, per sample and epoch, of dropping the ego
+    /// history and status (needs a scene input besides `ego`).
+    #[arg(long, default_value_t = 0.0)]
+    pub state_dropout: f64,
 }
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -223,6 +227,8 @@ impl SpecArgs {
             weight_decay: self.weight_decay,
             hidden: self.hidden.clone(),
             frame: self.frame,
+            inputs: InputSet::ego(),
+            state_dropout: self.state_dropout,
             stride_s: self.stride,
             agents_vehicles: self.agents == Some(AgentsArg::Vehicles),
             augment_mirror: self.augment == AugmentArg::Mirror,
@@ -245,6 +251,9 @@ pub struct TrainArgs {
     /// Seed for weight initialisation and batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Input groups, e.g. `ego`, `ego,route`, `all` (ego, route, agents, drivable).
+    #[arg(long, value_parser = InputSet::parse, default_value = "ego")]
+    pub inputs: InputSet,
     #[command(flatten)]
     pub spec: SpecArgs,
     /// Train split (`mini_train`, or `train` for v1.0-trainval).
@@ -308,6 +317,10 @@ pub struct CompareArgs {
     /// Losses to compare (comma separated).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "l1,l2")]
     pub losses: Vec<Loss>,
+    /// Input sets to compare (space separated; groups within a set joined by `+` or `,`),
+    /// e.g. `--inputs ego ego+route all`.
+    #[arg(long, value_parser = InputSet::parse, num_args = 1.., default_value = "ego")]
+    pub inputs: Vec<InputSet>,
     #[command(flatten)]
     pub spec: SpecArgs,
     /// Bootstrap resamples for the paired 95% intervals.

@@ -15,6 +15,7 @@ use crate::eval::compare::{CompareOptions, render_markdown, run_compare};
 use crate::eval::run::run_scenario;
 use crate::eval::scenario::{self, LoadedScenario};
 use crate::eval::train::{Demos, evaluate_checkpoint, load_split, train_checkpoint};
+use crate::learn::train::TrainSpec;
 use crate::output::recording::{RecordOptions, record_run};
 use crate::output::report::{RunOutput, render_checkpoint_metrics, render_table, write_report};
 use crate::planner::encoding::{Encoding, Loss};
@@ -22,7 +23,10 @@ use crate::util::io::{write_atomic, write_json};
 use crate::util::python::resolve_python_env;
 
 pub fn train(a: TrainArgs, python_env: Option<PathBuf>) -> Result<()> {
-    let spec = a.spec.spec(a.encoding, a.loss, a.seed);
+    let spec = TrainSpec {
+        inputs: a.inputs,
+        ..a.spec.spec(a.encoding, a.loss, a.seed)
+    };
     let demos = match a.source {
         SourceArg::Nuscenes => Demos::Nuscenes {
             dataroot: resolve_dataroot(a.data.dataroot.as_deref())?,

@@ -619,6 +619,7 @@ pub fn load_nuscenes(dataroot: &Path, opts: &LoadOptions) -> Result<Vec<DrivingL
             agents,
             map,
             lanes: None,
+            source: crate::data::types::LogSource::Nuscenes,
         });
     }
     out.sort_by(|a, b| a.name.cmp(&b.name));

@@ -585,6 +585,7 @@ fn build(raw: RawScenario, file: &Path) -> Result<ScenarioNetLog> {
             keyframes,
             agents,
             map: None,
+            source: crate::data::types::LogSource::ScenarioNet,
             lanes,
         },
         file: file.to_path_buf(),

@@ -129,8 +129,23 @@ pub struct DrivingLog {
     pub agents: Vec<AgentTrack>,
     /// The location's drivable area, when the map file is present.
     pub map: Option<Arc<DrivableArea>>,
-    /// Lane centre lines (ScenarioNet sources, which have no drivable-area polygon).
+    /// Lane centre lines (ScenarioNet and highway-env sources, which have no drivable-area
+    /// polygon).
     pub lanes: Option<Arc<LaneMap>>,
+    /// Where the log comes from (decides how a route is read from it).
+    pub source: LogSource,
+}
+
+/// The kind of source a log comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LogSource {
+    /// The nuScenes tables: ego poses, annotations, drivable-area polygons.
+    Nuscenes,
+    /// A ScenarioNet scenario: tracks and lane centre lines.
+    ScenarioNet,
+    /// An IDM/MOBIL expert run in highway-env: its lanes and the other vehicles.
+    HighwayEnv,
 }
 
 impl DrivingLog {

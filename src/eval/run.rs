@@ -19,6 +19,7 @@ use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
 use crate::metrics::{
     EpisodeMean, EpisodeMetrics, Metric, aggregate, episode_means, episode_metrics,
 };
+use crate::observation::LogScene;
 use crate::output::report::{
     PairedEpisodes, PlannerResult, REPORT_FORMAT, RunOutput, RunReport, SeedValues,
 };
@@ -121,17 +122,18 @@ fn loop_config(sc: &LoadedScenario, dynamics: DynamicsKind) -> LoopConfig {
 fn drive(
     row: &PlannerRow,
     seed: usize,
-    log: &DrivingLog,
+    scene: &LogScene<'_>,
     t0: i64,
     cfg: &LoopConfig,
 ) -> Result<EpisodeTrace> {
+    let log = scene.log;
     let expert = LogExpert { log };
     let planner: &dyn Planner = match row.seeds[seed].by_scene.get(&log.name) {
         Some(Driver::Planner(p)) => p.as_ref(),
         Some(Driver::LogExpert) => &expert,
         None => bail!("row {}: no planner for scene {}", row.name, log.name),
     };
-    drive_log(log, t0, planner, cfg)
+    drive_log(scene, t0, planner, cfg)
 }
 
 /// Drive every (row, seed, episode) on the context's threads.
@@ -151,6 +153,8 @@ fn drive_all(
         })
         .collect();
     let bar = progress::bar(jobs.len() as u64, &sc.name, "episodes", ctx.progress);
+    // One scene per log, shared by every job on it (its route and agent index are built once).
+    let scenes: Vec<LogScene> = logs.iter().map(LogScene::new).collect();
     let next = AtomicUsize::new(0);
     type Out = Result<(EpisodeMetrics, Option<EpisodeTrace>)>;
     let results: Mutex<Vec<Option<Out>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
@@ -164,7 +168,7 @@ fn drive_all(
                     }
                     let (r, s, e) = jobs[j];
                     let (li, t0) = episodes[e];
-                    let out = drive(&rows[r], s, &logs[li], t0, cfg)
+                    let out = drive(&rows[r], s, &scenes[li], t0, cfg)
                         .map(|tr| (episode_metrics(&tr), (s == 0).then_some(tr)));
                     results.lock().expect("no worker panics holding the lock")[j] = Some(out);
                     bar.inc(1);
@@ -353,27 +357,6 @@ pub fn run_scenario(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> 
     })
 }
 
-/// The expert log of a highway-env episode with its lanes, for drawing.
-fn highway_log(ep: &crate::sim::highway::HighwayEpisode) -> Result<DrivingLog> {
-    let lanes: Vec<crate::map::lanes::Lane> = ep
-        .lanes
-        .iter()
-        .enumerate()
-        .map(|(i, c)| crate::map::lanes::Lane {
-            id: i.to_string(),
-            kind: "highway-env lane".into(),
-            centreline: c.clone(),
-            width: None,
-        })
-        .collect();
-    let mut log = ep.expert_log.clone();
-    log.lanes = Some(std::sync::Arc::new(crate::map::lanes::LaneMap::from_lanes(
-        lanes,
-        Vec::new(),
-    )?));
-    Ok(log)
-}
-
 /// A highway-env scenario's `[highway]` table, checked.
 fn highway_config(sc: &LoadedScenario) -> Result<HighwayConfig> {
     let s = &sc.scenario;
@@ -428,7 +411,7 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
                 m.lane_heading_err_mean = Some(ep.lane_heading_err_mean);
                 metrics[k].push(m);
                 if k == 0 {
-                    let log = highway_log(&ep)?;
+                    let log = ep.expert_log.clone();
                     // For drawing: the traffic of this closed-loop run (it reacted to it).
                     row_logs.push(DrivingLog {
                         agents: ep.agents.clone(),

@@ -9,7 +9,7 @@ use std::path::Path;
 use super::model::{ModelConfig, load_checkpoint};
 use super::train::{DataSpec, MetricsFile, TrainSpec, TrainedModel};
 use crate::data::types::NUSCENES_ATTRIBUTION;
-use crate::observation::{N_FEATURES, N_OUT, Normalizer};
+use crate::observation::{N_OUT, Normalizer};
 use crate::planner::LearnedPlanner;
 use crate::util::io::{write_atomic, write_json};
 
@@ -21,6 +21,9 @@ pub struct CheckpointConfig {
     pub train: TrainSpec,
     pub data: DataSpec,
     pub model: ModelConfig,
+    /// The feature layout the network reads: one name per input, in order
+    /// ([`crate::observation::InputSet::feature_names`] of `train.inputs`).
+    pub feature_names: Vec<String>,
     pub normalizer: Normalizer,
     /// Epoch (1-based) whose weights were kept.
     pub best_epoch: usize,
@@ -37,7 +40,7 @@ pub fn data_attribution(version: &str) -> &'static str {
 }
 
 /// The checkpoint format tag in `config.json`.
-pub const CHECKPOINT_FORMAT: &str = "sim-eval-checkpoint-v1";
+pub const CHECKPOINT_FORMAT: &str = "sim-eval-checkpoint-v2";
 
 /// Write `model.safetensors` and `config.json` into `dir` (the weights first, so a folder
 /// with a config always has its weights).
@@ -78,15 +81,30 @@ pub fn read_config(dir: &Path) -> Result<CheckpointConfig> {
             cfg.format
         );
     }
+    let n_in = cfg.train.inputs.n_features();
     cfg.normalizer
-        .check()
+        .check(n_in)
         .with_context(|| format!("{}: bad normalizer", path.display()))?;
-    if cfg.model.n_in != N_FEATURES || cfg.model.n_out != N_OUT {
+    if cfg.model.n_in != n_in || cfg.model.n_out != N_OUT {
         bail!(
-            "{}: the model maps {} features to {} outputs; this build uses {N_FEATURES} → {N_OUT}",
+            "{}: the model maps {} features to {} outputs, but its inputs {} have {n_in} features and plans {N_OUT} outputs",
             path.display(),
             cfg.model.n_in,
-            cfg.model.n_out
+            cfg.model.n_out,
+            cfg.train.inputs
+        );
+    }
+    let expected = cfg.train.inputs.feature_names();
+    if cfg.feature_names != expected {
+        bail!(
+            "{}: feature_names do not match the layout of inputs {} in this build (first difference at feature {}); retrain the checkpoint",
+            path.display(),
+            cfg.train.inputs,
+            cfg.feature_names
+                .iter()
+                .zip(&expected)
+                .position(|(a, b)| a != b)
+                .unwrap_or(cfg.feature_names.len().min(expected.len()))
         );
     }
     Ok(cfg)
@@ -103,7 +121,7 @@ pub fn load_planner(dir: &Path) -> Result<(CheckpointConfig, LearnedPlanner)> {
     let planner = LearnedPlanner::new(
         label,
         cfg.train.encoding,
-        cfg.train.frame,
+        cfg.train.obs_spec(),
         cfg.normalizer.clone(),
         mlp,
     )

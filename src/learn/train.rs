@@ -17,7 +17,8 @@ use crate::data::types::DrivingLog;
 use crate::learn::model::{ModelConfig, OptimConfig, Trainer};
 use crate::learn::openloop::{OpenLoopMetrics, aggregate, evaluate};
 use crate::observation::{
-    Frame, N_FEATURES, N_OUT, Normalizer, Window, WindowOptions, build_windows,
+    EGO_STATE_FEATURES, Frame, InputGroup, InputSet, N_OUT, Normalizer, ObsSpec, Window,
+    WindowOptions, build_windows,
 };
 use crate::planner::InferenceMlp;
 use crate::planner::encoding::{Encoding, Loss};
@@ -37,6 +38,12 @@ pub struct TrainSpec {
     /// Hidden layer widths (ReLU after each).
     pub hidden: Vec<usize>,
     pub frame: Frame,
+    /// Input groups (`ego`, `route`, `agents`, `drivable`).
+    pub inputs: InputSet,
+    /// State dropout (PlanTF): per sample and epoch, with this probability the ego history
+    /// and status (past positions, speed, acceleration, yaw rate) are replaced by their
+    /// train-split means. 0 = off.
+    pub state_dropout: f64,
     /// Spacing of current times in seconds; `None` = keyframes only.
     pub stride_s: Option<f64>,
     /// Add moving annotated vehicles as extra trajectories.
@@ -62,6 +69,8 @@ impl Default for TrainSpec {
             weight_decay: 1e-4,
             hidden: vec![256, 256],
             frame: Frame::Ego,
+            inputs: InputSet::ego(),
+            state_dropout: 0.0,
             stride_s: None,
             agents_vehicles: false,
             augment_mirror: true,
@@ -72,16 +81,23 @@ impl Default for TrainSpec {
 }
 
 impl TrainSpec {
+    /// Frame and inputs of the planner's observations.
+    pub fn obs_spec(&self) -> ObsSpec {
+        ObsSpec {
+            frame: self.frame,
+            inputs: self.inputs,
+        }
+    }
     pub fn window_options(&self) -> WindowOptions {
         WindowOptions {
-            frame: self.frame,
+            spec: self.obs_spec(),
             stride_s: self.stride_s,
             agent_vehicles: self.agents_vehicles,
         }
     }
     pub fn model_config(&self) -> ModelConfig {
         ModelConfig {
-            n_in: N_FEATURES,
+            n_in: self.inputs.n_features(),
             hidden: self.hidden.clone(),
             n_out: N_OUT,
         }
@@ -101,6 +117,23 @@ impl TrainSpec {
         }
         if !(self.weight_decay >= 0.0 && self.weight_decay.is_finite()) {
             bail!("weight_decay must be ≥ 0, got {}", self.weight_decay);
+        }
+        if !(0.0..1.0).contains(&self.state_dropout) {
+            bail!(
+                "state_dropout is a probability in [0, 1), got {}",
+                self.state_dropout
+            );
+        }
+        if self.state_dropout > 0.0 && !self.inputs.has(InputGroup::Ego) {
+            bail!(
+                "state_dropout drops the ego group, but inputs {} lack it",
+                self.inputs
+            );
+        }
+        if self.state_dropout > 0.0 && self.inputs.is_ego_only() {
+            bail!(
+                "state_dropout needs a scene input besides ego: with inputs [\"ego\"] a dropped sample keeps only its heading and command"
+            );
         }
         if let Some(s) = self.stride_s {
             if !(s >= 0.05 && s.is_finite()) {
@@ -139,11 +172,48 @@ pub struct TrainedModel {
     pub history: Vec<EpochLog>,
 }
 
-fn flatten(windows: &[Window], idx: &[usize], norm: &Normalizer) -> (Vec<f32>, Vec<f32>) {
-    let mut x = Vec::with_capacity(idx.len() * N_FEATURES);
+/// The normalised features of every window, one row each.
+fn normalised_rows(windows: &[Window], inputs: InputSet, norm: &Normalizer) -> Vec<Vec<f32>> {
+    windows
+        .iter()
+        .map(|w| norm.apply(&w.obs.features(inputs)))
+        .collect()
+}
+
+/// State dropout of one batch: which samples drop the ego state (`None`: dropout off). Drawn
+/// from its own stream, so turning it on leaves the shuffle unchanged.
+struct StateDropout {
+    p: f64,
+    range: std::ops::Range<usize>,
+    rng: StdRng,
+}
+
+impl StateDropout {
+    fn new(spec: &TrainSpec) -> Option<Self> {
+        let ego = spec.inputs.range_of(InputGroup::Ego)?;
+        (spec.state_dropout > 0.0).then(|| StateDropout {
+            p: spec.state_dropout,
+            range: ego.start + EGO_STATE_FEATURES.start..ego.start + EGO_STATE_FEATURES.end,
+            rng: StdRng::seed_from_u64(spec.seed ^ 0x5747_4154_4544_524f),
+        })
+    }
+    /// Zero (the normalised mean) the ego state of the dropped samples of `x` (rows of `d`).
+    fn apply(&mut self, x: &mut [f32], d: usize) {
+        use rand::RngExt;
+        for row in x.chunks_mut(d) {
+            if self.rng.random_bool(self.p) {
+                row[self.range.clone()].fill(0.0);
+            }
+        }
+    }
+}
+
+fn flatten(windows: &[Window], rows: &[Vec<f32>], idx: &[usize]) -> (Vec<f32>, Vec<f32>) {
+    let d = rows.first().map_or(0, Vec::len);
+    let mut x = Vec::with_capacity(idx.len() * d);
     let mut y = Vec::with_capacity(idx.len() * N_OUT);
     for &i in idx {
-        x.extend_from_slice(&norm.apply(&windows[i].input().features()));
+        x.extend_from_slice(&rows[i]);
         y.extend(
             windows[i]
                 .future
@@ -179,7 +249,10 @@ pub fn training_windows(
         let mirrored: Vec<Window> = windows.iter().map(Window::mirror).collect();
         windows.extend(mirrored);
     }
-    let feats: Vec<_> = windows.iter().map(|w| w.input().features()).collect();
+    let feats: Vec<_> = windows
+        .iter()
+        .map(|w| w.obs.features(spec.inputs))
+        .collect();
     Ok((windows, Normalizer::fit(&feats)))
 }
 
@@ -231,6 +304,8 @@ pub fn train(
     );
     let mut rng = StdRng::seed_from_u64(spec.seed.wrapping_add(0x5eed));
     let mut order: Vec<usize> = (0..windows.len()).collect();
+    let rows = normalised_rows(&windows, spec.inputs, &normalizer);
+    let mut dropout = StateDropout::new(spec);
     let mut history = Vec::new();
     let mut best: Option<(f64, usize, InferenceMlp, Vec<u8>)> = None;
     let label = format!("{}-{}-s{}", spec.encoding, spec.loss, spec.seed);
@@ -239,7 +314,10 @@ pub fn train(
         let mut sum = 0.0;
         let mut batches = 0;
         for chunk in order.chunks(spec.batch_size) {
-            let (x, y) = flatten(&windows, chunk, &normalizer);
+            let (mut x, y) = flatten(&windows, &rows, chunk);
+            if let Some(d) = dropout.as_mut() {
+                d.apply(&mut x, cfg.n_in);
+            }
             let l = trainer.step(x, y) as f64;
             if !l.is_finite() {
                 bail!("training diverged: loss is {l} at epoch {epoch} ({label})");
@@ -257,7 +335,7 @@ pub fn train(
             let planner = LearnedPlanner::new(
                 label.clone(),
                 spec.encoding,
-                spec.frame,
+                spec.obs_spec(),
                 normalizer.clone(),
                 inf.clone(),
             )?;
@@ -295,11 +373,13 @@ pub fn train(
         train: spec.clone(),
         data,
         model: cfg,
+        feature_names: spec.inputs.feature_names(),
         normalizer: normalizer.clone(),
         best_epoch,
         attribution: data_attribution(&data_version).into(),
     };
-    let planner = LearnedPlanner::new(label, spec.encoding, spec.frame, normalizer, inference)?;
+    let planner =
+        LearnedPlanner::new(label, spec.encoding, spec.obs_spec(), normalizer, inference)?;
     Ok(TrainedModel {
         config,
         weights,

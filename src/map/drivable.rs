@@ -311,6 +311,32 @@ impl DrivableArea {
             .unwrap_or(f64::INFINITY)
     }
 
+    /// Signed distance (m) along the ray from `origin` in the unit direction `dir` to where
+    /// it first leaves the drivable area (origin inside: positive) or enters it (origin
+    /// outside: negative), searched up to `max` metres; `±max` when nothing changes within
+    /// it. Only the grid cells the ray passes are tested.
+    pub fn ray_boundary(&self, origin: [f64; 2], dir: [f64; 2], max: f64) -> f64 {
+        let inside = self.contains(origin);
+        let end = [origin[0] + dir[0] * max, origin[1] + dir[1] * max];
+        let mut ts: Vec<f64> = Vec::new();
+        self.grid.cells_along(origin, end, |k| {
+            for s in self.cells.get(k) {
+                if let Some(t) = ray_segment(origin, dir, max, s.a, s.b) {
+                    ts.push(t);
+                }
+            }
+        });
+        ts.sort_by(f64::total_cmp);
+        for t in ts {
+            let q = t + 1e-6;
+            let p = [origin[0] + dir[0] * q, origin[1] + dir[1] * q];
+            if self.contains(p) != inside {
+                return if inside { t } else { -t };
+            }
+        }
+        if inside { max } else { -max }
+    }
+
     /// Ring edges `[a, b]` intersecting the closed box `[min, max]` (m), each once, in input
     /// order. For drawing the outline near an episode.
     pub fn edges_near(&self, min: [f64; 2], max: [f64; 2]) -> Vec<[[f64; 2]; 2]> {
@@ -552,6 +578,26 @@ fn centre_parity(
     }
     overflow.sort_unstable_by_key(|(k, _)| *k);
     (cell_mask, cell_kind, overflow)
+}
+
+/// Ray parameter `t ∈ [0, max]` where the ray `origin + t·dir` (unit `dir`) meets segment
+/// `a b`, if it does.
+pub fn ray_segment(
+    origin: [f64; 2],
+    dir: [f64; 2],
+    max: f64,
+    a: [f64; 2],
+    b: [f64; 2],
+) -> Option<f64> {
+    let e = [b[0] - a[0], b[1] - a[1]];
+    let den = dir[0] * e[1] - dir[1] * e[0];
+    if den.abs() < 1e-12 {
+        return None;
+    }
+    let w = [a[0] - origin[0], a[1] - origin[1]];
+    let t = (w[0] * e[1] - w[1] * e[0]) / den;
+    let u = (w[0] * dir[1] - w[1] * dir[0]) / den;
+    (t >= 0.0 && t <= max && (0.0..=1.0).contains(&u)).then_some(t)
 }
 
 /// Whether edge `s` flips its polygon's parity between the cell centre and `p`, along
@@ -1170,5 +1216,33 @@ mod tests {
                 area.num_edges()
             );
         }
+    }
+
+    #[test]
+    fn rays_to_the_boundary_of_a_corridor() {
+        // A corridor 3.5 m wide along x (y from -1.75 to 1.75), 100 m long.
+        let a = DrivableArea::from_polygons(
+            vec![vec![vec![
+                [0.0, -1.75],
+                [100.0, -1.75],
+                [100.0, 1.75],
+                [0.0, 1.75],
+            ]]],
+            "corridor",
+        )
+        .unwrap();
+        let left = a.ray_boundary([50.0, 0.0], [0.0, 1.0], 30.0);
+        let right = a.ray_boundary([50.0, 0.0], [0.0, -1.0], 30.0);
+        let ahead = a.ray_boundary([50.0, 0.0], [1.0, 0.0], 30.0);
+        assert!(
+            (left - 1.75).abs() < 1e-9 && (right - 1.75).abs() < 1e-9,
+            "{left} {right}"
+        );
+        assert_eq!(ahead, 30.0);
+        let d = std::f64::consts::FRAC_1_SQRT_2;
+        assert!((a.ray_boundary([50.0, 0.0], [d, d], 30.0) - 1.75 * 2f64.sqrt()).abs() < 1e-9);
+        // From outside, 2 m above the corridor, looking down: −(distance to entry).
+        assert!((a.ray_boundary([50.0, 3.75], [0.0, -1.0], 30.0) + 2.0).abs() < 1e-9);
+        assert_eq!(a.ray_boundary([50.0, 40.0], [0.0, 1.0], 30.0), -30.0);
     }
 }

@@ -113,6 +113,66 @@ impl Grid {
     }
 }
 
+impl Grid {
+    /// Call `f` with the index of every grid cell the segment `a → b` passes through, in
+    /// order from `a` (a grid walk; cells outside the grid are skipped).
+    pub fn cells_along(&self, a: [f64; 2], b: [f64; 2], mut f: impl FnMut(usize)) {
+        if self.nx == 0 || self.ny == 0 {
+            return;
+        }
+        let to = |p: [f64; 2]| {
+            [
+                (p[0] - self.origin[0]) * self.inv_cell,
+                (p[1] - self.origin[1]) * self.inv_cell,
+            ]
+        };
+        let (ga, gb) = (to(a), to(b));
+        let (mut i, mut j) = (ga[0].floor() as i64, ga[1].floor() as i64);
+        let (ie, je) = (gb[0].floor() as i64, gb[1].floor() as i64);
+        let (dx, dy) = (gb[0] - ga[0], gb[1] - ga[1]);
+        let (si, sj) = (dx.signum() as i64, dy.signum() as i64);
+        let next = |g: f64, d: f64, c: i64| {
+            if d > 0.0 {
+                ((c + 1) as f64 - g) / d
+            } else if d < 0.0 {
+                (c as f64 - g) / d
+            } else {
+                f64::INFINITY
+            }
+        };
+        let (mut tx, mut ty) = (next(ga[0], dx, i), next(ga[1], dy, j));
+        let (ddx, ddy) = (
+            if dx != 0.0 {
+                1.0 / dx.abs()
+            } else {
+                f64::INFINITY
+            },
+            if dy != 0.0 {
+                1.0 / dy.abs()
+            } else {
+                f64::INFINITY
+            },
+        );
+        let (nx, ny) = (self.nx as i64, self.ny as i64);
+        let max_steps = (ie - i).abs() + (je - j).abs() + 2;
+        for _ in 0..=max_steps {
+            if i >= 0 && j >= 0 && i < nx && j < ny {
+                f((j * nx + i) as usize);
+            }
+            if i == ie && j == je {
+                break;
+            }
+            if tx < ty {
+                tx += ddx;
+                i += si;
+            } else {
+                ty += ddy;
+                j += sj;
+            }
+        }
+    }
+}
+
 /// Iterator over the [`Ring`]s of [`Grid::rings`].
 pub struct Rings<'g> {
     grid: &'g Grid,
@@ -285,5 +345,22 @@ mod tests {
         assert_eq!(l.get(2), &['a', 'c']);
         let m = l.map_cells(|k, it| it.iter().map(|c| format!("{k}{c}")).collect());
         assert_eq!(m.get(2), &["2a".to_string(), "2c".to_string()]);
+    }
+    #[test]
+    fn cells_along_walk_the_segment_in_order() {
+        let g = Grid::covering([0.0, 0.0], [39.0, 39.0], 10.0, 0);
+        let mut seen = Vec::new();
+        g.cells_along([1.0, 1.0], [35.0, 12.0], |k| seen.push(k));
+        // (0,0) (1,0) (2,0) (2,1)? the line passes y = 10 at x ≈ 29.9: cells x 0,1,2 in row 0,
+        // then x 2 (if it crosses y = 10 before x = 30) and 3 in row 1.
+        assert_eq!(seen.first(), Some(&0));
+        assert_eq!(seen.last(), Some(&g.index(3, 1)));
+        assert!(seen.windows(2).all(|w| w[0] != w[1]));
+        let mut v = Vec::new();
+        g.cells_along([15.0, 35.0], [15.0, -20.0], |k| v.push(k));
+        assert_eq!(
+            v,
+            vec![g.index(1, 3), g.index(1, 2), g.index(1, 1), g.index(1, 0)]
+        );
     }
 }

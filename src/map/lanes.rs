@@ -155,6 +155,11 @@ fn bbox(points: &[[f64; 2]]) -> ([f64; 2], [f64; 2]) {
     (lo, hi)
 }
 
+/// Road-edge lines bound the road (ScenarioNet `ROAD_EDGE_*`).
+fn is_road_edge(r: &RoadLine) -> bool {
+    r.kind.starts_with("ROAD_EDGE")
+}
+
 fn boxes_meet(a: ([f64; 2], [f64; 2]), min: [f64; 2], max: [f64; 2]) -> bool {
     a.0[0] <= max[0] && a.1[0] >= min[0] && a.0[1] <= max[1] && a.1[1] >= min[1]
 }
@@ -377,10 +382,72 @@ impl LaneMap {
         (best.1 != u32::MAX).then(|| (&self.lanes[best.1 as usize], best.0.sqrt()))
     }
 
+    /// Whether the map has road-edge lines (`ROAD_EDGE_*` road lines).
+    pub fn has_road_edges(&self) -> bool {
+        self.road_lines.iter().any(is_road_edge)
+    }
+
+    /// Signed distance (m) along the ray from `origin` in the unit direction `dir` to the
+    /// road's boundary within `max` metres, positive when `origin` is on the road (not
+    /// [`LaneMap::offroad`]), negative when off it; `±max` when nothing is met:
+    /// - with road-edge lines: the first road-edge crossing;
+    /// - without: where the ray first changes between on and off the lane corridors of the
+    ///   off-road rule (sampled every 0.25 m, refined by bisection to 1 mm).
+    pub fn ray_boundary(&self, origin: [f64; 2], dir: [f64; 2], max: f64) -> f64 {
+        let on = !self.offroad(origin);
+        let sign = if on { 1.0 } else { -1.0 };
+        let at = |t: f64| [origin[0] + dir[0] * t, origin[1] + dir[1] * t];
+        if self.has_road_edges() {
+            let end = at(max);
+            let lo = [origin[0].min(end[0]), origin[1].min(end[1])];
+            let hi = [origin[0].max(end[0]), origin[1].max(end[1])];
+            let mut best = max;
+            for (r, b) in self.road_lines.iter().zip(&self.line_boxes) {
+                if !is_road_edge(r) || !boxes_meet(*b, lo, hi) {
+                    continue;
+                }
+                for w in r.points.windows(2) {
+                    if let Some(t) = crate::map::drivable::ray_segment(origin, dir, max, w[0], w[1])
+                    {
+                        best = best.min(t);
+                    }
+                }
+            }
+            return sign * best;
+        }
+        const STEP: f64 = 0.25;
+        let mut prev = 0.0;
+        let mut t = STEP;
+        while t <= max + 1e-12 {
+            if self.offroad(at(t)) == on {
+                let (mut a, mut b) = (prev, t);
+                while b - a > 1e-3 {
+                    let m = 0.5 * (a + b);
+                    if self.offroad(at(m)) == on {
+                        b = m;
+                    } else {
+                        a = m;
+                    }
+                }
+                return sign * b;
+            }
+            prev = t;
+            t += STEP;
+        }
+        sign * max
+    }
+
     /// Distance (m) from `p` to the nearest lane centre line; `None` on an empty map or for a
     /// non-finite point.
     pub fn distance_to_centreline(&self, p: [f64; 2]) -> Option<f64> {
         self.nearest_lane(p).map(|(_, d)| d)
+    }
+
+    /// Indices of the lanes whose centre line's bounding box meets `[min, max]`, in order.
+    pub fn lane_indices_near(&self, min: [f64; 2], max: [f64; 2]) -> Vec<usize> {
+        (0..self.lanes.len())
+            .filter(|&i| boxes_meet(self.lane_boxes[i], min, max))
+            .collect()
     }
 
     /// Lane centre lines whose bounding box meets the box `[min, max]`, whole, in input order.
@@ -628,6 +695,41 @@ mod tests {
         assert_eq!(m.lines_near([95.0, -5.0], [250.0, 105.0]).len(), 2);
         assert!(m.lines_near([500.0; 2], [600.0; 2]).is_empty());
         assert_eq!(m.bounds(), Some(([0.0, 0.0], [210.0, 100.0])));
+    }
+
+    #[test]
+    fn rays_to_the_corridor_edge_and_to_road_edges() {
+        // One lane 3.5 m wide along x: the off-road rule's corridor reaches 1.75 + 0.3 m.
+        let m = LaneMap::from_lanes(
+            vec![lane(
+                "c",
+                (0..=100).map(|i| [i as f64, 0.0]).collect(),
+                Some(3.5),
+            )],
+            vec![],
+        )
+        .unwrap();
+        let left = m.ray_boundary([50.0, 0.0], [0.0, 1.0], 30.0);
+        assert!((left - 2.05).abs() < 2e-3, "{left}");
+        assert_eq!(m.ray_boundary([50.0, 0.0], [1.0, 0.0], 30.0), 30.0);
+        assert!((m.ray_boundary([50.0, 5.0], [0.0, -1.0], 30.0) + 2.95).abs() < 2e-3);
+        // With road edges 3 m either side, the edges bound the rays.
+        let edge = |id: &str, y: f64| RoadLine {
+            id: id.into(),
+            kind: "ROAD_EDGE_BOUNDARY".into(),
+            points: vec![[0.0, y], [100.0, y]],
+        };
+        let m = LaneMap::from_lanes(
+            vec![lane(
+                "c",
+                (0..=100).map(|i| [i as f64, 0.0]).collect(),
+                Some(3.5),
+            )],
+            vec![edge("l", 3.0), edge("r", -3.0)],
+        )
+        .unwrap();
+        assert!(m.has_road_edges());
+        assert!((m.ray_boundary([50.0, 0.0], [0.0, -1.0], 30.0) - 3.0).abs() < 1e-9);
     }
 
     /// A nuScenes-sized map (400 lanes of ~30 one-metre segments crossing at intersections):

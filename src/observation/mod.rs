@@ -18,6 +18,7 @@
 pub mod history;
 pub mod kinematics;
 pub mod normalize;
+pub mod scene;
 pub mod windows;
 
 use serde::{Deserialize, Serialize};
@@ -27,6 +28,7 @@ use crate::util::geometry::{to_local, translate_only};
 
 pub use history::{CausalRules, PoseHistory, SampledHistory, causal_pose, history_at};
 pub use normalize::{MIN_STD, Normalizer};
+pub use scene::{AgentState, InputGroup, InputSet, LogScene, NoScene, Road, SceneObs, SceneSource};
 pub use windows::{
     Actor, MOVING_MIN_DISPLACEMENT, Window, WindowOptions, build_windows, current_times,
     ego_window, log_command,
@@ -42,17 +44,23 @@ pub const DT_WP: f64 = 0.5;
 pub const DT_WP_US: i64 = 500_000;
 /// Lateral offset at 3 s that turns FORWARD into LEFT / RIGHT, metres.
 pub const COMMAND_THRESHOLD: f64 = 2.0;
-/// Input feature count: 4 past (x, y), speed, accel, yaw rate, current heading in the frame
+/// Features of the ego group: 4 past (x, y), speed, accel, yaw rate, current heading in the frame
 /// (cos, sin), one-hot command (3).
 pub const N_FEATURES: usize = 2 * N_HIST + 3 + 2 + 3;
+/// The ego group's history and status features (past positions, speed, acceleration, yaw
+/// rate): what state dropout removes. Heading and command stay.
+pub const EGO_STATE_FEATURES: std::ops::Range<usize> = 0..2 * N_HIST + 3;
 /// Output count: 6 (x, y).
 pub const N_OUT: usize = 2 * N_FUT;
 
 /// Coordinate frame of past and future positions.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Hash, clap::ValueEnum)]
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, Hash, clap::ValueEnum,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Frame {
     /// Translate by the current pose, then rotate by the current yaw (x forward, y left).
+    #[default]
     Ego,
     /// Translate only (the paper's Eq. 3): axes stay aligned with the map.
     Translate,
@@ -64,6 +72,23 @@ impl Frame {
         match self {
             Frame::Ego => to_local(origin, p),
             Frame::Translate => translate_only(origin, p),
+        }
+    }
+    /// A world heading expressed in this frame around `origin`.
+    pub fn heading_in(&self, origin: &Pose2, yaw: f64) -> f64 {
+        match self {
+            Frame::Ego => crate::util::geometry::wrap_angle(yaw - origin.yaw),
+            Frame::Translate => yaw,
+        }
+    }
+    /// A world vector (a velocity) expressed in this frame around `origin`.
+    pub fn vector_in(&self, origin: &Pose2, v: [f64; 2]) -> [f64; 2] {
+        match self {
+            Frame::Ego => {
+                let (s, c) = origin.yaw.sin_cos();
+                [c * v[0] + s * v[1], -s * v[0] + c * v[1]]
+            }
+            Frame::Translate => v,
         }
     }
     /// A point in this frame around `origin` back to the world.
@@ -178,8 +203,16 @@ pub struct EgoStatus {
     pub yaw_rate: f64,
 }
 
-/// The planner's view at one decision time: the features ([`PlannerInput`], already in
-/// `frame`) and where that frame sits in the world.
+/// What a planner observes: its frame and its input groups.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+pub struct ObsSpec {
+    pub frame: Frame,
+    pub inputs: InputSet,
+}
+
+/// The planner's view at one decision time: the ego group ([`PlannerInput`]) and the
+/// scene-aware groups ([`SceneObs`]), already in `frame`, and where that frame sits in the
+/// world.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Observation {
     /// Decision time, µs.
@@ -187,7 +220,12 @@ pub struct Observation {
     /// World pose of the frame origin (the ego at `t_us`).
     pub origin: Pose2,
     pub frame: Frame,
+    /// The groups built (the ego group's values are always computed; they enter the features
+    /// only when `inputs` has `ego`).
+    pub inputs: InputSet,
     pub input: PlannerInput,
+    #[serde(default)]
+    pub scene: SceneObs,
 }
 
 impl Observation {
@@ -195,31 +233,75 @@ impl Observation {
     pub fn to_world(&self, p: [f64; 2]) -> [f64; 2] {
         self.frame.to_world(&self.origin, p)
     }
+
+    /// The raw (un-normalised) feature vector of `inputs`, in [`InputSet`] order (its layout
+    /// is [`InputSet::feature_names`]). A group `inputs` has but the observation was not
+    /// built with reads as NaN, so a planner's plan turns non-finite and the rollout reports
+    /// it rather than planning on zeros.
+    pub fn features(&self, inputs: InputSet) -> Vec<f64> {
+        let mut out = Vec::with_capacity(inputs.n_features());
+        self.push_features(inputs, &mut out);
+        out
+    }
+
+    /// [`Observation::features`], appended to `out`.
+    pub fn push_features(&self, inputs: InputSet, out: &mut Vec<f64>) {
+        let start = out.len();
+        if inputs.has(InputGroup::Ego) {
+            out.extend(self.input.features());
+        }
+        if self.scene.push_features(inputs, out).is_none() {
+            out.truncate(start);
+            out.resize(start + inputs.n_features(), f64::NAN);
+        }
+    }
+
+    /// Mirrored about the frame's longitudinal axis: y → −y, heading and yaw rate negate,
+    /// LEFT ↔ RIGHT, and the scene groups mirror ([`SceneObs::mirrored`]). The result is not
+    /// in the world any more.
+    pub fn mirrored(&self) -> Observation {
+        let flip = |p: [f64; 2]| [p[0], -p[1]];
+        let mut o = *self;
+        o.input.past = self.input.past.map(flip);
+        o.input.yaw_rate = -self.input.yaw_rate;
+        o.input.heading = -self.input.heading;
+        o.input.command = self.input.command.mirrored();
+        o.scene = self.scene.mirrored();
+        o
+    }
 }
 
 /// Build the planner's observation at `t_us`: the 4 past positions read from `history`
-/// (world frame) at t − 2.0 … t − 0.5 s, expressed in `frame` around `origin`, the causal
-/// speed, acceleration and yaw rate of the same history ([`kinematics::estimate`]), and
-/// `command`. `None` when the history does not cover those times.
+/// (world frame) at t − 2.0 … t − 0.5 s, expressed in `spec.frame` around `origin`, the
+/// causal speed, acceleration and yaw rate of the same history ([`kinematics::estimate`]),
+/// `command`, and the scene-aware groups of `spec.inputs` from `scene`
+/// ([`SceneObs::build`]). `None` when the history does not cover those times or `scene`
+/// cannot provide a chosen group ([`SceneSource::check`] says which).
 ///
-/// This is the only place that turns a history into planner features: training windows, the
-/// closed loop, the open-loop counterpart, highway-env and the benchmark all call it.
+/// This is the only place that turns a history and a scene into planner features: training
+/// windows, the closed loop, the open-loop counterpart, highway-env, the experts' labels and
+/// the benchmark all call it.
 pub fn observe(
-    frame: Frame,
+    spec: ObsSpec,
     t_us: i64,
     origin: Pose2,
     history: &dyn PoseHistory,
     command: Command,
+    scene: &dyn SceneSource,
 ) -> Option<Observation> {
+    let frame = spec.frame;
     let status = kinematics::estimate(history, t_us)?;
     let mut past = [[0.0; 2]; N_HIST];
     for (k, p) in past.iter_mut().enumerate() {
         *p = history.position_known_at(t_us - (N_HIST - k) as i64 * DT_WP_US, t_us)?;
     }
+    let scene = SceneObs::build(spec.inputs, frame, t_us, &origin, scene)?;
     Some(Observation {
         t_us,
         origin,
         frame,
+        inputs: spec.inputs,
+        scene,
         input: PlannerInput::from_world(
             frame,
             &origin,

@@ -3,8 +3,6 @@
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
-use super::N_FEATURES;
-
 /// Per-feature normalisation computed on the train split only and stored with the checkpoint.
 /// A feature with (near) zero variance keeps scale 1, so it cannot blow up: mini_train has no
 /// RIGHT command at all.
@@ -18,17 +16,19 @@ pub struct Normalizer {
 pub const MIN_STD: f64 = 1e-6;
 
 impl Normalizer {
-    pub fn fit(inputs: &[[f64; N_FEATURES]]) -> Self {
-        let n = inputs.len().max(1) as f64;
-        let mut mean = vec![0.0; N_FEATURES];
-        for f in inputs {
-            for (m, v) in mean.iter_mut().zip(f) {
+    /// Fit on feature rows of equal length (the train split's).
+    pub fn fit<R: AsRef<[f64]>>(rows: &[R]) -> Self {
+        let d = rows.first().map_or(0, |r| r.as_ref().len());
+        let n = rows.len().max(1) as f64;
+        let mut mean = vec![0.0; d];
+        for f in rows {
+            for (m, v) in mean.iter_mut().zip(f.as_ref()) {
                 *m += v / n;
             }
         }
-        let mut std = vec![0.0; N_FEATURES];
-        for f in inputs {
-            for ((s, v), m) in std.iter_mut().zip(f).zip(&mean) {
+        let mut std = vec![0.0; d];
+        for f in rows {
+            for ((s, v), m) in std.iter_mut().zip(f.as_ref()).zip(&mean) {
                 *s += (v - m).powi(2) / n;
             }
         }
@@ -40,17 +40,27 @@ impl Normalizer {
         }
         Normalizer { mean, std }
     }
-    pub fn apply(&self, f: &[f64; N_FEATURES]) -> [f32; N_FEATURES] {
-        let mut out = [0.0f32; N_FEATURES];
-        for i in 0..N_FEATURES {
-            out[i] = ((f[i] - self.mean[i]) / self.std[i]) as f32;
+    /// Features this normaliser was fitted on.
+    pub fn n_features(&self) -> usize {
+        self.mean.len()
+    }
+    /// Normalise `f` (of [`Normalizer::n_features`] values) into `out`.
+    pub fn apply_into(&self, f: &[f64], out: &mut [f32]) {
+        debug_assert_eq!(f.len(), self.mean.len());
+        for (((o, v), m), s) in out.iter_mut().zip(f).zip(&self.mean).zip(&self.std) {
+            *o = ((v - m) / s) as f32;
         }
+    }
+    pub fn apply(&self, f: &[f64]) -> Vec<f32> {
+        let mut out = vec![0.0f32; f.len()];
+        self.apply_into(f, &mut out);
         out
     }
-    pub fn check(&self) -> Result<()> {
-        if self.mean.len() != N_FEATURES || self.std.len() != N_FEATURES {
+    /// Check the statistics for `n_features` features.
+    pub fn check(&self, n_features: usize) -> Result<()> {
+        if self.mean.len() != n_features || self.std.len() != n_features {
             bail!(
-                "normalisation has {} means and {} stds, expected {N_FEATURES} features",
+                "normalisation has {} means and {} stds, expected {n_features} features",
                 self.mean.len(),
                 self.std.len()
             );

@@ -6,10 +6,10 @@
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
-use super::PoseHistory;
+use super::scene::{LogScene, NoScene, SceneSource};
 use super::{
-    Command, DT_WP, DT_WP_US, Frame, N_FUT, N_HIST, Observation, PlannerInput, command_towards,
-    observe,
+    Command, DT_WP, DT_WP_US, N_FUT, N_HIST, ObsSpec, Observation, PlannerInput, PoseHistory,
+    command_towards, observe,
 };
 use crate::data::types::{AgentClass, DrivingLog, US_PER_S};
 
@@ -45,15 +45,11 @@ impl Window {
         &self.obs.input
     }
     /// The same window mirrored about the longitudinal axis: y → −y, yaw rate → −yaw rate,
-    /// LEFT ↔ RIGHT.
+    /// LEFT ↔ RIGHT, the scene groups mirrored ([`Observation::mirrored`]).
     pub fn mirror(&self) -> Window {
         let flip = |p: [f64; 2]| [p[0], -p[1]];
         let mut w = self.clone();
-        let i = &mut w.obs.input;
-        i.past = self.obs.input.past.map(flip);
-        i.yaw_rate = -self.obs.input.yaw_rate;
-        i.heading = -self.obs.input.heading;
-        i.command = self.obs.input.command.mirrored();
+        w.obs = self.obs.mirrored();
         w.future = self.future.map(flip);
         w.mirrored = true;
         w
@@ -67,7 +63,8 @@ impl Window {
 /// How current times are chosen.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct WindowOptions {
-    pub frame: Frame,
+    /// Frame and input groups of the observation.
+    pub spec: ObsSpec,
     /// Spacing of current times, seconds. `None`: the keyframes (2 Hz samples).
     pub stride_s: Option<f64>,
     /// Add moving annotated vehicles as extra trajectories.
@@ -77,7 +74,7 @@ pub struct WindowOptions {
 impl Default for WindowOptions {
     fn default() -> Self {
         WindowOptions {
-            frame: Frame::Ego,
+            spec: ObsSpec::default(),
             stride_s: None,
             agent_vehicles: false,
         }
@@ -95,16 +92,27 @@ pub fn log_command(log: &DrivingLog, t0_us: i64) -> Option<Command> {
     Some(command_towards(&origin, &fut))
 }
 
-/// The log's own observation at `t0` (open loop): its history, its state and its command.
-/// `None` when the log does not cover t0 − 2 s … t0 + 3 s.
-pub fn log_observation(log: &DrivingLog, t0_us: i64, frame: Frame) -> Option<Observation> {
+/// The log's own observation at `t0` (open loop): its history, its state, its command and
+/// `scene` (the log's [`LogScene`]). `None` when the log does not cover t0 − 2 s … t0 + 3 s.
+pub fn log_observation(
+    log: &DrivingLog,
+    t0_us: i64,
+    spec: ObsSpec,
+    scene: &dyn SceneSource,
+) -> Option<Observation> {
     let origin = log.pose_known_at(t0_us, t0_us)?;
-    observe(frame, t0_us, origin, log, log_command(log, t0_us)?)
+    observe(spec, t0_us, origin, log, log_command(log, t0_us)?, scene)
 }
 
 /// The ego window at `t0`, or `None` when the log does not cover t0 − 2 s … t0 + 3 s.
-pub fn ego_window(log: &DrivingLog, t0_us: i64, frame: Frame) -> Option<Window> {
-    let obs = log_observation(log, t0_us, frame)?;
+pub fn ego_window(
+    log: &DrivingLog,
+    t0_us: i64,
+    spec: ObsSpec,
+    scene: &dyn SceneSource,
+) -> Option<Window> {
+    let frame = spec.frame;
+    let obs = log_observation(log, t0_us, spec, scene)?;
     let mut future = [[0.0; 2]; N_FUT];
     for (k, p) in future.iter_mut().enumerate() {
         *p = frame.to_frame(
@@ -139,8 +147,10 @@ pub fn current_times(log: &DrivingLog, stride_s: Option<f64>) -> Vec<i64> {
     }
 }
 
-/// Windows of one agent track at its annotation times (2 Hz), when it moves.
-fn agent_windows(log: &DrivingLog, frame: Frame, out: &mut Vec<Window>) {
+/// Windows of one agent track at its annotation times (2 Hz), when it moves (ego inputs
+/// only: [`build_windows`] refuses scene-aware inputs with agent windows).
+fn agent_windows(log: &DrivingLog, spec: ObsSpec, out: &mut Vec<Window>) {
+    let frame = spec.frame;
     for agent in log.agents.iter().filter(|a| a.class == AgentClass::Vehicle) {
         let n = agent.poses.len();
         if n < N_HIST + N_FUT + 1 {
@@ -163,7 +173,7 @@ fn agent_windows(log: &DrivingLog, frame: Frame, out: &mut Vec<Window>) {
             }
             let cur = at(0);
             let command = command_towards(&cur.pose, &at(N_FUT as isize).pose);
-            let Some(obs) = observe(frame, cur.t_us, cur.pose, agent, command) else {
+            let Some(obs) = observe(spec, cur.t_us, cur.pose, agent, command, &NoScene) else {
                 continue;
             };
             let mut future = [[0.0; 2]; N_FUT];
@@ -183,13 +193,27 @@ fn agent_windows(log: &DrivingLog, frame: Frame, out: &mut Vec<Window>) {
 
 /// Every window of the given logs. Scenes too short for even one window are skipped with a
 /// warning on stderr that counts them. Errors when no window at all can be built.
+///
+/// The scene-aware groups come from each log's [`LogScene`]; a log that cannot provide a
+/// chosen group is an error naming it. Agent windows take `ego` inputs only (an annotated
+/// vehicle has no route or view of its own here).
 pub fn build_windows(logs: &[DrivingLog], opts: &WindowOptions) -> Result<Vec<Window>> {
+    if opts.agent_vehicles && !opts.spec.inputs.is_ego_only() {
+        bail!(
+            "--agents vehicles takes inputs = [\"ego\"] only, not {}: annotated vehicles have no route or scene view of their own",
+            opts.spec.inputs
+        );
+    }
     let mut out = Vec::new();
     let mut skipped = Vec::new();
     for log in logs {
         let before = out.len();
+        let scene = LogScene::new(log);
+        if let Some(t) = log.ego.first().map(|e| e.t_us) {
+            scene.check(opts.spec.inputs, t)?;
+        }
         for t0 in current_times(log, opts.stride_s) {
-            if let Some(w) = ego_window(log, t0, opts.frame) {
+            if let Some(w) = ego_window(log, t0, opts.spec, &scene) {
                 out.push(w);
             }
         }
@@ -198,7 +222,7 @@ pub fn build_windows(logs: &[DrivingLog], opts: &WindowOptions) -> Result<Vec<Wi
             continue;
         }
         if opts.agent_vehicles {
-            agent_windows(log, opts.frame, &mut out);
+            agent_windows(log, opts.spec, &mut out);
         }
     }
     if !skipped.is_empty() {
@@ -240,6 +264,7 @@ mod tests {
             agents: Vec::new(),
             map: None,
             lanes: None,
+            source: crate::data::types::LogSource::Nuscenes,
         }
     }
 
@@ -268,7 +293,9 @@ mod tests {
             obs: Observation {
                 t_us: 0,
                 origin: Pose2::default(),
-                frame: Frame::Ego,
+                frame: super::super::Frame::Ego,
+                inputs: Default::default(),
+                scene: Default::default(),
                 input: PlannerInput {
                     past: [[-4.0, 1.0]; N_HIST],
                     speed: 2.0,

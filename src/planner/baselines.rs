@@ -6,7 +6,7 @@ use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
 use super::{Plan, Planner};
-use crate::observation::{DT_WP, Frame, N_FEATURES, N_OUT, Normalizer, Observation, Window};
+use crate::observation::{DT_WP, Frame, InputSet, N_OUT, Normalizer, Observation, Window};
 
 /// Constant velocity: the current speed, straight ahead along the current heading.
 #[derive(Clone, Copy, Debug)]
@@ -36,8 +36,9 @@ impl Planner for ConstantVelocity {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct LinearRegression {
     pub frame: Frame,
+    pub inputs: InputSet,
     pub normalizer: Normalizer,
-    /// Row-major `(N_FEATURES + 1) × N_OUT`, last row the bias.
+    /// Row-major `(features + 1) × N_OUT`, last row the bias.
     pub weights: Vec<f64>,
 }
 
@@ -47,23 +48,25 @@ pub struct LinearRegression {
 pub const RIDGE: f64 = 1e-6;
 
 impl LinearRegression {
+    /// Fit on `windows` (their observations' frame and input groups) normalised by
+    /// `normalizer`.
     pub fn fit(windows: &[Window], normalizer: &Normalizer) -> Result<Self> {
         let n = windows.len();
-        let d = N_FEATURES + 1;
         if n == 0 {
             bail!("linear regression needs at least one window");
         }
-        let frame = windows[0].obs.frame;
-        let x = DMatrix::from_fn(n, d, |i, j| {
-            if j == N_FEATURES {
-                1.0
-            } else {
-                normalizer.apply(&windows[i].input().features())[j] as f64
-            }
-        });
+        let (frame, inputs) = (windows[0].obs.frame, windows[0].obs.inputs);
+        let nf = inputs.n_features();
+        normalizer.check(nf)?;
+        let d = nf + 1;
+        let rows: Vec<Vec<f32>> = windows
+            .iter()
+            .map(|w| normalizer.apply(&w.obs.features(inputs)))
+            .collect();
+        let x = DMatrix::from_fn(n, d, |i, j| if j == nf { 1.0 } else { rows[i][j] as f64 });
         let y = DMatrix::from_fn(n, N_OUT, |i, j| windows[i].future[j / 2][j % 2]);
         let mut xtx = x.transpose() * &x;
-        for j in 0..N_FEATURES {
+        for j in 0..nf {
             xtx[(j, j)] += RIDGE * n as f64;
         }
         let xty = x.transpose() * y;
@@ -77,6 +80,7 @@ impl LinearRegression {
             .collect();
         Ok(LinearRegression {
             frame,
+            inputs,
             normalizer: normalizer.clone(),
             weights,
         })
@@ -90,11 +94,14 @@ impl Planner for LinearRegression {
     fn frame(&self) -> Frame {
         self.frame
     }
+    fn inputs(&self) -> InputSet {
+        self.inputs
+    }
     fn plan(&self, obs: &Observation) -> Plan {
-        let x = self.normalizer.apply(&obs.input.features());
+        let x = self.normalizer.apply(&obs.features(self.inputs));
         let mut out = [0.0; N_OUT];
         for (j, o) in out.iter_mut().enumerate() {
-            let mut acc = self.weights[N_FEATURES * N_OUT + j];
+            let mut acc = self.weights[x.len() * N_OUT + j];
             for (i, xi) in x.iter().enumerate() {
                 acc += *xi as f64 * self.weights[i * N_OUT + j];
             }
@@ -124,7 +131,9 @@ mod tests {
             t_us: 0,
             origin: Pose2::default(),
             frame: Frame::Ego,
+            inputs: InputSet::ego(),
             input,
+            scene: Default::default(),
         };
         let p = ConstantVelocity { frame: Frame::Ego }.plan(&obs);
         assert_eq!(p[0], [2.0, 0.0]);
@@ -152,14 +161,19 @@ mod tests {
                         t_us: i,
                         origin: Pose2::default(),
                         frame: Frame::Ego,
+                        inputs: InputSet::ego(),
                         input,
+                        scene: Default::default(),
                     },
                     future: std::array::from_fn(|k| [v * 0.5 * (k + 1) as f64, 0.0]),
                     mirrored: false,
                 }
             })
             .collect();
-        let feats: Vec<_> = windows.iter().map(|w| w.input().features()).collect();
+        let feats: Vec<_> = windows
+            .iter()
+            .map(|w| w.obs.features(InputSet::ego()))
+            .collect();
         let norm = Normalizer::fit(&feats);
         let lr = LinearRegression::fit(&windows, &norm).unwrap();
         let p = lr.plan(&windows[17].obs);

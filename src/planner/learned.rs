@@ -6,7 +6,7 @@ use anyhow::{Result, bail};
 
 use super::encoding::Encoding;
 use super::{Plan, Planner};
-use crate::observation::{Frame, N_FEATURES, N_FUT, N_OUT, Normalizer, Observation};
+use crate::observation::{Frame, InputSet, N_FUT, N_OUT, Normalizer, ObsSpec, Observation};
 
 /// The trained MLP with its normalisation and encoding.
 #[derive(Clone, Debug)]
@@ -14,6 +14,7 @@ pub struct LearnedPlanner {
     pub label: String,
     pub encoding: Encoding,
     pub frame: Frame,
+    pub inputs: InputSet,
     pub normalizer: Normalizer,
     pub mlp: InferenceMlp,
 }
@@ -22,22 +23,25 @@ impl LearnedPlanner {
     pub fn new(
         label: String,
         encoding: Encoding,
-        frame: Frame,
+        spec: ObsSpec,
         normalizer: Normalizer,
         mlp: InferenceMlp,
     ) -> Result<Self> {
-        normalizer.check()?;
-        if mlp.n_in() != N_FEATURES || mlp.n_out() != N_OUT {
+        let n_in = spec.inputs.n_features();
+        normalizer.check(n_in)?;
+        if mlp.n_in() != n_in || mlp.n_out() != N_OUT {
             bail!(
-                "model maps {} inputs to {} outputs, but this build's inputs have {N_FEATURES} features and {N_OUT} outputs",
+                "model maps {} inputs to {} outputs, but inputs {} have {n_in} features and plans {N_OUT} outputs",
                 mlp.n_in(),
-                mlp.n_out()
+                mlp.n_out(),
+                spec.inputs
             );
         }
         Ok(LearnedPlanner {
             label,
             encoding,
-            frame,
+            frame: spec.frame,
+            inputs: spec.inputs,
             normalizer,
             mlp,
         })
@@ -57,8 +61,11 @@ impl Planner for LearnedPlanner {
     fn frame(&self) -> Frame {
         self.frame
     }
+    fn inputs(&self) -> InputSet {
+        self.inputs
+    }
     fn plan(&self, obs: &Observation) -> Plan {
-        let x = self.normalizer.apply(&obs.input.features());
+        let x = self.normalizer.apply(&obs.features(self.inputs));
         let o = self.mlp.forward(&x);
         let out: Vec<[f64; 2]> = o.chunks(2).map(|c| [c[0] as f64, c[1] as f64]).collect();
         to_plan(&self.encoding.recover(&out))

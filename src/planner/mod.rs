@@ -9,7 +9,7 @@ pub mod encoding;
 pub mod expert;
 pub mod learned;
 
-use crate::observation::{Frame, N_FUT, Observation};
+use crate::observation::{Frame, InputSet, N_FUT, ObsSpec, Observation};
 
 pub use baselines::{ConstantVelocity, LinearRegression, RIDGE};
 pub use expert::LogExpert;
@@ -23,6 +23,17 @@ pub trait Planner: Sync {
     fn name(&self) -> String;
     /// The frame this planner's inputs and outputs use.
     fn frame(&self) -> Frame;
+    /// The input groups it observes (the rollout builds exactly these).
+    fn inputs(&self) -> InputSet {
+        InputSet::ego()
+    }
+    /// Frame and inputs together.
+    fn spec(&self) -> ObsSpec {
+        ObsSpec {
+            frame: self.frame(),
+            inputs: self.inputs(),
+        }
+    }
     /// Six positions in the observation's frame.
     fn plan(&self, obs: &Observation) -> Plan;
     /// The plan in the world frame (the default maps [`Planner::plan`] through the

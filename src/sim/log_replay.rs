@@ -17,7 +17,9 @@ use anyhow::{Result, bail};
 
 use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, Pose2, wrap_angle};
 use crate::observation::kinematics::LOOKBACK_US;
-use crate::observation::{Command, PoseHistory, log_command, log_command_clamped};
+use crate::observation::{
+    Command, LogScene, PoseHistory, SceneSource, log_command, log_command_clamped,
+};
 use crate::planner::Planner;
 use crate::sim::control::{Controller, ControllerParams};
 use crate::sim::dynamics::{
@@ -207,6 +209,7 @@ impl StepClock {
 /// The closed loop on a log (see the module docs).
 pub struct LogReplay<'a> {
     log: &'a DrivingLog,
+    scene: &'a LogScene<'a>,
     clock: StepClock,
     limits: Limits,
     dynamics: Box<dyn Dynamics>,
@@ -216,8 +219,10 @@ pub struct LogReplay<'a> {
 
 impl<'a> LogReplay<'a> {
     /// Start at `t0` with the perturbation of `cfg` (lateral offset to the left of the log
-    /// heading, heading offset, speed scale).
-    pub fn new(log: &'a DrivingLog, t0: i64, cfg: &LoopConfig) -> Result<Self> {
+    /// heading, heading offset, speed scale), on the log of `scene` (which also gives the
+    /// planner its route, agents and road).
+    pub fn new(scene: &'a LogScene<'a>, t0: i64, cfg: &LoopConfig) -> Result<Self> {
+        let log = scene.log;
         let n_steps = cfg.n_steps();
         check_start(log, t0, n_steps, cfg.horizon_s)?;
         let mut dynamics = make_dynamics(cfg.dynamics, cfg.limits);
@@ -265,6 +270,7 @@ impl<'a> LogReplay<'a> {
         };
         Ok(LogReplay {
             log,
+            scene,
             clock: StepClock {
                 t0,
                 n_steps,
@@ -299,6 +305,9 @@ impl World for LogReplay<'_> {
     }
     fn command(&self) -> Command {
         log_command_clamped(self.log, self.now())
+    }
+    fn scene(&self) -> &dyn SceneSource {
+        self.scene
     }
     fn step(&mut self, cmd: Actuation, probe: &mut dyn Probe) -> Result<()> {
         let t_next = self.now() + SIM_DT_US;
@@ -362,25 +371,29 @@ impl PoseHistory for ClampedLog<'_> {
 /// The open-loop counterpart (see the module docs).
 pub struct OpenLoopReplay<'a> {
     log: ClampedLog<'a>,
+    scene: &'a LogScene<'a>,
     clock: StepClock,
     limits: Limits,
     dynamics: Box<dyn Dynamics>,
 }
 
 impl<'a> OpenLoopReplay<'a> {
-    /// The counterpart over `n_steps` from `t0` with `dynamics` and `limits`.
+    /// The counterpart over `n_steps` from `t0` with `dynamics` and `limits`, on the log of
+    /// `scene`.
     pub fn new(
-        log: &'a DrivingLog,
+        scene: &'a LogScene<'a>,
         t0: i64,
         n_steps: usize,
         dynamics: DynamicsKind,
         limits: Limits,
     ) -> Result<Self> {
+        let log = scene.log;
         let mut dynamics = make_dynamics(dynamics, limits);
         let start = log_vehicle_state(log, t0, &limits)?;
         dynamics.reset(start);
         Ok(OpenLoopReplay {
             log: ClampedLog(log),
+            scene,
             clock: StepClock {
                 t0,
                 n_steps,
@@ -415,6 +428,9 @@ impl World for OpenLoopReplay<'_> {
         log_command(self.log.0, self.now())
             .unwrap_or_else(|| log_command_clamped(self.log.0, self.now()))
     }
+    fn scene(&self) -> &dyn SceneSource {
+        self.scene
+    }
     fn begin_replan(&mut self) -> Result<()> {
         // The log's state now, its pose as known now (no later sample).
         let t = self.now();
@@ -447,30 +463,31 @@ impl World for OpenLoopReplay<'_> {
     }
 }
 
-/// Run one log episode from `t0`: the closed loop and, if `cfg.open_loop`, its open-loop
-/// counterpart, merged.
+/// Run one episode of the log of `scene` from `t0`: the closed loop and, if
+/// `cfg.open_loop`, its open-loop counterpart, merged.
 pub fn drive_log(
-    log: &DrivingLog,
+    scene: &LogScene<'_>,
     t0: i64,
     planner: &dyn Planner,
     cfg: &LoopConfig,
 ) -> Result<EpisodeTrace> {
-    drive_log_probed(log, t0, planner, cfg, &mut NoProbe)
+    drive_log_probed(scene, t0, planner, cfg, &mut NoProbe)
 }
 
 /// [`drive_log`] with a timing probe on the closed loop.
 pub fn drive_log_probed(
-    log: &DrivingLog,
+    scene: &LogScene<'_>,
     t0: i64,
     planner: &dyn Planner,
     cfg: &LoopConfig,
     probe: &mut dyn Probe,
 ) -> Result<EpisodeTrace> {
+    let log = scene.log;
     let controller = Controller::new(cfg.controller);
     let n_steps = cfg.n_steps();
     let open = if cfg.open_loop {
         check_start(log, t0, n_steps, cfg.horizon_s)?;
-        let mut world = OpenLoopReplay::new(log, t0, n_steps, cfg.dynamics, cfg.limits)?;
+        let mut world = OpenLoopReplay::new(scene, t0, n_steps, cfg.dynamics, cfg.limits)?;
         Some(rollout(
             &mut world,
             planner,
@@ -481,7 +498,7 @@ pub fn drive_log_probed(
     } else {
         None
     };
-    let mut world = LogReplay::new(log, t0, cfg)?;
+    let mut world = LogReplay::new(scene, t0, cfg)?;
     let opts = RolloutOptions {
         noise: cfg.noise,
         ..RolloutOptions::default()

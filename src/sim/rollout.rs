@@ -203,7 +203,11 @@ pub fn rollout(
     opts: &RolloutOptions,
     probe: &mut dyn Probe,
 ) -> Result<Trace> {
-    let frame = planner.frame();
+    let spec = planner.spec();
+    world
+        .scene()
+        .check(spec.inputs, world.now())
+        .map_err(|e| anyhow!("{}: planner {}: {e}", world.name(), planner.name()))?;
     let mut noise = ActuationNoise::new(opts.noise, world.name(), world.t0())?;
     let mut clock = ReplanClock::new(world.now(), opts.replan_us);
     let mut steps = vec![world.record()];
@@ -215,13 +219,21 @@ pub fn rollout(
             world.begin_replan()?;
             let origin = world.ego().pose;
             let obs = timed(probe, Stage::Observe, || {
-                observe(frame, t, origin, world.history(), world.command())
+                observe(
+                    spec,
+                    t,
+                    origin,
+                    world.history(),
+                    world.command(),
+                    world.scene(),
+                )
             })
             .ok_or_else(|| {
                 anyhow!(
-                    "{}: the ego history does not cover the observation at t = {} µs",
+                    "{}: the observation at t = {} µs cannot be built: the ego history does not cover it, or the scene cannot provide inputs {}",
                     world.name(),
-                    t
+                    t,
+                    spec.inputs
                 )
             })?;
             let points = timed(probe, Stage::Plan, || planner.plan_world(&obs));
@@ -241,6 +253,7 @@ pub fn rollout(
                     .chain(points.iter().copied())
                     .collect(),
                 open_loop: Vec::new(),
+                obs: Some(obs),
             });
             active = Some(ActivePlan {
                 t_us: t,

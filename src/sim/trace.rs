@@ -5,7 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::data::types::Pose2;
-use crate::observation::{Command, DT_WP_US, N_HIST};
+use crate::observation::{Command, DT_WP_US, N_HIST, Observation};
 use crate::sim::dynamics::{Actuation, VehicleState};
 
 /// Simulation step, microseconds (10 Hz).
@@ -50,6 +50,10 @@ pub struct ReplanRecord {
     /// Open-loop plan from the log's history, starting at the log pose (empty without an
     /// open-loop counterpart).
     pub open_loop: Vec<[f64; 2]>,
+    /// The closed-loop planner's observation (what it saw: the recordings draw its scene
+    /// groups, on-policy training labels it). Not serialised.
+    #[serde(skip)]
+    pub obs: Option<Observation>,
 }
 
 /// What one rollout wrote.

@@ -6,7 +6,7 @@
 
 use anyhow::Result;
 
-use crate::observation::{Command, PoseHistory};
+use crate::observation::{Command, NoScene, PoseHistory, SceneSource};
 use crate::sim::dynamics::{Actuation, VehicleState};
 use crate::sim::rollout::Probe;
 use crate::sim::trace::StepRecord;
@@ -27,6 +27,11 @@ pub trait World {
     fn history(&self) -> &dyn PoseHistory;
     /// The driving command now (from the reference's future).
     fn command(&self) -> Command;
+    /// What the scene-aware observation groups read (route, agents, road); the default has
+    /// none, so only `ego` planners can drive the world.
+    fn scene(&self) -> &dyn SceneSource {
+        &NoScene
+    }
     /// Called at each replan, before the observation is built (the open-loop world resets
     /// the ego to the log here).
     fn begin_replan(&mut self) -> Result<()> {

@@ -6,14 +6,18 @@ use anyhow::{Context, Result, bail};
 use pyo3::prelude::*;
 
 use super::bridge::{Bridge, SimFrame, ego_at, frame_at_or_before, ticks};
-use super::demos::{agent_tracks, expert_frames, expert_log};
+use super::demos::{agent_tracks, expert_frames, expert_log, highway_lane_map};
 use super::{
     HIGHWAY_WHEELBASE, HighwayConfig, KEYFRAME_US, action_to_normalized, episode_name,
     highway_controller, normalized_to_action,
 };
 use crate::data::types::{AgentTrack, DrivingLog, Pose2, derive_ego_states, wrap_angle};
+use crate::map::Route;
 use crate::observation::kinematics::{LOOKBACK_US, estimate};
-use crate::observation::{Command, DT_WP_US, N_FUT, N_HIST, PoseHistory, command_towards};
+use crate::observation::scene::{AGENT_VELOCITY_SPAN_US, AgentState};
+use crate::observation::{
+    Command, DT_WP_US, LogScene, N_FUT, N_HIST, PoseHistory, Road, SceneSource, command_towards,
+};
 use crate::planner::Planner;
 use crate::sim::control::{Controller, ControllerParams};
 use crate::sim::dynamics::{Actuation, DynamicsKind, Limits, VehicleState};
@@ -90,6 +94,8 @@ pub struct HighwayEnv<'b, 'py> {
     last_steer: f64,
     /// The 10 Hz tick at or after the first crash: the episode ends there.
     crash_end: Option<i64>,
+    /// The expert log's scene: the route (the expert's lane 3 s ahead) and the road.
+    scene: LogScene<'b>,
 }
 
 impl<'b, 'py> HighwayEnv<'b, 'py> {
@@ -125,6 +131,7 @@ impl<'b, 'py> HighwayEnv<'b, 'py> {
             history,
             last_steer: 0.0,
             crash_end: None,
+            scene: LogScene::new(expert),
         })
     }
 
@@ -169,6 +176,9 @@ impl World for HighwayEnv<'_, '_> {
             .pose_clamped(self.now() + N_FUT as i64 * DT_WP_US);
         command_towards(&self.current().pose, &fut)
     }
+    fn scene(&self) -> &dyn SceneSource {
+        self
+    }
     fn step(&mut self, cmd: Actuation, _probe: &mut dyn Probe) -> Result<()> {
         let (an, sn) = action_to_normalized(cmd);
         let act = normalized_to_action(an, sn);
@@ -203,6 +213,47 @@ impl World for HighwayEnv<'_, '_> {
     }
 }
 
+/// What the planner sees of highway-env: the route and road of the expert log's scene, and
+/// the other vehicles of the closed-loop run's frames (they react to the ego), each at the
+/// last frame at or before t with its velocity over the last 0.5 s of frames (0 when it was
+/// not seen that long ago).
+impl SceneSource for HighwayEnv<'_, '_> {
+    fn route_at(&self, t: i64) -> Option<&Route> {
+        self.scene.route_at(t)
+    }
+    fn agents_near(&self, t: i64, at: [f64; 2], radius: f64, out: &mut Vec<AgentState>) -> bool {
+        let k = frame_at_or_before(&self.frames, t);
+        let f = &self.frames[k];
+        let t_back = f.t_us - AGENT_VELOCITY_SPAN_US;
+        let back = (self.frames[0].t_us <= t_back)
+            .then(|| &self.frames[frame_at_or_before(&self.frames, t_back)]);
+        for n in &f.neighbours {
+            if (n.pose.x - at[0]).hypot(n.pose.y - at[1]) > radius {
+                continue;
+            }
+            let vel = back
+                .and_then(|b| b.neighbours.iter().find(|m| m.id == n.id).map(|m| (b, m)))
+                .map_or([0.0, 0.0], |(b, m)| {
+                    let dt = (f.t_us - b.t_us) as f64 * 1e-6;
+                    [(n.pose.x - m.pose.x) / dt, (n.pose.y - m.pose.y) / dt]
+                });
+            out.push(AgentState {
+                pose: n.pose,
+                vel,
+                length: n.length,
+                width: n.width,
+            });
+        }
+        true
+    }
+    fn road(&self) -> Option<Road<'_>> {
+        self.scene.road()
+    }
+    fn describe(&self) -> String {
+        format!("highway-env episode {}", self.expert.name)
+    }
+}
+
 /// What the closed-loop run left: frames, actuations per frame, replans, and the lanes.
 struct ClosedLoop {
     expert: DrivingLog,
@@ -225,7 +276,9 @@ fn simulate(
         let bridge = Bridge::make(py, py_env, cfg, seed)?;
         let ef =
             expert_frames(&bridge, cfg, seed).with_context(|| format!("{name}: expert run"))?;
-        let expert = expert_log(cfg, seed, &ef);
+        let lanes = bridge.lanes()?;
+        let lane_map = std::sync::Arc::new(highway_lane_map(&lanes)?);
+        let expert = expert_log(cfg, seed, &ef, &lane_map);
         let mut world = HighwayEnv::new(&bridge, cfg, seed, &expert)?;
         let opts = RolloutOptions {
             replan_us: 1_000_000 / cfg.policy_frequency as i64,
@@ -236,7 +289,6 @@ fn simulate(
         let HighwayEnv {
             frames, applied, ..
         } = world;
-        let lanes = bridge.lanes()?;
         bridge.close();
         Ok(ClosedLoop {
             expert,
@@ -327,8 +379,9 @@ pub fn run_episode(
     // highway-env cannot be reset to the expert's state: the counterpart runs in the Rust
     // kinematic simulator on the expert log, with the same constant-velocity past.
     let ol_log = with_synthetic_past(&cl.expert, &cl.frames[0]);
+    let ol_scene = LogScene::new(&ol_log);
     let mut ol_world = OpenLoopReplay::new(
-        &ol_log,
+        &ol_scene,
         0,
         n_steps,
         DynamicsKind::Kinematic,

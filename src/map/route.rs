@@ -1,0 +1,182 @@
+//! A route: a polyline the ego is meant to follow, with arc length, and the Frenet frame
+//! along it. Observations read points ahead of the ego's projection; the drift metrics split
+//! the distance to the log into cross-track and along-track parts; the recovery expert
+//! rejoins it.
+//!
+//! Projections beyond either end extend the end segments as straight lines, so a point
+//! behind the start has a negative arc length and one past the end more than the length.
+
+use crate::util::geometry::wrap_angle;
+
+/// Consecutive points closer than this are merged, metres.
+const MERGE_EPS: f64 = 1e-6;
+
+/// A route polyline with cumulative arc length (at least two distinct points).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Route {
+    pts: Vec<[f64; 2]>,
+    s: Vec<f64>,
+}
+
+/// A point's position in the route's Frenet frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Frenet {
+    /// Arc length of the projection (extended past the ends), metres.
+    pub s: f64,
+    /// Signed cross-track offset, left of the travel direction positive, metres.
+    pub lateral: f64,
+    /// Index of the segment projected on.
+    pub segment: usize,
+}
+
+impl Route {
+    /// The route through `points` (duplicates merged); `None` with fewer than two distinct
+    /// points or a non-finite one.
+    pub fn new(points: &[[f64; 2]]) -> Option<Route> {
+        let mut pts: Vec<[f64; 2]> = Vec::with_capacity(points.len());
+        let mut s = Vec::with_capacity(points.len());
+        for &p in points {
+            if !(p[0].is_finite() && p[1].is_finite()) {
+                return None;
+            }
+            match pts.last() {
+                None => {
+                    pts.push(p);
+                    s.push(0.0);
+                }
+                Some(q) => {
+                    let l = (p[0] - q[0]).hypot(p[1] - q[1]);
+                    if l > MERGE_EPS {
+                        let total = s[s.len() - 1] + l;
+                        pts.push(p);
+                        s.push(total);
+                    }
+                }
+            }
+        }
+        (pts.len() >= 2).then_some(Route { pts, s })
+    }
+
+    pub fn points(&self) -> &[[f64; 2]] {
+        &self.pts
+    }
+
+    pub fn length(&self) -> f64 {
+        self.s[self.s.len() - 1]
+    }
+
+    /// The projection of `p` (see the module docs for the ends).
+    pub fn frenet(&self, p: [f64; 2]) -> Frenet {
+        let nseg = self.pts.len() - 1;
+        let mut best = (
+            f64::INFINITY,
+            Frenet {
+                s: 0.0,
+                lateral: 0.0,
+                segment: 0,
+            },
+        );
+        for i in 0..nseg {
+            let (a, b) = (self.pts[i], self.pts[i + 1]);
+            let l = self.s[i + 1] - self.s[i];
+            let (ux, uy) = ((b[0] - a[0]) / l, (b[1] - a[1]) / l);
+            let (px, py) = (p[0] - a[0], p[1] - a[1]);
+            let mut t = px * ux + py * uy;
+            if i > 0 {
+                t = t.max(0.0);
+            }
+            if i + 1 < nseg {
+                t = t.min(l);
+            }
+            let (qx, qy) = (a[0] + ux * t, a[1] + uy * t);
+            let d2 = (p[0] - qx).powi(2) + (p[1] - qy).powi(2);
+            if d2 < best.0 {
+                let lateral = ux * py - uy * px; // cross: left positive
+                best = (
+                    d2,
+                    Frenet {
+                        s: self.s[i] + t,
+                        lateral,
+                        segment: i,
+                    },
+                );
+            }
+        }
+        best.1
+    }
+
+    /// Segment index holding arc length `s` (the end segments for `s` outside).
+    fn segment_at(&self, s: f64) -> usize {
+        self.s
+            .partition_point(|&si| si <= s)
+            .saturating_sub(1)
+            .min(self.pts.len() - 2)
+    }
+
+    /// The point at arc length `s` (extrapolated linearly outside [0, length]).
+    pub fn point_at(&self, s: f64) -> [f64; 2] {
+        let i = self.segment_at(s);
+        let (a, b) = (self.pts[i], self.pts[i + 1]);
+        let t = (s - self.s[i]) / (self.s[i + 1] - self.s[i]);
+        [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t]
+    }
+
+    /// Heading (rad) of the segment holding arc length `s`.
+    pub fn heading_at(&self, s: f64) -> f64 {
+        let i = self.segment_at(s);
+        let (a, b) = (self.pts[i], self.pts[i + 1]);
+        wrap_angle((b[1] - a[1]).atan2(b[0] - a[0]))
+    }
+
+    /// The world point at Frenet coordinates `(s, lateral)`.
+    pub fn to_world(&self, s: f64, lateral: f64) -> [f64; 2] {
+        let p = self.point_at(s);
+        let (sn, cs) = self.heading_at(s).sin_cos();
+        [p[0] - sn * lateral, p[1] + cs * lateral]
+    }
+
+    /// `n` points every `spacing` metres ahead of arc length `s0` (`s0 + spacing`, …).
+    pub fn points_ahead(&self, s0: f64, n: usize, spacing: f64) -> Vec<[f64; 2]> {
+        (1..=n)
+            .map(|k| self.point_at(s0 + spacing * k as f64))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frenet_of_a_straight_route_and_its_extensions() {
+        let r = Route::new(&[[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [20.0, 0.0]]).unwrap();
+        assert_eq!(r.points().len(), 3);
+        assert!((r.length() - 20.0).abs() < 1e-12);
+        let f = r.frenet([5.0, 1.5]);
+        assert!((f.s - 5.0).abs() < 1e-12 && (f.lateral - 1.5).abs() < 1e-12);
+        let f = r.frenet([-3.0, -2.0]);
+        assert!(
+            (f.s + 3.0).abs() < 1e-12 && (f.lateral + 2.0).abs() < 1e-12,
+            "{f:?}"
+        );
+        let f = r.frenet([25.0, 0.5]);
+        assert!((f.s - 25.0).abs() < 1e-12, "{f:?}");
+        assert_eq!(r.point_at(-1.0), [-1.0, 0.0]);
+        let ahead = r.points_ahead(5.0, 3, 4.0);
+        assert_eq!(ahead, vec![[9.0, 0.0], [13.0, 0.0], [17.0, 0.0]]);
+        let w = r.to_world(12.0, 1.0);
+        assert!((w[0] - 12.0).abs() < 1e-12 && (w[1] - 1.0).abs() < 1e-12);
+        assert!(Route::new(&[[1.0, 1.0], [1.0, 1.0]]).is_none());
+    }
+
+    #[test]
+    fn frenet_on_a_corner() {
+        let r = Route::new(&[[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]).unwrap();
+        let f = r.frenet([9.0, 4.0]); // 1 m left of the second leg, 4 m along it
+        assert!(
+            (f.s - 14.0).abs() < 1e-12 && (f.lateral - 1.0).abs() < 1e-12,
+            "{f:?}"
+        );
+        assert!((r.heading_at(14.0) - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+    }
+}

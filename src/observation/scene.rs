@@ -1,0 +1,704 @@
+//! The scene-aware observation groups, and the sources that provide them.
+//!
+//! A planner chooses its input groups ([`InputSet`]): `ego` (its own history and status),
+//! `route`, `agents` and `drivable`. All are expressed in the planner's frame and read
+//! nothing after the decision time t, except what a source defines as given:
+//!
+//! - `route`: [`ROUTE_POINTS`] points every [`ROUTE_SPACING_M`] along the route, ahead of the
+//!   ego's projection onto it (positions only, no timing). What the route *is* depends on the
+//!   source, and it is privileged, as nuPlan's route and Waymax's SDC paths are:
+//!   - nuScenes tables (no lane graph in the official tables): the log's own ego path over
+//!     the whole scene — a perfect centre line of where the expert drove;
+//!   - ScenarioNet: the lane centre lines the log's path runs along, chained in order;
+//!   - highway-env: the centre line of the lane the expert occupies 3 s later (its current
+//!     lane, or its target lane during a lane change).
+//! - `agents`: the [`MAX_AGENTS`] nearest agents within [`AGENT_RADIUS_M`] (the classes that
+//!   count for collisions), sorted by distance and padded: position, heading (cos, sin),
+//!   velocity from causal differences (over the last 0.5 s), length, width and a valid flag.
+//! - `drivable`: signed distances along [`N_RAYS`] evenly spaced rays (from the ego heading,
+//!   counter-clockwise) to the road's boundary, capped at [`RAY_MAX_M`]: positive while the
+//!   ego is on the road (distance to leaving it), negative off it (distance to re-entering).
+//!   nuScenes: the drivable-area polygons; ScenarioNet: road edges where present, else the
+//!   lane-width corridors; highway-env: its lane corridors.
+
+use anyhow::{Result, bail};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+use super::Frame;
+use super::history::PoseHistory;
+use crate::data::types::{DrivingLog, LogSource, Pose2};
+use crate::map::{DrivableArea, LaneMap, Route};
+
+/// Route points in the observation.
+pub const ROUTE_POINTS: usize = 10;
+/// Spacing of the route points, metres.
+pub const ROUTE_SPACING_M: f64 = 4.0;
+/// Agents in the observation.
+pub const MAX_AGENTS: usize = 8;
+/// Agents farther than this are not observed, metres.
+pub const AGENT_RADIUS_M: f64 = 50.0;
+/// Features per agent: x, y, cos, sin, vx, vy, length, width, valid.
+pub const AGENT_FEATURES: usize = 9;
+/// Rays of the `drivable` group.
+pub const N_RAYS: usize = 16;
+/// Ray length cap, metres.
+pub const RAY_MAX_M: f64 = 30.0;
+/// Span of an agent's causal velocity, µs.
+pub const AGENT_VELOCITY_SPAN_US: i64 = 500_000;
+/// How far ahead of t the highway-env route is chosen (the expert's lane then), µs.
+pub const TARGET_LANE_AHEAD_US: i64 = 3_000_000;
+
+/// An input group.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum InputGroup {
+    Ego,
+    Route,
+    Agents,
+    Drivable,
+}
+
+impl InputGroup {
+    pub const ALL: [InputGroup; 4] = [
+        InputGroup::Ego,
+        InputGroup::Route,
+        InputGroup::Agents,
+        InputGroup::Drivable,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            InputGroup::Ego => "ego",
+            InputGroup::Route => "route",
+            InputGroup::Agents => "agents",
+            InputGroup::Drivable => "drivable",
+        }
+    }
+    /// Features of the group.
+    pub fn n_features(self) -> usize {
+        match self {
+            InputGroup::Ego => super::N_FEATURES,
+            InputGroup::Route => 2 * ROUTE_POINTS,
+            InputGroup::Agents => AGENT_FEATURES * MAX_AGENTS,
+            InputGroup::Drivable => N_RAYS,
+        }
+    }
+    /// Names of the group's features, in order.
+    pub fn feature_names(self) -> Vec<String> {
+        match self {
+            InputGroup::Ego => {
+                let mut v: Vec<String> = (0..super::N_HIST)
+                    .flat_map(|k| [format!("past{k}_x"), format!("past{k}_y")])
+                    .collect();
+                for n in [
+                    "speed",
+                    "accel",
+                    "yaw_rate",
+                    "heading_cos",
+                    "heading_sin",
+                    "cmd_left",
+                    "cmd_forward",
+                    "cmd_right",
+                ] {
+                    v.push(n.into());
+                }
+                v
+            }
+            InputGroup::Route => (0..ROUTE_POINTS)
+                .flat_map(|k| [format!("route{k}_x"), format!("route{k}_y")])
+                .collect(),
+            InputGroup::Agents => (0..MAX_AGENTS)
+                .flat_map(|k| {
+                    [
+                        "x", "y", "cos", "sin", "vx", "vy", "length", "width", "valid",
+                    ]
+                    .map(|f| format!("agent{k}_{f}"))
+                })
+                .collect(),
+            InputGroup::Drivable => (0..N_RAYS).map(|k| format!("ray{k}")).collect(),
+        }
+    }
+}
+
+/// The input groups of a planner (a set; at least one group). Serialised as the sorted list
+/// of group names.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(try_from = "Vec<InputGroup>", into = "Vec<InputGroup>")]
+pub struct InputSet(u8);
+
+impl InputGroup {
+    fn bit(self) -> u8 {
+        1 << (self as u8)
+    }
+}
+
+impl TryFrom<Vec<InputGroup>> for InputSet {
+    type Error = String;
+    fn try_from(v: Vec<InputGroup>) -> std::result::Result<Self, String> {
+        if v.is_empty() {
+            return Err(
+                "inputs is empty: give at least one of ego, route, agents, drivable".into(),
+            );
+        }
+        Ok(InputSet(v.iter().fold(0, |m, g| m | g.bit())))
+    }
+}
+
+impl From<InputSet> for Vec<InputGroup> {
+    fn from(s: InputSet) -> Self {
+        s.groups()
+    }
+}
+
+impl Default for InputSet {
+    fn default() -> Self {
+        InputSet(InputGroup::Ego.bit())
+    }
+}
+
+impl std::fmt::Display for InputSet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.label())
+    }
+}
+
+impl InputSet {
+    /// Every group.
+    pub fn all() -> Self {
+        InputSet(InputGroup::ALL.iter().fold(0, |m, g| m | g.bit()))
+    }
+    /// The ego group only (the default).
+    pub fn ego() -> Self {
+        InputSet::default()
+    }
+    /// The groups, in feature order (ego, route, agents, drivable).
+    pub fn groups(&self) -> Vec<InputGroup> {
+        InputGroup::ALL
+            .into_iter()
+            .filter(|g| self.has(*g))
+            .collect()
+    }
+    pub fn has(&self, g: InputGroup) -> bool {
+        self.0 & g.bit() != 0
+    }
+    /// Whether only `ego` is chosen.
+    pub fn is_ego_only(&self) -> bool {
+        *self == InputSet::ego()
+    }
+    /// Features of all groups.
+    pub fn n_features(&self) -> usize {
+        self.groups().iter().map(|g| g.n_features()).sum()
+    }
+    /// The feature layout: every feature's name, in order.
+    pub fn feature_names(&self) -> Vec<String> {
+        self.groups()
+            .iter()
+            .flat_map(|g| g.feature_names())
+            .collect()
+    }
+    /// The range of `g`'s features in the vector (`None` when `g` is not chosen).
+    pub fn range_of(&self, g: InputGroup) -> Option<std::ops::Range<usize>> {
+        let mut at = 0;
+        for h in self.groups() {
+            if h == g {
+                return Some(at..at + h.n_features());
+            }
+            at += h.n_features();
+        }
+        None
+    }
+    /// `ego+route+…`.
+    pub fn label(&self) -> String {
+        self.groups()
+            .iter()
+            .map(|g| g.name())
+            .collect::<Vec<_>>()
+            .join("+")
+    }
+    /// Parse `ego,route` or `ego+route` or `all`.
+    pub fn parse(s: &str) -> std::result::Result<Self, String> {
+        if s.trim() == "all" {
+            return Ok(InputSet::all());
+        }
+        let groups = s
+            .split([',', '+'])
+            .map(|g| {
+                InputGroup::ALL
+                    .into_iter()
+                    .find(|x| x.name() == g.trim())
+                    .ok_or_else(|| {
+                        format!("unknown input group {g:?}: choose from ego, route, agents, drivable (or all)")
+                    })
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        InputSet::try_from(groups)
+    }
+}
+
+/// The scene-aware groups of one observation, in the planner's frame. A group not chosen
+/// (or not built) is `None`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SceneObs {
+    /// [`ROUTE_POINTS`] route points ahead of the ego's projection.
+    pub route: Option<[[f64; 2]; ROUTE_POINTS]>,
+    /// Per agent slot: x, y, cos, sin, vx, vy, length, width, valid (0 for padding).
+    pub agents: Option<[[f64; AGENT_FEATURES]; MAX_AGENTS]>,
+    /// Signed distances along the [`N_RAYS`] rays.
+    pub rays: Option<[f64; N_RAYS]>,
+}
+
+/// Direction (world frame) of ray `k` from an ego with heading `yaw`: counter-clockwise
+/// from the heading, `2πk / N_RAYS` apart.
+pub fn ray_direction(yaw: f64, k: usize) -> [f64; 2] {
+    let (s, c) = (yaw + std::f64::consts::TAU * k as f64 / N_RAYS as f64).sin_cos();
+    [c, s]
+}
+
+impl SceneObs {
+    /// Build the chosen scene-aware groups of `inputs` at `t` for an ego at `origin`, in
+    /// `frame`. `None` when `src` cannot provide a chosen group at `t`.
+    pub fn build(
+        inputs: InputSet,
+        frame: Frame,
+        t: i64,
+        origin: &Pose2,
+        src: &dyn SceneSource,
+    ) -> Option<SceneObs> {
+        let mut out = SceneObs::default();
+        if inputs.has(InputGroup::Route) {
+            let route = src.route_at(t)?;
+            let s0 = route.frenet(origin.xy()).s;
+            let mut pts = [[0.0; 2]; ROUTE_POINTS];
+            for (k, p) in pts.iter_mut().enumerate() {
+                *p = frame.to_frame(
+                    origin,
+                    route.point_at(s0 + ROUTE_SPACING_M * (k + 1) as f64),
+                );
+            }
+            out.route = Some(pts);
+        }
+        if inputs.has(InputGroup::Agents) {
+            let mut near = Vec::new();
+            if !src.agents_near(t, origin.xy(), AGENT_RADIUS_M, &mut near) {
+                return None;
+            }
+            let d2 = |a: &AgentState| (a.pose.x - origin.x).powi(2) + (a.pose.y - origin.y).powi(2);
+            // Stable: equal distances keep the source's (deterministic) order.
+            near.sort_by(|a, b| d2(a).total_cmp(&d2(b)));
+            let mut slots = [[0.0; AGENT_FEATURES]; MAX_AGENTS];
+            for (slot, a) in slots.iter_mut().zip(&near) {
+                let p = frame.to_frame(origin, a.pose.xy());
+                let h = frame.heading_in(origin, a.pose.yaw);
+                let v = frame.vector_in(origin, a.vel);
+                *slot = [
+                    p[0],
+                    p[1],
+                    h.cos(),
+                    h.sin(),
+                    v[0],
+                    v[1],
+                    a.length,
+                    a.width,
+                    1.0,
+                ];
+            }
+            out.agents = Some(slots);
+        }
+        if inputs.has(InputGroup::Drivable) {
+            let road = src.road()?;
+            let mut rays = [0.0; N_RAYS];
+            for (k, r) in rays.iter_mut().enumerate() {
+                *r = road.ray(origin.xy(), ray_direction(origin.yaw, k), RAY_MAX_M);
+            }
+            out.rays = Some(rays);
+        }
+        Some(out)
+    }
+
+    /// The features of the chosen scene-aware groups, appended in [`InputSet`] order.
+    /// `None` when a chosen group was not built.
+    pub fn push_features(&self, inputs: InputSet, out: &mut Vec<f64>) -> Option<()> {
+        if inputs.has(InputGroup::Route) {
+            out.extend(self.route?.iter().flatten());
+        }
+        if inputs.has(InputGroup::Agents) {
+            out.extend(self.agents?.iter().flatten());
+        }
+        if inputs.has(InputGroup::Drivable) {
+            out.extend(self.rays?);
+        }
+        Some(())
+    }
+
+    /// Mirrored about the frame's x axis: y, sin and vy negate; ray k swaps with ray N − k.
+    pub fn mirrored(&self) -> SceneObs {
+        SceneObs {
+            route: self.route.map(|r| r.map(|p| [p[0], -p[1]])),
+            agents: self.agents.map(|a| {
+                a.map(|mut f| {
+                    f[1] = -f[1];
+                    f[3] = -f[3];
+                    f[5] = -f[5];
+                    f
+                })
+            }),
+            rays: self
+                .rays
+                .map(|r| std::array::from_fn(|k| r[(N_RAYS - k) % N_RAYS])),
+        }
+    }
+}
+
+/// An agent as the observation sees it at t, in the world frame.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AgentState {
+    pub pose: Pose2,
+    /// World-frame velocity, m/s.
+    pub vel: [f64; 2],
+    pub length: f64,
+    pub width: f64,
+}
+
+/// The road geometry rays are cast against.
+#[derive(Clone, Copy)]
+pub enum Road<'a> {
+    Polygons(&'a DrivableArea),
+    Lanes(&'a LaneMap),
+}
+
+impl Road<'_> {
+    /// Signed distance along a ray (see the module docs).
+    pub fn ray(&self, origin: [f64; 2], dir: [f64; 2], max: f64) -> f64 {
+        match self {
+            Road::Polygons(a) => a.ray_boundary(origin, dir, max),
+            Road::Lanes(l) => l.ray_boundary(origin, dir, max),
+        }
+    }
+}
+
+/// What a source provides to the scene-aware groups.
+pub trait SceneSource {
+    /// The route at decision time `t` (see the module docs); `None`: the source has none.
+    fn route_at(&self, t: i64) -> Option<&Route>;
+    /// The agents known at `t` within `radius` of `at` (any order); `false` when the source
+    /// has no agents at all.
+    fn agents_near(&self, t: i64, at: [f64; 2], radius: f64, out: &mut Vec<AgentState>) -> bool;
+    /// The road; `None`: the source has no map.
+    fn road(&self) -> Option<Road<'_>>;
+    /// A short description for errors.
+    fn describe(&self) -> String;
+    /// Whether the source can provide `g` at all.
+    fn provides(&self, g: InputGroup, t: i64) -> bool {
+        match g {
+            InputGroup::Ego => true,
+            InputGroup::Route => self.route_at(t).is_some(),
+            InputGroup::Agents => self.agents_near(t, [0.0, 0.0], 0.0, &mut Vec::new()),
+            InputGroup::Drivable => self.road().is_some(),
+        }
+    }
+    /// An error naming the first group of `inputs` this source cannot provide.
+    fn check(&self, inputs: InputSet, t: i64) -> Result<()> {
+        if let Some(g) = inputs.groups().iter().find(|g| !self.provides(**g, t)) {
+            bail!(
+                "the planner's inputs include `{}`, but {} does not provide it{}",
+                g.name(),
+                self.describe(),
+                match g {
+                    InputGroup::Drivable => " (no drivable-area map or lanes)",
+                    InputGroup::Route => " (no route: no ego path or lanes)",
+                    _ => "",
+                }
+            );
+        }
+        Ok(())
+    }
+}
+
+/// A source with no scene: only `ego` observations can be built.
+pub struct NoScene;
+
+impl SceneSource for NoScene {
+    fn route_at(&self, _: i64) -> Option<&Route> {
+        None
+    }
+    fn agents_near(&self, _: i64, _: [f64; 2], _: f64, _: &mut Vec<AgentState>) -> bool {
+        false
+    }
+    fn road(&self) -> Option<Road<'_>> {
+        None
+    }
+    fn describe(&self) -> String {
+        "this source".into()
+    }
+}
+
+/// Cell size of the agent index, metres.
+const AGENT_CELL_M: f64 = 25.0;
+/// Time buckets of the agent index, µs.
+const AGENT_BUCKET_US: i64 = 500_000;
+/// How far an agent may move within a bucket (added to query radii), metres.
+const AGENT_BUCKET_REACH_M: f64 = 25.0;
+
+/// A spatial index of a log's agents (collision partners): per 0.5 s bucket, the agents by
+/// grid cell of their position at the bucket's start. Queries visit only the cells around
+/// the query point, then compute each candidate's causal state exactly.
+#[derive(Clone, Debug, Default)]
+pub struct AgentIndex {
+    t_first: i64,
+    buckets: Vec<BTreeMap<(i64, i64), Vec<u32>>>,
+}
+
+fn cell_of(p: [f64; 2]) -> (i64, i64) {
+    (
+        (p[0] / AGENT_CELL_M).floor() as i64,
+        (p[1] / AGENT_CELL_M).floor() as i64,
+    )
+}
+
+impl AgentIndex {
+    pub fn new(log: &DrivingLog) -> Self {
+        let (t_first, t_last) = log.time_span();
+        let n = ((t_last - t_first).max(0) / AGENT_BUCKET_US + 1) as usize;
+        let mut buckets = vec![BTreeMap::<(i64, i64), Vec<u32>>::new(); n];
+        for (id, a) in log.agents.iter().enumerate() {
+            if !a.class.is_collision_partner() {
+                continue;
+            }
+            for (b, bucket) in buckets.iter_mut().enumerate() {
+                let t = t_first + b as i64 * AGENT_BUCKET_US;
+                let end = t + AGENT_BUCKET_US;
+                // Index by the pose known at the bucket's start, else by the first annotation
+                // within the bucket (an agent appearing or reappearing): either is known at
+                // every query in the bucket that can see the agent at all, so changing the
+                // log after a query cannot change its answer.
+                let Some(p) = a.pose_known_at(t, t).or_else(|| {
+                    a.poses
+                        .iter()
+                        .find(|q| q.t_us >= t && q.t_us < end)
+                        .map(|q| q.pose)
+                }) else {
+                    continue;
+                };
+                bucket.entry(cell_of(p.xy())).or_default().push(id as u32);
+            }
+        }
+        AgentIndex { t_first, buckets }
+    }
+
+    /// Indices of the agents that may be within `radius` of `at` at time `t`.
+    fn candidates(&self, t: i64, at: [f64; 2], radius: f64, out: &mut Vec<u32>) {
+        let b = ((t - self.t_first).max(0) / AGENT_BUCKET_US) as usize;
+        let Some(bucket) = self
+            .buckets
+            .get(b.min(self.buckets.len().saturating_sub(1)))
+        else {
+            return;
+        };
+        let r = radius + AGENT_BUCKET_REACH_M;
+        let (lo, hi) = (
+            cell_of([at[0] - r, at[1] - r]),
+            cell_of([at[0] + r, at[1] + r]),
+        );
+        for i in lo.0..=hi.0 {
+            for j in lo.1..=hi.1 {
+                if let Some(ids) = bucket.get(&(i, j)) {
+                    out.extend_from_slice(ids);
+                }
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+    }
+}
+
+/// The causal state of a track at `t`: its pose as known at `t`, its velocity over the last
+/// [`AGENT_VELOCITY_SPAN_US`] (0 when it was not seen that long ago).
+pub fn agent_state(track: &dyn PoseHistory, length: f64, width: f64, t: i64) -> Option<AgentState> {
+    let p = track.pose_known_at(t, t)?;
+    let dt = AGENT_VELOCITY_SPAN_US as f64 * 1e-6;
+    let vel = track
+        .pose_known_at(t - AGENT_VELOCITY_SPAN_US, t)
+        .map_or([0.0, 0.0], |q| [(p.x - q.x) / dt, (p.y - q.y) / dt]);
+    Some(AgentState {
+        pose: p,
+        vel,
+        length,
+        width,
+    })
+}
+
+/// How a log's route is defined (see the module docs).
+#[derive(Clone, Debug)]
+enum RouteKind {
+    Static(Option<Route>),
+    /// One route per lane; the one nearest the log's pose 3 s ahead is chosen.
+    TargetLane(Vec<Route>),
+}
+
+/// The scene of a driving log, with its indexes (build it once per log and share it; the
+/// route and the agent index are built on first use).
+pub struct LogScene<'a> {
+    pub log: &'a DrivingLog,
+    route: std::sync::OnceLock<RouteKind>,
+    agents: std::sync::OnceLock<AgentIndex>,
+}
+
+/// Lanes farther than this from the ego path are not snapped to, metres.
+const SNAP_MAX_M: f64 = 4.0;
+/// Lanes whose direction differs from the ego heading by more than this are not snapped to.
+const SNAP_MAX_ANGLE: f64 = std::f64::consts::FRAC_PI_4;
+/// The ego path is snapped every this many metres.
+const SNAP_SPACING_M: f64 = 1.0;
+
+/// The lane centre lines `log` drives along, chained: the ego path (every metre) snapped onto
+/// the nearest centre line running in its direction (within 4 m and 45°), then continued
+/// along the last lane to its end. Poses with no such lane keep their own position. `None`
+/// when no pose snaps to any lane.
+fn chained_lanes(log: &DrivingLog, lanes: &LaneMap) -> Option<Route> {
+    let lane_routes: Vec<Option<Route>> = lanes
+        .lanes()
+        .iter()
+        .map(|l| Route::new(&l.centreline))
+        .collect();
+    let mut pts: Vec<[f64; 2]> = Vec::new();
+    let mut last: Option<(usize, f64)> = None;
+    let mut snapped_any = false;
+    let mut prev: Option<[f64; 2]> = None;
+    for e in &log.ego {
+        let p = e.pose.xy();
+        if prev.is_some_and(|q| (p[0] - q[0]).hypot(p[1] - q[1]) < SNAP_SPACING_M) {
+            continue;
+        }
+        prev = Some(p);
+        let r = SNAP_MAX_M;
+        let mut best: Option<(f64, usize, f64, [f64; 2])> = None;
+        for i in lanes.lane_indices_near([p[0] - r, p[1] - r], [p[0] + r, p[1] + r]) {
+            let Some(route) = &lane_routes[i] else {
+                continue;
+            };
+            let f = route.frenet(p);
+            if f.s < -SNAP_MAX_M || f.s > route.length() + SNAP_MAX_M {
+                continue;
+            }
+            let dyaw = crate::util::geometry::wrap_angle(route.heading_at(f.s) - e.pose.yaw);
+            if f.lateral.abs() > SNAP_MAX_M || dyaw.abs() > SNAP_MAX_ANGLE {
+                continue;
+            }
+            if best.is_none_or(|b| f.lateral.abs() < b.0) {
+                best = Some((f.lateral.abs(), i, f.s, route.point_at(f.s)));
+            }
+        }
+        match best {
+            Some((_, i, s, q)) => {
+                snapped_any = true;
+                last = Some((i, s));
+                pts.push(q);
+            }
+            None => pts.push(p),
+        }
+    }
+    if !snapped_any {
+        return None;
+    }
+    if let Some((i, s)) = last {
+        let lane = &lanes.lanes()[i].centreline;
+        let mut acc = 0.0;
+        for w in lane.windows(2) {
+            acc += (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
+            if acc > s + SNAP_SPACING_M {
+                pts.push(w[1]);
+            }
+        }
+    }
+    Route::new(&pts)
+}
+
+impl<'a> LogScene<'a> {
+    pub fn new(log: &'a DrivingLog) -> Self {
+        LogScene {
+            log,
+            route: std::sync::OnceLock::new(),
+            agents: std::sync::OnceLock::new(),
+        }
+    }
+
+    fn route_kind(&self) -> &RouteKind {
+        self.route.get_or_init(|| route_kind(self.log))
+    }
+}
+
+/// The route definition of `log` (see the module docs).
+fn route_kind(log: &DrivingLog) -> RouteKind {
+    {
+        let path: Vec<[f64; 2]> = log.ego.iter().map(|e| e.pose.xy()).collect();
+        match (log.source, &log.lanes) {
+            (LogSource::ScenarioNet, Some(l)) if !l.is_empty() => {
+                RouteKind::Static(chained_lanes(log, l).or_else(|| Route::new(&path)))
+            }
+            (LogSource::HighwayEnv, Some(l)) => RouteKind::TargetLane(
+                l.lanes()
+                    .iter()
+                    .filter_map(|lane| Route::new(&lane.centreline))
+                    .collect(),
+            ),
+            _ => RouteKind::Static(Route::new(&path)),
+        }
+    }
+}
+
+impl SceneSource for LogScene<'_> {
+    fn route_at(&self, t: i64) -> Option<&Route> {
+        match self.route_kind() {
+            RouteKind::Static(r) => r.as_ref(),
+            RouteKind::TargetLane(lanes) => {
+                let p = self.log.pose_clamped(t + TARGET_LANE_AHEAD_US).xy();
+                lanes.iter().min_by(|a, b| {
+                    a.frenet(p)
+                        .lateral
+                        .abs()
+                        .total_cmp(&b.frenet(p).lateral.abs())
+                })
+            }
+        }
+    }
+    fn agents_near(&self, t: i64, at: [f64; 2], radius: f64, out: &mut Vec<AgentState>) -> bool {
+        let mut ids = Vec::new();
+        self.agents
+            .get_or_init(|| AgentIndex::new(self.log))
+            .candidates(t, at, radius, &mut ids);
+        for id in ids {
+            let a = &self.log.agents[id as usize];
+            if let Some(s) = agent_state(a, a.size[1], a.size[0], t) {
+                if (s.pose.x - at[0]).hypot(s.pose.y - at[1]) <= radius {
+                    out.push(s);
+                }
+            }
+        }
+        true
+    }
+    fn road(&self) -> Option<Road<'_>> {
+        if let Some(m) = &self.log.map {
+            return Some(Road::Polygons(m));
+        }
+        self.log
+            .lanes
+            .as_deref()
+            .filter(|l| !l.is_empty())
+            .map(Road::Lanes)
+    }
+    fn describe(&self) -> String {
+        format!("log {}", self.log.name)
+    }
+}
