@@ -2,7 +2,8 @@
 
 Everything here only drives the environment and reads its state back as plain Python
 floats, lists and dicts; metrics, control and resampling live on the Rust side
-(``src/highway.rs``).
+(``src/sim/highway/``). ``expert_plan`` answers "what would the IDM/MOBIL expert do from
+here" on a deep copy, leaving the environment as it was.
 
 Coordinates are highway-env's world frame, read as a mathematical (x, y) frame: the
 heading is the angle from +x towards +y and a positive steering angle increases it,
@@ -17,7 +18,11 @@ state it needs directly).
 
 from __future__ import annotations
 
+import copy
+import hashlib
+import math
 import os
+import random
 import warnings
 
 # Headless: highway-env imports pygame even without rendering.
@@ -56,6 +61,9 @@ for _cls in (MergeEnv, RoundaboutEnv):
 
 # Spacing of the samples of a curved lane centre line, metres.
 LANE_SAMPLE_M = 2.0
+
+# Longest look-ahead ``expert_plan`` accepts, seconds (bounds the time one query can take).
+EXPERT_MAX_HORIZON_S = 60.0
 
 
 class Handle:
@@ -182,6 +190,157 @@ def step(h: Handle, accel_norm: float, steer_norm: float) -> dict:
     highway-env: acceleration [-5, 5] m/s², steering [-pi/4, pi/4] rad)."""
     h.env.step(np.array([accel_norm, steer_norm], dtype=np.float64))
     return state(h)
+
+
+def _expert_copy(h: Handle):
+    """A deep copy of the environment whose ego is a fresh IDM/MOBIL vehicle in the ego's
+    state (position, heading, speed), as ``use_idm_expert`` makes it. The copy has its own
+    road, vehicles and random generator (``AbstractEnv.__deepcopy__`` copies everything
+    but the viewer), so nothing done to it reaches ``h``."""
+    c = copy.deepcopy(h.base)
+    road = c.road
+    ego = c.vehicle
+    idm = IDMVehicle(road, ego.position, heading=ego.heading, speed=ego.speed)
+    road.vehicles[road.vehicles.index(ego)] = idm
+    c.controlled_vehicles[0] = idm
+    return c
+
+
+def _check_plan_args(horizon_s, every_s) -> int:
+    """The number of samples of a look-ahead, or a ValueError naming the bad value."""
+    for name, v in (("horizon_s", horizon_s), ("every_s", every_s)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"expert_plan: {name} must be a finite number of seconds, got {v!r}")
+        if v <= 0:
+            raise ValueError(f"expert_plan: {name} must be > 0 s, got {v!r}")
+    if horizon_s > EXPERT_MAX_HORIZON_S:
+        raise ValueError(
+            f"expert_plan: horizon_s must be at most {EXPERT_MAX_HORIZON_S} s, got {horizon_s!r}"
+        )
+    if every_s > horizon_s:
+        raise ValueError(
+            f"expert_plan: every_s ({every_s!r} s) must not exceed horizon_s ({horizon_s!r} s)"
+        )
+    n = round(horizon_s / every_s)
+    if abs(n * every_s - horizon_s) > 1e-9 * horizon_s:
+        raise ValueError(
+            f"expert_plan: horizon_s ({horizon_s!r} s) must be a whole multiple of every_s "
+            f"({every_s!r} s)"
+        )
+    return n
+
+
+def _lane_offset(net, x: float, y: float, heading: float) -> float:
+    p = np.array([x, y])
+    lane = net.get_lane(net.get_closest_lane_index(p, heading))
+    return float(lane.local_coordinates(p)[1])
+
+
+def _wrap(a: float) -> float:
+    """An angle in (-pi, pi], as sim-eval's ``wrap_angle`` (unchanged when already in it)."""
+    if -math.pi < a <= math.pi:
+        return a
+    r = math.fmod(a + math.pi, 2.0 * math.pi)
+    if r < 0.0:
+        r += 2.0 * math.pi
+    r -= math.pi
+    if r <= -math.pi:
+        r += 2.0 * math.pi
+    return r
+
+
+def expert_plan(h: Handle, horizon_s: float = 3.0, every_s: float = 0.5) -> list:
+    """What the IDM/MOBIL expert would do from the current state, without changing ``h``.
+
+    On a deep copy of the environment (``_expert_copy``), the ego is replaced by a fresh
+    ``IDMVehicle`` in its state, and the copy is stepped with ``env.step`` (the IDM ignores
+    the action) exactly as the expert run of ``use_idm_expert`` + ``step`` is, for
+    ceil(horizon_s * simulation_frequency) frames. Returns one dict per sample at every_s,
+    2 every_s, ... horizon_s after the current frame: ``t`` (seconds after now), ``x``,
+    ``y`` (highway-env's world frame, the box centre, as ``state``), ``heading``, ``speed``,
+    ``crashed`` and ``lane_offset`` (from the closest lane's centre line, left positive). A
+    sample between two frames (at 15 Hz, every 0.5 s falls halfway) is their linear
+    interpolation, heading along the shorter arc, as sim-eval resamples frames.
+
+    ``h``, its environment and every random generator are left as they were: the copy has
+    its own generator (and highway-env 1.12.1's IDM draws nothing once made anyway).
+    """
+    n = _check_plan_args(horizon_s, every_s)
+    c = _expert_copy(h)
+    idm = c.vehicle
+    sim_f = int(c.config["simulation_frequency"])
+    n_frames = int(math.ceil(horizon_s * sim_f - 1e-9))
+
+    def read():
+        return (
+            float(idm.position[0]),
+            float(idm.position[1]),
+            float(idm.heading),
+            float(idm.speed),
+            bool(idm.crashed),
+        )
+
+    frames = [read()]
+    action = np.zeros(2)
+    for _ in range(n_frames):
+        c.step(action)
+        frames.append(read())
+    net = c.road.network
+    out = []
+    for j in range(1, n + 1):
+        t = j * every_s
+        f = t * sim_f
+        k = min(int(math.floor(f + 1e-9)), n_frames)
+        s = f - k
+        if s <= 1e-9 or k == n_frames:
+            x, y, heading, speed, crashed = frames[k]
+        else:
+            a, b = frames[k], frames[k + 1]
+            x = a[0] + (b[0] - a[0]) * s
+            y = a[1] + (b[1] - a[1]) * s
+            heading = _wrap(a[2] + _wrap(b[2] - a[2]) * s)
+            speed = a[3] + (b[3] - a[3]) * s
+            crashed = a[4]
+        out.append(
+            {
+                "t": float(t),
+                "x": x,
+                "y": y,
+                "heading": heading,
+                "speed": speed,
+                "crashed": crashed,
+                "lane_offset": _lane_offset(net, x, y, heading),
+            }
+        )
+    return out
+
+
+def _generator_state(g) -> str:
+    if isinstance(g, np.random.Generator):
+        return repr(g.bit_generator.state)
+    if isinstance(g, np.random.RandomState):
+        return _legacy_state(g.get_state())
+    return f"no generator ({type(g).__name__})"
+
+
+def _legacy_state(st) -> str:
+    name, keys, pos, has_gauss, gauss = st
+    return f"{name}:{keys.tobytes().hex()}:{pos}:{has_gauss}:{gauss!r}"
+
+
+def rng_fingerprint(h: Handle) -> str:
+    """A hash of every random generator an episode could draw from: the env's
+    ``np_random``, the road's, the action space's, numpy's global one and Python's
+    ``random`` (for checking that a query leaves them as they were)."""
+    base = h.base
+    parts = [
+        _generator_state(base.np_random),
+        _generator_state(base.road.np_random),
+        _generator_state(h.env.action_space.np_random),
+        _legacy_state(np.random.get_state()),
+        repr(random.getstate()),
+    ]
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()
 
 
 def lanes(h: Handle) -> list:
