@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{BRIDGE_MODULE, HighwayConfig};
 use crate::data::types::{Pose2, lerp_pose, wrap_angle};
+use crate::observation::{DT_WP_US, N_FUT};
 use crate::sim::trace::SIM_DT_US;
 use crate::util::python::{PythonEnv, import};
 
@@ -43,6 +44,25 @@ pub struct SimFrame {
     pub lane_heading: f64,
     pub neighbours: Vec<Neighbour>,
 }
+
+/// One sample of the IDM/MOBIL expert's look-ahead from the current frame
+/// ([`Bridge::expert_states`]).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ExpertSample {
+    /// Time after the queried frame, µs.
+    pub dt_us: i64,
+    /// The expert ego's box centre and heading (wrapped), highway-env's world frame (the
+    /// frame of [`SimFrame::pose`]).
+    pub pose: Pose2,
+    pub speed: f64,
+    /// Lateral offset from the closest lane's centre line (left positive), m.
+    pub lane_offset: f64,
+    pub crashed: bool,
+}
+
+/// Longest look-ahead [`Bridge::expert_states`] accepts, s (`EXPERT_MAX_HORIZON_S` in the
+/// bridge module, which checks it).
+pub const EXPERT_MAX_HORIZON_S: f64 = 60.0;
 
 fn get<'py, T: FromPyObjectOwned<'py>>(d: &Bound<'py, PyDict>, key: &str) -> Result<T> {
     let v = d
@@ -136,6 +156,99 @@ impl<'py> Bridge<'py> {
             &self.call("step", (&self.handle, accel_norm, steer_norm))?,
             t_us,
         )
+    }
+
+    /// The current frame read again (changes nothing), stamped `t_us`.
+    pub fn state(&self, t_us: i64) -> Result<SimFrame> {
+        parse_frame(&self.call("state", (&self.handle,))?, t_us)
+    }
+
+    /// What the IDM/MOBIL expert would do from the current frame, whoever drives the ego:
+    /// on a deep copy of the environment the ego is replaced by a fresh `IDMVehicle` in its
+    /// state (position, heading, speed) and the copy is stepped as the expert run is, for
+    /// `horizon_s`; the samples are at `every_s`, 2 `every_s`, … `horizon_s` after now
+    /// (between two frames, their linear interpolation). The environment, its random
+    /// generators and the bridge's bookkeeping are left as they were, so querying does
+    /// not change the episode. `horizon_s` must be in (0, [`EXPERT_MAX_HORIZON_S`]] and a
+    /// whole multiple of `every_s` > 0; the error names the bad value.
+    pub fn expert_states(&self, horizon_s: f64, every_s: f64) -> Result<Vec<ExpertSample>> {
+        let r = self.call("expert_plan", (&self.handle, horizon_s, every_s))?;
+        let list = r
+            .cast::<pyo3::types::PyList>()
+            .map_err(|e| anyhow!("highway-env expert_plan returned a non-list: {e}"))?;
+        let mut out = Vec::with_capacity(list.len());
+        for (j, item) in list.iter().enumerate() {
+            let d = item
+                .cast::<PyDict>()
+                .map_err(|e| anyhow!("highway-env expert_plan sample {j} is not a dict: {e}"))?;
+            let t: f64 = get(d, "t")?;
+            let want = (j + 1) as f64 * every_s;
+            if (t - want).abs() > 1e-9 * want.max(1.0) {
+                bail!(
+                    "highway-env expert_plan sample {j} is at {t} s, expected {want} s (every_s {every_s})"
+                );
+            }
+            let s = ExpertSample {
+                dt_us: (t * 1e6).round() as i64,
+                pose: Pose2::new(get(d, "x")?, get(d, "y")?, wrap_angle(get(d, "heading")?)),
+                speed: get(d, "speed")?,
+                lane_offset: get(d, "lane_offset")?,
+                crashed: get(d, "crashed")?,
+            };
+            if !(s.pose.x.is_finite()
+                && s.pose.y.is_finite()
+                && s.pose.yaw.is_finite()
+                && s.speed.is_finite()
+                && s.lane_offset.is_finite())
+            {
+                bail!(
+                    "highway-env expert_plan returned a non-finite state at +{t} s: {:?}, speed {}, lane offset {}",
+                    s.pose,
+                    s.speed,
+                    s.lane_offset
+                );
+            }
+            out.push(s);
+        }
+        let n = (horizon_s / every_s).round();
+        if out.len() as f64 != n {
+            bail!(
+                "highway-env expert_plan returned {} samples for horizon_s {horizon_s} and every_s {every_s}, expected {n}",
+                out.len()
+            );
+        }
+        Ok(out)
+    }
+
+    /// The expert's positions (x, y) at `every_s`, … `horizon_s` after now, world frame
+    /// (see [`Bridge::expert_states`]).
+    pub fn expert_plan(&self, horizon_s: f64, every_s: f64) -> Result<Vec<[f64; 2]>> {
+        Ok(self
+            .expert_states(horizon_s, every_s)?
+            .iter()
+            .map(|s| s.pose.xy())
+            .collect())
+    }
+
+    /// The expert's [`N_FUT`] positions at the protocol's spacing ([`DT_WP_US`]: 0.5, 1.0,
+    /// … 3.0 s after now), world frame: the label of the current state.
+    pub fn expert_waypoints(&self) -> Result<[[f64; 2]; N_FUT]> {
+        let every_s = DT_WP_US as f64 * 1e-6;
+        let v = self.expert_plan(N_FUT as f64 * every_s, every_s)?;
+        v.try_into().map_err(|v: Vec<[f64; 2]>| {
+            anyhow!(
+                "highway-env expert_plan returned {} waypoints, expected {N_FUT}",
+                v.len()
+            )
+        })
+    }
+
+    /// A hash of every random generator the episode could draw from (the env's, the
+    /// road's, the action space's, numpy's global one and Python's `random`).
+    pub fn rng_fingerprint(&self) -> Result<String> {
+        self.call("rng_fingerprint", (&self.handle,))?
+            .extract()
+            .map_err(|e| anyhow!("highway-env rng_fingerprint: {e}"))
     }
 
     pub fn lanes(&self) -> Result<Vec<Vec<[f64; 2]>>> {

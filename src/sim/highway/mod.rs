@@ -94,7 +94,9 @@ use crate::observation::DT_WP_US;
 use crate::sim::control::{Controller, ControllerParams};
 use crate::sim::dynamics::Actuation;
 
-pub use bridge::{Bridge, BridgeBench, Neighbour, SimFrame, bench_bridge};
+pub use bridge::{
+    Bridge, BridgeBench, EXPERT_MAX_HORIZON_S, ExpertSample, Neighbour, SimFrame, bench_bridge,
+};
 pub use demos::collect_demos;
 pub use episode::{HighwayEnv, HighwayEpisode, run_episode};
 
