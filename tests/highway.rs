@@ -8,11 +8,14 @@ use common::venv;
 use std::path::Path;
 use std::process::Command;
 
+use pyo3::Python;
 use sim_eval::metrics::episode_metrics;
 use sim_eval::observation::{Frame, Normalizer, WindowOptions, build_windows};
 use sim_eval::planner::{ConstantVelocity, LinearRegression};
 use sim_eval::sim::control::ControllerParams;
-use sim_eval::sim::highway::{HighwayConfig, bench_bridge, collect_demos, run_episode};
+use sim_eval::sim::highway::{
+    Bridge, EXPERT_MAX_HORIZON_S, HighwayConfig, SimFrame, bench_bridge, collect_demos, run_episode,
+};
 use sim_eval::util::python::resolve_python_env;
 
 /// The embedded interpreter runs one thread at a time anyway (the GIL); holding this lock
@@ -451,4 +454,256 @@ fn highway_a_crash_ends_the_episode() {
                 .all(|(j, s)| s.t_us == j as i64 * 100_000)
         );
     }
+}
+
+// ---- The IDM/MOBIL expert queried from any state (DAgger labels) ----
+
+/// Every number of a frame, as bits (`==` on f64 would equate 0.0 and −0.0).
+fn frame_bits(f: &SimFrame) -> Vec<u64> {
+    let mut v = vec![
+        f.t_us as u64,
+        f.pose.x.to_bits(),
+        f.pose.y.to_bits(),
+        f.pose.yaw.to_bits(),
+        f.speed.to_bits(),
+        f.crashed as u64,
+        f.on_road as u64,
+        f.lane_offset.to_bits(),
+        f.lane_heading.to_bits(),
+        f.neighbours.len() as u64,
+    ];
+    for n in &f.neighbours {
+        v.extend([
+            n.id,
+            n.pose.x.to_bits(),
+            n.pose.y.to_bits(),
+            n.pose.yaw.to_bits(),
+            n.speed.to_bits(),
+            n.length.to_bits(),
+            n.width.to_bits(),
+        ]);
+    }
+    v
+}
+
+/// (a) Two environments on the same seed, stepped with the same actions; one is queried
+/// every 5 frames. Their frames and random generators stay identical bit for bit, and a
+/// query leaves the queried frame itself unchanged.
+#[test]
+fn highway_expert_query_does_not_disturb_the_environment() {
+    let (_lock, env) = venv();
+    for (env_id, seed) in [("highway-fast-v0", 1), ("roundabout-v0", 2)] {
+        let cfg = HighwayConfig {
+            env_id: env_id.into(),
+            vehicles_count: 20,
+            ..HighwayConfig::default()
+        };
+        Python::attach(|py| {
+            let queried = Bridge::make(py, &env, &cfg, seed).unwrap();
+            let plain = Bridge::make(py, &env, &cfg, seed).unwrap();
+            let (mut fq, mut fp) = (queried.state(0).unwrap(), plain.state(0).unwrap());
+            let mut queries = 0;
+            for k in 0..=60 {
+                assert_eq!(frame_bits(&fq), frame_bits(&fp), "{env_id}: frame {k}");
+                let rng = queried.rng_fingerprint().unwrap();
+                assert_eq!(
+                    rng,
+                    plain.rng_fingerprint().unwrap(),
+                    "{env_id}: rng at frame {k}"
+                );
+                if k % 5 == 0 {
+                    let plan = queried.expert_plan(3.0, 0.5).unwrap();
+                    assert_eq!(plan.len(), 6);
+                    queries += 1;
+                    let again = queried.state(fq.t_us).unwrap();
+                    assert_eq!(
+                        frame_bits(&again),
+                        frame_bits(&fq),
+                        "{env_id}: query at frame {k}"
+                    );
+                    assert_eq!(
+                        queried.rng_fingerprint().unwrap(),
+                        rng,
+                        "{env_id}: the query at frame {k} moved a random generator"
+                    );
+                }
+                // (A crash ends nothing here: highway-env keeps stepping, and the frames must
+                // still agree.) Varied actions, so the ego weaves, speeds up and brakes among the traffic.
+                let (a, s) = (0.4 * (k as f64 * 0.2).sin(), 0.03 * (k as f64 * 0.15).sin());
+                let t = cfg.frame_time_us(k + 1);
+                fq = queried.step(a, s, t).unwrap();
+                fp = plain.step(a, s, t).unwrap();
+            }
+            println!(
+                "{env_id} seed {seed}: {queries} queries, frames identical through {} µs (crashed: {})",
+                fq.t_us, fq.crashed
+            );
+            assert_eq!(queries, 13);
+        });
+    }
+}
+
+/// (b) At the start of an episode, with the ego already the IDM expert, the query equals the
+/// expert run's own positions at 0.5 … 3.0 s bit for bit: the query steps a deep copy (the
+/// same floats) with `env.step` as the expert run does, and its fresh `IDMVehicle` has the
+/// internal state (target lane, target speed, lane-change timer, no route) that
+/// `use_idm_expert` gave the expert at t = 0. At 15 Hz the 0.5 s samples fall halfway
+/// between frames; both sides interpolate with the same arithmetic (s = 0.5 exactly).
+#[test]
+fn highway_expert_query_at_the_start_equals_the_expert_run() {
+    let (_lock, env) = venv();
+    let cases: [(&str, u32, &[u64]); 4] = [
+        ("highway-fast-v0", 10, &[0, 1, 2, 3, 4]),
+        ("highway-fast-v0", 15, &[0, 1]),
+        ("merge-v0", 10, &[0]),
+        ("roundabout-v0", 10, &[0]),
+    ];
+    for (env_id, f, seeds) in cases {
+        for &seed in seeds {
+            let cfg = HighwayConfig {
+                env_id: env_id.into(),
+                simulation_frequency: f,
+                duration_s: 4.0,
+                ..HighwayConfig::default()
+            };
+            let log = collect_demos(&env, &cfg, 1, seed).unwrap().remove(0);
+            let states = Python::attach(|py| {
+                let b = Bridge::make(py, &env, &cfg, seed).unwrap();
+                b.use_idm_expert().unwrap();
+                let w = b.expert_waypoints().unwrap();
+                let s = b.expert_states(3.0, 0.5).unwrap();
+                assert_eq!(
+                    w.to_vec(),
+                    s.iter().map(|s| s.pose.xy()).collect::<Vec<_>>()
+                );
+                s
+            });
+            assert_eq!(states.len(), 6);
+            for (j, s) in states.iter().enumerate() {
+                let t = (j as i64 + 1) * 500_000;
+                assert_eq!(s.dt_us, t);
+                let e = log.ego_pose_at(t).unwrap();
+                assert!(
+                    s.pose.x.to_bits() == e.x.to_bits() && s.pose.y.to_bits() == e.y.to_bits(),
+                    "{env_id} @ {f} Hz seed {seed}, +{} s: query ({}, {}) vs expert ({}, {})",
+                    t as f64 * 1e-6,
+                    s.pose.x,
+                    s.pose.y,
+                    e.x,
+                    e.y
+                );
+            }
+        }
+    }
+}
+
+/// (c) Plausibility: after a second of constant steering the ego is off its lane centre;
+/// the expert queried there steers back, ending nearer a lane centre than the ego is now.
+#[test]
+fn highway_expert_query_from_a_perturbed_state_rejoins_a_lane() {
+    let (_lock, env) = venv();
+    let cfg = HighwayConfig::default();
+    for seed in 0..3 {
+        for steer in [0.03, -0.03] {
+            let (now, plan) = Python::attach(|py| {
+                let b = Bridge::make(py, &env, &cfg, seed).unwrap();
+                let mut f = b.state(0).unwrap();
+                for k in 1..=cfg.simulation_frequency as usize {
+                    f = b.step(0.0, steer, cfg.frame_time_us(k)).unwrap();
+                }
+                (f, b.expert_states(3.0, 0.5).unwrap())
+            });
+            let end = plan.last().unwrap();
+            println!(
+                "seed {seed}, steer {steer}: lane offset {:.3} m, heading to lane {:.3} rad now; \
+                 expert at +3 s: lane offset {:.3} m, heading {:.3} rad",
+                now.lane_offset,
+                now.pose.yaw - now.lane_heading,
+                end.lane_offset,
+                end.pose.yaw
+            );
+            assert!(
+                !now.crashed && now.lane_offset.abs() > 1.0,
+                "perturbation too small: {now:?}"
+            );
+            assert!(
+                !end.crashed && end.lane_offset.abs() < 0.5 * now.lane_offset.abs(),
+                "seed {seed}, steer {steer}: from offset {} the expert reaches {} at 3 s",
+                now.lane_offset,
+                end.lane_offset
+            );
+        }
+    }
+}
+
+/// Bad look-ahead arguments give an error naming the value; the environment is untouched.
+#[test]
+fn highway_expert_query_rejects_bad_arguments() {
+    let (_lock, env) = venv();
+    let cfg = small();
+    Python::attach(|py| {
+        let b = Bridge::make(py, &env, &cfg, 3).unwrap();
+        let f0 = b.state(0).unwrap();
+        let too_long = EXPERT_MAX_HORIZON_S + 1.0;
+        for (h, e, want) in [
+            (0.0, 0.5, "horizon_s must be > 0"),
+            (3.0, 0.0, "every_s must be > 0"),
+            (3.0, -0.5, "every_s must be > 0"),
+            (f64::NAN, 0.5, "horizon_s must be a finite"),
+            (3.0, f64::INFINITY, "every_s must be a finite"),
+            (3.0, 0.7, "whole multiple of every_s (0.7 s)"),
+            (
+                0.5,
+                1.0,
+                "every_s (1.0 s) must not exceed horizon_s (0.5 s)",
+            ),
+            (too_long, 0.5, "horizon_s must be at most 60.0 s, got 61.0"),
+        ] {
+            let err = b.expert_plan(h, e).unwrap_err().to_string();
+            assert!(
+                err.contains("expert_plan") && err.contains(want),
+                "({h}, {e}): {err}"
+            );
+        }
+        assert_eq!(frame_bits(&b.state(0).unwrap()), frame_bits(&f0));
+        // Other spacings work: 0.1 s over 1 s is 10 samples.
+        assert_eq!(b.expert_plan(1.0, 0.1).unwrap().len(), 10);
+    });
+}
+
+/// The cost of one 3 s query (6 samples) on highway-fast-v0 at 10 Hz, 20 vehicles: the
+/// median over 50 queries from states along a drive (printed, not asserted).
+#[test]
+fn highway_expert_query_cost() {
+    let (_lock, env) = venv();
+    let cfg = HighwayConfig::default();
+    let mut ms = Python::attach(|py| {
+        let b = Bridge::make(py, &env, &cfg, 0).unwrap();
+        let mut ms = Vec::new();
+        let mut k = 0;
+        while ms.len() < 50 {
+            let start = std::time::Instant::now();
+            let w = b.expert_waypoints().unwrap();
+            ms.push(start.elapsed().as_secs_f64() * 1e3);
+            assert!(w.iter().flatten().all(|v| v.is_finite()));
+            for _ in 0..3 {
+                k += 1;
+                if b.step(0.1, 0.0, cfg.frame_time_us(k)).unwrap().crashed {
+                    b.reset(0).unwrap();
+                    k = 0;
+                }
+            }
+        }
+        ms
+    });
+    ms.sort_by(f64::total_cmp);
+    println!(
+        "expert query (3 s, 6 samples), highway-fast-v0 @ 10 Hz, 20 vehicles: median {:.1} ms over {} queries \
+         (min {:.1}, max {:.1})",
+        (ms[24] + ms[25]) / 2.0,
+        ms.len(),
+        ms[0],
+        ms[ms.len() - 1]
+    );
+    assert!(ms.iter().all(|m| m.is_finite() && *m > 0.0));
 }
