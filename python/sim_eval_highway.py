@@ -74,6 +74,9 @@ class Handle:
         self.env_id = env_id
         self.next_id = 0
         self.expert = False
+        # The ego's speed at reset: the target speed of the expert run's IDM (IDMVehicle
+        # defaults it to the speed it is made at), given to every queried expert too.
+        self.expert_target_speed = None
 
     @property
     def base(self):
@@ -165,6 +168,7 @@ def reset(h: Handle, seed: int) -> dict:
     h.env.action_space.seed(int(seed))
     h.next_id = 0
     h.expert = False
+    h.expert_target_speed = float(h.base.vehicle.speed)
     for v in h.base.road.vehicles:
         _vid(h, v)
     return state(h)
@@ -194,13 +198,21 @@ def step(h: Handle, accel_norm: float, steer_norm: float) -> dict:
 
 def _expert_copy(h: Handle):
     """A deep copy of the environment whose ego is a fresh IDM/MOBIL vehicle in the ego's
-    state (position, heading, speed), as ``use_idm_expert`` makes it. The copy has its own
-    road, vehicles and random generator (``AbstractEnv.__deepcopy__`` copies everything
-    but the viewer), so nothing done to it reaches ``h``."""
+    state (position, heading, speed), with the expert run's target speed (the ego's speed
+    at reset; left to its default, the IDM would keep whatever speed the ego has slowed
+    to). At reset this is the vehicle ``use_idm_expert`` makes. The copy has its own road,
+    vehicles and random generator (``AbstractEnv.__deepcopy__`` copies everything but the
+    viewer), so nothing done to it reaches ``h``."""
     c = copy.deepcopy(h.base)
     road = c.road
     ego = c.vehicle
-    idm = IDMVehicle(road, ego.position, heading=ego.heading, speed=ego.speed)
+    idm = IDMVehicle(
+        road,
+        ego.position,
+        heading=ego.heading,
+        speed=ego.speed,
+        target_speed=h.expert_target_speed,
+    )
     road.vehicles[road.vehicles.index(ego)] = idm
     c.controlled_vehicles[0] = idm
     return c
@@ -253,7 +265,7 @@ def expert_plan(h: Handle, horizon_s: float = 3.0, every_s: float = 0.5) -> list
     """What the IDM/MOBIL expert would do from the current state, without changing ``h``.
 
     On a deep copy of the environment (``_expert_copy``), the ego is replaced by a fresh
-    ``IDMVehicle`` in its state, and the copy is stepped with ``env.step`` (the IDM ignores
+    ``IDMVehicle`` in its state (with the expert run's target speed), and the copy is stepped with ``env.step`` (the IDM ignores
     the action) exactly as the expert run of ``use_idm_expert`` + ``step`` is, for
     ceil(horizon_s * simulation_frequency) frames. Returns one dict per sample at every_s,
     2 every_s, ... horizon_s after the current frame: ``t`` (seconds after now), ``x``,

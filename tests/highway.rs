@@ -547,7 +547,8 @@ fn highway_expert_query_does_not_disturb_the_environment() {
 /// expert run's own positions at 0.5 … 3.0 s bit for bit: the query steps a deep copy (the
 /// same floats) with `env.step` as the expert run does, and its fresh `IDMVehicle` has the
 /// internal state (target lane, target speed, lane-change timer, no route) that
-/// `use_idm_expert` gave the expert at t = 0. At 15 Hz the 0.5 s samples fall halfway
+/// `use_idm_expert` gave the expert at t = 0. A tolerance of 1e-9 m would hide real
+/// differences: a speed off by a factor 1 + 1e-12 moves the 0.5 s position by about 1e-11 m. At 15 Hz the 0.5 s samples fall halfway
 /// between frames; both sides interpolate with the same arithmetic (s = 0.5 exactly).
 #[test]
 fn highway_expert_query_at_the_start_equals_the_expert_run() {
@@ -634,6 +635,56 @@ fn highway_expert_query_from_a_perturbed_state_rejoins_a_lane() {
             );
         }
     }
+}
+
+/// The queried expert keeps the expert run's target speed (the ego's speed at reset): after
+/// 2 s of braking from 25 to 20 m/s, with no vehicle ahead in its lane within 100 m, it
+/// speeds up again. (An `IDMVehicle` left to its default target speed, its current one,
+/// would hold 20 m/s: this fails then.)
+#[test]
+fn highway_expert_query_keeps_the_expert_target_speed() {
+    let (_lock, env) = venv();
+    let cfg = HighwayConfig {
+        vehicles_count: 2,
+        ..HighwayConfig::default()
+    };
+    let mut free = 0;
+    for seed in 0..6 {
+        let (start, now, plan) = Python::attach(|py| {
+            let b = Bridge::make(py, &env, &cfg, seed).unwrap();
+            let start = b.state(0).unwrap();
+            let mut f = start.clone();
+            for k in 1..=2 * cfg.simulation_frequency as usize {
+                f = b.step(-0.5, 0.0, cfg.frame_time_us(k)).unwrap();
+            }
+            (start, f, b.expert_states(3.0, 0.5).unwrap())
+        });
+        let gap = now
+            .neighbours
+            .iter()
+            .filter(|n| (n.pose.y - now.pose.y).abs() < 2.0 && n.pose.x > now.pose.x)
+            .map(|n| n.pose.x - now.pose.x)
+            .fold(f64::INFINITY, f64::min);
+        let end = plan.last().unwrap();
+        println!(
+            "seed {seed}: speed {:.2} m/s at reset, {:.2} now, gap ahead {gap:.0} m; expert at +3 s: {:.2} m/s",
+            start.speed, now.speed, end.speed
+        );
+        assert!(
+            now.speed < start.speed - 4.0,
+            "seed {seed}: braking did not slow the ego: {now:?}"
+        );
+        if gap > 100.0 {
+            free += 1;
+            assert!(
+                end.speed > now.speed + 2.0,
+                "seed {seed}: from {} m/s on a free lane the expert reaches {} m/s at 3 s",
+                now.speed,
+                end.speed
+            );
+        }
+    }
+    assert!(free >= 2, "only {free} seeds with a free lane ahead");
 }
 
 /// Bad look-ahead arguments give an error naming the value; the environment is untouched.
