@@ -91,6 +91,8 @@ struct CellSeg {
     b: [f64; 2],
     /// Squared reach of the segment's lane.
     reach2: f64,
+    /// Squared half width of the segment's lane (its surface, without the off-road margin).
+    half2: f64,
     /// Index of the lane in `LaneMap::lanes`.
     lane: u32,
 }
@@ -266,6 +268,7 @@ impl LaneMap {
                     a,
                     b,
                     reach2: r * r,
+                    half2: (0.5 * l.effective_width()).powi(2),
                     lane: li as u32,
                 };
                 let (i0, j0) = grid.cell_clamped([a[0].min(b[0]) - r, a[1].min(b[1]) - r]);
@@ -345,6 +348,19 @@ impl LaneMap {
             .any(|s| seg_dist2(p, s.a, s.b) <= s.reach2)
     }
 
+    /// Whether `p` is on a lane's surface: within half that lane's width of its centre line
+    /// (the off-road rule without its 0.3 m margin).
+    #[inline]
+    pub fn on_surface(&self, p: [f64; 2]) -> bool {
+        let Some((i, j)) = self.grid.cell_of(p) else {
+            return false;
+        };
+        self.cells
+            .get(self.grid.index(i, j))
+            .iter()
+            .any(|s| seg_dist2(p, s.a, s.b) <= s.half2)
+    }
+
     /// The lane whose centre line is nearest to `p`, and the distance (m). `None` on an empty
     /// map or for a non-finite point.
     pub fn nearest_lane(&self, p: [f64; 2]) -> Option<(&Lane, f64)> {
@@ -388,16 +404,17 @@ impl LaneMap {
     }
 
     /// Signed distance (m) along the ray from `origin` in the unit direction `dir` to the
-    /// road's boundary within `max` metres, positive when `origin` is on the road (not
-    /// [`LaneMap::offroad`]), negative when off it; `±max` when nothing is met:
-    /// - with road-edge lines: the first road-edge crossing;
-    /// - without: where the ray first changes between on and off the lane corridors of the
-    ///   off-road rule (sampled every 0.25 m, refined by bisection to 1 mm).
+    /// road's boundary within `max` metres, positive when `origin` is on the road, negative
+    /// when off it; `±max` when nothing is met:
+    /// - with road-edge lines: the first road-edge crossing; on the road means not
+    ///   [`LaneMap::offroad`];
+    /// - without: where the ray first enters or leaves the lane surfaces
+    ///   ([`LaneMap::on_surface`], half a lane width from a centre line; sampled every
+    ///   0.25 m, refined by bisection to 1 mm).
     pub fn ray_boundary(&self, origin: [f64; 2], dir: [f64; 2], max: f64) -> f64 {
-        let on = !self.offroad(origin);
-        let sign = if on { 1.0 } else { -1.0 };
         let at = |t: f64| [origin[0] + dir[0] * t, origin[1] + dir[1] * t];
         if self.has_road_edges() {
+            let sign = if self.offroad(origin) { -1.0 } else { 1.0 };
             let end = at(max);
             let lo = [origin[0].min(end[0]), origin[1].min(end[1])];
             let hi = [origin[0].max(end[0]), origin[1].max(end[1])];
@@ -415,15 +432,17 @@ impl LaneMap {
             }
             return sign * best;
         }
+        let on = self.on_surface(origin);
+        let sign = if on { 1.0 } else { -1.0 };
         const STEP: f64 = 0.25;
         let mut prev = 0.0;
         let mut t = STEP;
         while t <= max + 1e-12 {
-            if self.offroad(at(t)) == on {
+            if self.on_surface(at(t)) != on {
                 let (mut a, mut b) = (prev, t);
                 while b - a > 1e-3 {
                     let m = 0.5 * (a + b);
-                    if self.offroad(at(m)) == on {
+                    if self.on_surface(at(m)) != on {
                         b = m;
                     } else {
                         a = m;
@@ -699,7 +718,7 @@ mod tests {
 
     #[test]
     fn rays_to_the_corridor_edge_and_to_road_edges() {
-        // One lane 3.5 m wide along x: the off-road rule's corridor reaches 1.75 + 0.3 m.
+        // One lane 3.5 m wide along x: its surface ends 1.75 m from the centre line.
         let m = LaneMap::from_lanes(
             vec![lane(
                 "c",
@@ -710,9 +729,10 @@ mod tests {
         )
         .unwrap();
         let left = m.ray_boundary([50.0, 0.0], [0.0, 1.0], 30.0);
-        assert!((left - 2.05).abs() < 2e-3, "{left}");
+        assert!((left - 1.75).abs() < 2e-3, "{left}");
         assert_eq!(m.ray_boundary([50.0, 0.0], [1.0, 0.0], 30.0), 30.0);
-        assert!((m.ray_boundary([50.0, 5.0], [0.0, -1.0], 30.0) + 2.95).abs() < 2e-3);
+        assert!((m.ray_boundary([50.0, 5.0], [0.0, -1.0], 30.0) + 3.25).abs() < 2e-3);
+        assert!(m.on_surface([50.0, 1.7]) && !m.on_surface([50.0, 1.8]) && !m.offroad([50.0, 1.8]));
         // With road edges 3 m either side, the edges bound the rays.
         let edge = |id: &str, y: f64| RoadLine {
             id: id.into(),

@@ -13,11 +13,11 @@ use crate::util::python::PythonEnv;
 /// highway-env's lane width (`AbstractLane.DEFAULT_WIDTH`), m.
 pub const HIGHWAY_LANE_WIDTH: f64 = 4.0;
 
-/// The road of highway-env as a [`LaneMap`]: its lane centre lines, each
-/// [`HIGHWAY_LANE_WIDTH`] wide, and as road edges the lane borders with no lane beyond them
-/// (each border is offset half a lane width; it is an edge when a point 0.1 m past its
-/// middle is off every lane corridor).
-pub fn highway_lane_map(centrelines: &[Vec<[f64; 2]>]) -> Result<LaneMap> {
+/// The road of highway-env as a [`LaneMap`]: its lane centre lines, each `width` wide
+/// (highway-env's is [`HIGHWAY_LANE_WIDTH`]), and as road edges the lane borders with no
+/// lane beyond them (each border is offset half a lane width; it is an edge when a point
+/// 0.1 m past its middle is on no lane's surface).
+pub fn highway_lane_map(centrelines: &[Vec<[f64; 2]>], width: f64) -> Result<LaneMap> {
     let lanes: Vec<Lane> = centrelines
         .iter()
         .enumerate()
@@ -25,29 +25,19 @@ pub fn highway_lane_map(centrelines: &[Vec<[f64; 2]>]) -> Result<LaneMap> {
             id: i.to_string(),
             kind: "highway-env lane".into(),
             centreline: c.clone(),
-            width: Some(HIGHWAY_LANE_WIDTH),
+            width: Some(width),
         })
         .collect();
-    // Corridors without the 0.3 m off-road tolerance: where the road surface ends.
-    let surface = LaneMap::from_lanes(
-        lanes
-            .iter()
-            .map(|l| Lane {
-                width: Some(HIGHWAY_LANE_WIDTH - 2.0 * crate::map::lanes::OFFROAD_MARGIN),
-                ..l.clone()
-            })
-            .collect(),
-        Vec::new(),
-    )?;
+    let surface = LaneMap::from_lanes(lanes.clone(), Vec::new())?;
     let mut edges = Vec::new();
     for (i, c) in centrelines.iter().enumerate() {
         for side in [1.0, -1.0] {
-            let border = offset_polyline(c, side * 0.5 * HIGHWAY_LANE_WIDTH);
-            let beyond = offset_polyline(c, side * (0.5 * HIGHWAY_LANE_WIDTH + 0.1));
+            let border = offset_polyline(c, side * 0.5 * width);
+            let beyond = offset_polyline(c, side * (0.5 * width + 0.1));
             let Some(mid) = polyline_middle(&beyond) else {
                 continue;
             };
-            if surface.offroad(mid) {
+            if !surface.on_surface(mid) {
                 edges.push(RoadLine {
                     id: format!("{i}-{}", if side > 0.0 { "left" } else { "right" }),
                     kind: "ROAD_EDGE_BOUNDARY".into(),
@@ -172,7 +162,8 @@ pub fn collect_demos(
             let s = seed.wrapping_add(k);
             let frames = expert_frames(&bridge, cfg, s)
                 .with_context(|| format!("expert episode, seed {s}"))?;
-            let lanes = std::sync::Arc::new(highway_lane_map(&bridge.lanes()?)?);
+            let lanes =
+                std::sync::Arc::new(highway_lane_map(&bridge.lanes()?, HIGHWAY_LANE_WIDTH)?);
             logs.push(expert_log(cfg, s, &frames, &lanes));
         }
         bridge.close();
@@ -231,7 +222,7 @@ mod tests {
         let c: Vec<Vec<[f64; 2]>> = (0..3)
             .map(|k| vec![[0.0, 4.0 * k as f64], [500.0, 4.0 * k as f64]])
             .collect();
-        let map = highway_lane_map(&c).unwrap();
+        let map = highway_lane_map(&c, HIGHWAY_LANE_WIDTH).unwrap();
         let mut edges: Vec<f64> = map
             .road_lines()
             .iter()

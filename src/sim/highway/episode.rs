@@ -222,28 +222,7 @@ impl SceneSource for HighwayEnv<'_, '_> {
         self.scene.route_at(t)
     }
     fn agents_near(&self, t: i64, at: [f64; 2], radius: f64, out: &mut Vec<AgentState>) -> bool {
-        let k = frame_at_or_before(&self.frames, t);
-        let f = &self.frames[k];
-        let t_back = f.t_us - AGENT_VELOCITY_SPAN_US;
-        let back = (self.frames[0].t_us <= t_back)
-            .then(|| &self.frames[frame_at_or_before(&self.frames, t_back)]);
-        for n in &f.neighbours {
-            if (n.pose.x - at[0]).hypot(n.pose.y - at[1]) > radius {
-                continue;
-            }
-            let vel = back
-                .and_then(|b| b.neighbours.iter().find(|m| m.id == n.id).map(|m| (b, m)))
-                .map_or([0.0, 0.0], |(b, m)| {
-                    let dt = (f.t_us - b.t_us) as f64 * 1e-6;
-                    [(n.pose.x - m.pose.x) / dt, (n.pose.y - m.pose.y) / dt]
-                });
-            out.push(AgentState {
-                pose: n.pose,
-                vel,
-                length: n.length,
-                width: n.width,
-            });
-        }
+        frame_agents(&self.frames, t, at, radius, out);
         true
     }
     fn road(&self) -> Option<Road<'_>> {
@@ -251,6 +230,39 @@ impl SceneSource for HighwayEnv<'_, '_> {
     }
     fn describe(&self) -> String {
         format!("highway-env episode {}", self.expert.name)
+    }
+}
+
+/// The other vehicles within `radius` of `at` in the last of `frames` at or before `t`, each
+/// with its velocity over the last [`AGENT_VELOCITY_SPAN_US`] of frames (0 when it was not
+/// in the frame that long before).
+pub(crate) fn frame_agents(
+    frames: &[SimFrame],
+    t: i64,
+    at: [f64; 2],
+    radius: f64,
+    out: &mut Vec<AgentState>,
+) {
+    let f = &frames[frame_at_or_before(frames, t)];
+    let t_back = f.t_us - AGENT_VELOCITY_SPAN_US;
+    let back = (frames[0].t_us <= t_back).then(|| &frames[frame_at_or_before(frames, t_back)]);
+    for n in &f.neighbours {
+        if (n.pose.x - at[0]).hypot(n.pose.y - at[1]) > radius {
+            continue;
+        }
+        let vel = back
+            .and_then(|b| b.neighbours.iter().find(|m| m.id == n.id).map(|m| (b, m)))
+            .filter(|(b, _)| b.t_us < f.t_us)
+            .map_or([0.0, 0.0], |(b, m)| {
+                let dt = (f.t_us - b.t_us) as f64 * 1e-6;
+                [(n.pose.x - m.pose.x) / dt, (n.pose.y - m.pose.y) / dt]
+            });
+        out.push(AgentState {
+            pose: n.pose,
+            vel,
+            length: n.length,
+            width: n.width,
+        });
     }
 }
 
@@ -277,7 +289,8 @@ fn simulate(
         let ef =
             expert_frames(&bridge, cfg, seed).with_context(|| format!("{name}: expert run"))?;
         let lanes = bridge.lanes()?;
-        let lane_map = std::sync::Arc::new(highway_lane_map(&lanes)?);
+        let lane_map =
+            std::sync::Arc::new(highway_lane_map(&lanes, super::demos::HIGHWAY_LANE_WIDTH)?);
         let expert = expert_log(cfg, seed, &ef, &lane_map);
         let mut world = HighwayEnv::new(&bridge, cfg, seed, &expert)?;
         let opts = RolloutOptions {
@@ -468,5 +481,69 @@ mod tests {
         );
         assert_eq!(crate::observation::history_at(&h, -2_000_000), [60.0, 0.0]);
         assert_eq!(crate::observation::history_at(&h, -50_000), [99.0, 0.0]);
+    }
+
+    /// highway-env's agents group on a hand-made scene: one vehicle 10 m ahead of the ego,
+    /// both at 20 m/s along x, frames at 10 Hz.
+    #[test]
+    fn highway_agents_group_sees_one_vehicle_ten_metres_ahead() {
+        use crate::observation::scene::{InputSet, SceneObs};
+        use crate::sim::highway::bridge::Neighbour;
+        let frames: Vec<SimFrame> = (0..=20)
+            .map(|k| {
+                let t = k * SIM_DT_US;
+                let x = 20.0 * t as f64 * 1e-6;
+                let mut f = crate::sim::highway::bridge::test_frame(t, x, false);
+                f.neighbours = vec![Neighbour {
+                    id: 3,
+                    pose: Pose2::new(x + 10.0, 0.0, 0.0),
+                    speed: 20.0,
+                    length: 5.0,
+                    width: 2.0,
+                }];
+                f
+            })
+            .collect();
+        struct Frames(Vec<SimFrame>);
+        impl SceneSource for Frames {
+            fn route_at(&self, _: i64) -> Option<&Route> {
+                None
+            }
+            fn agents_near(&self, t: i64, at: [f64; 2], r: f64, out: &mut Vec<AgentState>) -> bool {
+                frame_agents(&self.0, t, at, r, out);
+                true
+            }
+            fn road(&self) -> Option<Road<'_>> {
+                None
+            }
+            fn describe(&self) -> String {
+                "frames".into()
+            }
+        }
+        let src = Frames(frames);
+        let inputs = InputSet::parse("agents").unwrap();
+        let t = 1_500_000;
+        let ego = Pose2::new(30.0, 0.0, 0.0);
+        let obs = SceneObs::build(inputs, crate::observation::Frame::Ego, t, &ego, &src).unwrap();
+        let a = obs.agents.unwrap();
+        let want = [10.0, 0.0, 1.0, 0.0, 20.0, 0.0, 5.0, 2.0, 1.0];
+        for (got, want) in a[0].iter().zip(want) {
+            assert!((got - want).abs() < 1e-9, "{:?}", a[0]);
+        }
+        assert!(
+            a[1..].iter().all(|s| s.iter().all(|v| *v == 0.0)),
+            "padding"
+        );
+        // At t = 0.3 s no frame is 0.5 s old: the velocity is 0.
+        let early = Pose2::new(6.0, 0.0, 0.0);
+        let obs = SceneObs::build(
+            inputs,
+            crate::observation::Frame::Ego,
+            300_000,
+            &early,
+            &src,
+        )
+        .unwrap();
+        assert_eq!(obs.agents.unwrap()[0][4], 0.0);
     }
 }
