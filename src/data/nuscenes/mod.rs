@@ -61,6 +61,11 @@ use crate::data::types::{
 };
 use crate::map::DrivableArea;
 
+mod digest;
+mod fast;
+mod scan;
+pub use digest::{log_digest, logs_digest};
+
 /// The sensor channel whose `sample_data` chain gives the ego track.
 pub const EGO_CHANNEL: &str = "LIDAR_TOP";
 /// Largest accepted |coordinate| of a `translation`, metres (the GeoJSON maps use the same).
@@ -576,7 +581,45 @@ fn time_diff(a: i64, b: i64, what: impl FnOnce() -> String) -> Result<i64> {
 /// version folder or table file, malformed JSON, non-finite numbers, values outside the
 /// physical ranges, tables that disagree with each other (see the module docs), dangling or
 /// duplicate tokens, and unknown scene names in [`LoadOptions::scenes`].
+///
+/// Valid tables are read by a streaming fast path (`fast.rs`: the big tables in chunks, only
+/// the rows used kept, two threads); on anything unusual or wrong it hands over to
+/// [`load_nuscenes_reference`], which gives the same logs or the error.
 pub fn load_nuscenes(dataroot: &Path, opts: &LoadOptions) -> Result<Vec<DrivingLog>> {
+    match fast::load(dataroot, opts, fast::default_threads()) {
+        Ok(logs) => Ok(logs),
+        Err(fast::Failure::Map(e)) => Err(e),
+        Err(fast::Failure::Declined(_)) => load_nuscenes_reference(dataroot, opts),
+    }
+}
+
+/// What [`load_nuscenes_fast`] did.
+#[derive(Debug)]
+pub enum FastLoad {
+    /// The fast path loaded the tables.
+    Loaded(Vec<DrivingLog>),
+    /// It declined, for this reason; [`load_nuscenes`] would now run the reference.
+    Declined(String),
+}
+
+/// The fast path of [`load_nuscenes`] alone (for tests and benchmarks), reading each big
+/// table in up to `threads` parts at once: the logs, or why it declined. An error is a map
+/// that failed to load after every table check passed.
+#[doc(hidden)]
+pub fn load_nuscenes_fast(dataroot: &Path, opts: &LoadOptions, threads: usize) -> Result<FastLoad> {
+    match fast::load(dataroot, opts, threads.max(1)) {
+        Ok(logs) => Ok(FastLoad::Loaded(logs)),
+        Err(fast::Failure::Map(e)) => Err(e),
+        Err(fast::Failure::Declined(d)) => Ok(FastLoad::Declined(d.0)),
+    }
+}
+
+/// The reference loader: every table parsed by serde_json in one pass from a whole-file
+/// buffer, every error worded with its file, row, line and column. [`load_nuscenes`] runs it
+/// when its fast path declines; the two give the same logs (`tests/loader_trainval.rs`).
+/// Same contract as [`load_nuscenes`]; it holds a whole big table in memory at a time
+/// (1.3 GB for trainval's `sample_data.json`).
+pub fn load_nuscenes_reference(dataroot: &Path, opts: &LoadOptions) -> Result<Vec<DrivingLog>> {
     let tables = open_tables(dataroot, opts)?;
     let scenes = read_scenes(&tables, opts)?;
     let locations = read_locations(&tables)?;
