@@ -1168,6 +1168,516 @@ fn run_bench_section(opts: &BenchOptions, root: &Path, cache_warmed: bool) -> Re
 }
 
 // ---------------------------------------------------------------------------------------
+// Trainval loading: sim-eval's loader against the nuScenes devkit, each in a process of its
+// own (so that each peak RSS is its own), one after the other in the same run.
+
+/// Goal: sim-eval's trainval load in at most this fraction of the devkit's time.
+pub const GOAL_TRAINVAL_TIME_RATIO: f64 = 0.1;
+/// Goal: sim-eval's peak RSS at most this fraction of the devkit's.
+pub const GOAL_TRAINVAL_MEMORY_RATIO: f64 = 0.25;
+/// The devkit side (`python/bench_devkit_load.py`), fed to the interpreter on stdin.
+pub const DEVKIT_SCRIPT: &str = include_str!("../../python/bench_devkit_load.py");
+/// How long either child may take before it is killed.
+pub const TRAINVAL_LOAD_TIMEOUT: Duration = Duration::from_secs(900);
+/// The table folder the section loads.
+pub const TRAINVAL_VERSION: &str = "v1.0-trainval";
+
+/// What `sim-eval-bench --load-only DATAROOT VERSION` prints: one JSON line.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoadOnly {
+    pub tool: String,
+    pub dataroot: String,
+    pub version: String,
+    /// Wall time of `load_nuscenes` (all scenes, with maps), seconds.
+    pub wall_s: f64,
+    /// Process CPU time over the same span.
+    pub cpu_s: Option<f64>,
+    /// VmHWM of the process right after the load (before the digest), bytes.
+    pub peak_rss_bytes: u64,
+    pub scenes: usize,
+    /// Keyframes (samples) over all logs.
+    pub samples: usize,
+    /// Agent poses (annotations) over all logs.
+    pub annotations: usize,
+    /// Agent tracks (instances) over all logs.
+    pub agents: usize,
+    /// Ego states (LIDAR_TOP ego poses) over all logs.
+    pub ego_states: usize,
+    /// Logs that have a drivable-area map.
+    pub with_map: usize,
+    /// [`sim_eval::data::nuscenes::logs_digest`] of the logs (computed after the timing).
+    pub digest: String,
+}
+
+/// The devkit's run, as `bench_devkit_load.py --no-checks` reports it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DevkitLoad {
+    pub devkit_version: String,
+    pub python: String,
+    /// The whole `NuScenes(...)` constructor, seconds.
+    pub total_s: f64,
+    pub load_tables_s: f64,
+    pub reverse_index_s: f64,
+    pub peak_rss_bytes: u64,
+    pub rows: std::collections::BTreeMap<String, u64>,
+}
+
+/// The trainval loading section.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainvalLoadBench {
+    pub dataroot: String,
+    pub version: String,
+    /// sim-eval's loader, run before and after the devkit.
+    pub sim_eval: Vec<LoadOnly>,
+    pub devkit: Outcome<DevkitLoad>,
+    /// The slower sim-eval run's wall time ÷ the devkit's constructor time.
+    pub time_ratio: Option<f64>,
+    /// The larger sim-eval peak RSS ÷ the devkit's.
+    pub memory_ratio: Option<f64>,
+    pub goal_time_ratio: f64,
+    pub goal_memory_ratio: f64,
+    /// 1-minute load average before the first child and after the last.
+    pub load_avg_start: Option<f64>,
+    pub load_avg_end: Option<f64>,
+}
+
+/// `--load-only`: load every scene with maps, print one [`LoadOnly`] JSON line.
+fn load_only_main(dataroot: &Path, version: &str) -> Result<()> {
+    let out = load_only(dataroot, version)?;
+    println!("{}", serde_json::to_string(&out)?);
+    Ok(())
+}
+
+/// Load every scene of `dataroot/version` with maps, timed, with the process's peak RSS.
+fn load_only(dataroot: &Path, version: &str) -> Result<LoadOnly> {
+    let opts = sim_eval::data::LoadOptions {
+        version: version.to_owned(),
+        scenes: None,
+        load_maps: true,
+    };
+    let sw = Stopwatch::start();
+    let logs = sim_eval::data::load_nuscenes(dataroot, &opts)?;
+    let t = sw.stop();
+    let peak = proc_status_kib("VmHWM").context("no VmHWM in /proc/self/status")? * 1024;
+    let out = LoadOnly {
+        tool: "sim-eval".into(),
+        dataroot: dataroot.display().to_string(),
+        version: version.to_owned(),
+        wall_s: t.wall_s,
+        cpu_s: t.cpu_s,
+        peak_rss_bytes: peak,
+        scenes: logs.len(),
+        samples: logs.iter().map(|l| l.keyframes.len()).sum(),
+        annotations: logs
+            .iter()
+            .flat_map(|l| &l.agents)
+            .map(|a| a.poses.len())
+            .sum(),
+        agents: logs.iter().map(|l| l.agents.len()).sum(),
+        ego_states: logs.iter().map(|l| l.ego.len()).sum(),
+        with_map: logs.iter().filter(|l| l.map.is_some()).count(),
+        digest: sim_eval::data::nuscenes::logs_digest(&logs),
+    };
+    Ok(out)
+}
+
+/// A `kB` field of /proc/self/status, in KiB.
+fn proc_status_kib(field: &str) -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix(field)?.strip_prefix(':'))?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// Run a child to its end (killed past `timeout`), feeding it `stdin`; its stdout and stderr.
+fn run_child(
+    mut cmd: Command,
+    stdin: Option<&[u8]>,
+    timeout: Duration,
+) -> std::result::Result<(std::process::ExitStatus, String, String), String> {
+    let what = cmd.get_program().to_string_lossy().into_owned();
+    cmd.stdin(if stdin.is_some() {
+        Stdio::piped()
+    } else {
+        Stdio::null()
+    })
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped());
+    let mut child = cmd.spawn().map_err(|e| format!("cannot run {what}: {e}"))?;
+    if let (Some(bytes), Some(mut pipe)) = (stdin, child.stdin.take()) {
+        if let Err(e) = pipe.write_all(bytes) {
+            let _ = child.kill();
+            let _ = child.wait();
+            return Err(format!("cannot feed the script to {what}: {e}"));
+        }
+    }
+    let mut out_pipe = child.stdout.take().expect("piped stdout");
+    let mut err_pipe = child.stderr.take().expect("piped stderr");
+    let out_t = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = std::io::Read::read_to_string(&mut out_pipe, &mut s);
+        s
+    });
+    let err_t = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = std::io::Read::read_to_string(&mut err_pipe, &mut s);
+        s
+    });
+    let started = Instant::now();
+    let status = loop {
+        match child.try_wait() {
+            Ok(Some(status)) => break Some(status),
+            Ok(None) if started.elapsed() > timeout => {
+                let _ = child.kill();
+                let _ = child.wait();
+                break None;
+            }
+            Ok(None) => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => return Err(format!("waiting for {what}: {e}")),
+        }
+    };
+    let stdout = out_t.join().unwrap_or_default();
+    let stderr = err_t.join().unwrap_or_default();
+    match status {
+        Some(status) => Ok((status, stdout, stderr)),
+        None => Err(format!(
+            "{what} ran past {} s and was killed",
+            timeout.as_secs()
+        )),
+    }
+}
+
+/// The last line of `stdout` that starts with `{`, parsed.
+fn last_json_line<T: for<'de> Deserialize<'de>>(stdout: &str) -> std::result::Result<T, String> {
+    let line = stdout
+        .lines()
+        .rev()
+        .find(|l| l.trim_start().starts_with('{'))
+        .ok_or("no JSON line on stdout")?;
+    serde_json::from_str(line).map_err(|e| format!("unexpected JSON ({e}): {line}"))
+}
+
+/// sim-eval's loader in a child process (this binary with `--load-only`). A failed load is an
+/// error: the section cannot report a figure for a loader that did not load.
+fn sim_eval_load_child(dataroot: &Path, version: &str) -> Result<LoadOnly> {
+    let exe = std::env::current_exe().context("cannot find the sim-eval-bench binary")?;
+    let mut cmd = Command::new(&exe);
+    cmd.arg("--load-only").arg(dataroot).arg(version);
+    let (status, stdout, stderr) =
+        run_child(cmd, None, TRAINVAL_LOAD_TIMEOUT).map_err(anyhow::Error::msg)?;
+    if !status.success() {
+        bail!(
+            "sim-eval's loader failed on {} ({version}), {status}: {}",
+            dataroot.display(),
+            tail(&stderr, 3)
+        );
+    }
+    last_json_line(&stdout).map_err(|why| anyhow::anyhow!("{} --load-only: {why}", exe.display()))
+}
+
+/// The devkit in a child process, or why there is no figure.
+fn devkit_load_child(python: &Path, dataroot: &Path, version: &str) -> Outcome<DevkitLoad> {
+    let mut cmd = Command::new(python);
+    cmd.arg("-")
+        .arg("--dataroot")
+        .arg(dataroot)
+        .args(["--version", version, "--no-checks"]);
+    let (status, stdout, stderr) =
+        match run_child(cmd, Some(DEVKIT_SCRIPT.as_bytes()), TRAINVAL_LOAD_TIMEOUT) {
+            Ok(r) => r,
+            Err(why) => return Outcome::NotAvailable(why),
+        };
+    if !status.success() {
+        return Outcome::NotAvailable(format!(
+            "{} exited with {status}: {}",
+            python.display(),
+            tail(&stderr, 2)
+        ));
+    }
+    match last_json_line::<DevkitLoad>(&stdout) {
+        Ok(d) if d.total_s > 0.0 && d.peak_rss_bytes > 0 => Outcome::Measured(d),
+        Ok(d) => Outcome::NotAvailable(format!(
+            "{}: implausible figures (total {} s, peak RSS {} bytes)",
+            python.display(),
+            d.total_s,
+            d.peak_rss_bytes
+        )),
+        Err(why) => Outcome::NotAvailable(format!("{}: {why}", python.display())),
+    }
+}
+
+/// The section: sim-eval, the devkit, sim-eval again. Without a root: not available.
+pub fn trainval_loading_bench(
+    root: Option<&Path>,
+    devkit_python: Option<&Path>,
+) -> Result<Outcome<TrainvalLoadBench>> {
+    let Some(root) = root else {
+        return Ok(Outcome::NotAvailable(
+            "no trainval data root (--trainval-root or $SIM_EVAL_TRAINVAL_ROOT)".into(),
+        ));
+    };
+    let version = TRAINVAL_VERSION;
+    if !root.join(version).is_dir() {
+        return Ok(Outcome::NotAvailable(format!(
+            "{} has no {version}/ folder",
+            root.display()
+        )));
+    }
+    let load_avg_start = load_avg();
+    let first = sim_eval_load_child(root, version)?;
+    let devkit = match devkit_python {
+        Some(py) => devkit_load_child(py, root, version),
+        None => Outcome::NotAvailable(
+            "no devkit interpreter (--devkit-python or $SIM_EVAL_DEVKIT_PYTHON): install python/devkit-requirements.txt into a venv".into(),
+        ),
+    };
+    let second = sim_eval_load_child(root, version)?;
+    if first.digest != second.digest {
+        bail!(
+            "sim-eval's loader gave two different results on {} ({} then {})",
+            root.display(),
+            first.digest,
+            second.digest
+        );
+    }
+    let sim_eval = vec![first, second];
+    let worst_s = sim_eval.iter().map(|r| r.wall_s).fold(0.0, f64::max);
+    let worst_rss = sim_eval.iter().map(|r| r.peak_rss_bytes).max().unwrap_or(0);
+    let (time_ratio, memory_ratio) = match devkit.measured() {
+        Some(d) => (
+            Some(worst_s / d.total_s),
+            Some(worst_rss as f64 / d.peak_rss_bytes as f64),
+        ),
+        None => (None, None),
+    };
+    Ok(Outcome::Measured(TrainvalLoadBench {
+        dataroot: root.display().to_string(),
+        version: version.into(),
+        sim_eval,
+        devkit,
+        time_ratio,
+        memory_ratio,
+        goal_time_ratio: GOAL_TRAINVAL_TIME_RATIO,
+        goal_memory_ratio: GOAL_TRAINVAL_MEMORY_RATIO,
+        load_avg_start,
+        load_avg_end: load_avg(),
+    }))
+}
+
+fn gib(bytes: u64) -> f64 {
+    bytes as f64 / (1u64 << 30) as f64
+}
+
+/// The section as plain text.
+pub fn render_trainval_loading(r: &Outcome<TrainvalLoadBench>) -> String {
+    let mut o = String::new();
+    let _ = writeln!(
+        o,
+        "\n5. trainval loading (all scenes with maps; each loader in its own process)"
+    );
+    let t = match r {
+        Outcome::Measured(t) => t,
+        Outcome::NotAvailable(why) => {
+            let _ = writeln!(o, "   not available: {why}");
+            return o;
+        }
+    };
+    let la = |v: Option<f64>| v.map_or("?".to_string(), |v| format!("{v:.2}"));
+    let _ = writeln!(
+        o,
+        "   {} ({}), load average {} → {}",
+        t.dataroot,
+        t.version,
+        la(t.load_avg_start),
+        la(t.load_avg_end)
+    );
+    if let Some(s) = t.sim_eval.first() {
+        let _ = writeln!(
+            o,
+            "   {} scenes, {} samples, {} annotations, {} ego states, {} with a map; digest {}",
+            s.scenes, s.samples, s.annotations, s.ego_states, s.with_map, s.digest
+        );
+    }
+    let _ = writeln!(o, "   {:<36} {:>9} {:>12}", "", "wall s", "peak RSS");
+    let names = ["sim-eval (before the devkit)", "sim-eval (after the devkit)"];
+    for (s, name) in t.sim_eval.iter().zip(names) {
+        let cpu = s
+            .cpu_s
+            .map_or_else(String::new, |c| format!(" (cpu/wall {:.2})", c / s.wall_s));
+        let _ = writeln!(
+            o,
+            "   {:<36} {:>9.2} {:>8.2} GiB{cpu}",
+            name,
+            s.wall_s,
+            gib(s.peak_rss_bytes)
+        );
+    }
+    match &t.devkit {
+        Outcome::Measured(d) => {
+            let _ = writeln!(
+                o,
+                "   {:<36} {:>9.2} {:>8.2} GiB (tables {:.1} s, reverse index {:.1} s)",
+                format!("nuscenes-devkit {}", d.devkit_version),
+                d.total_s,
+                gib(d.peak_rss_bytes),
+                d.load_tables_s,
+                d.reverse_index_s
+            );
+        }
+        Outcome::NotAvailable(why) => {
+            let _ = writeln!(o, "   nuscenes-devkit: not available ({why})");
+        }
+    }
+    let verdict = |ratio: Option<f64>, goal: f64| match ratio {
+        Some(x) if x <= goal => format!("{x:.3}× (goal ≤ {goal}×: met)"),
+        Some(x) => format!("{x:.3}× (goal ≤ {goal}×: NOT met)"),
+        None => format!("? (goal ≤ {goal}×: no devkit figure)"),
+    };
+    let _ = writeln!(
+        o,
+        "   sim-eval / devkit: time {}, memory {} (the slower and larger sim-eval run)",
+        verdict(t.time_ratio, t.goal_time_ratio),
+        verdict(t.memory_ratio, t.goal_memory_ratio)
+    );
+    o
+}
+
+#[cfg(test)]
+mod trainval_loading_tests {
+    use super::*;
+
+    fn fake_python(dir: &Path, body: &str) -> PathBuf {
+        use std::os::unix::fs::PermissionsExt;
+        let p = dir.join("fake-python");
+        std::fs::write(&p, format!("#!/bin/sh\ncat > /dev/null\n{body}\n")).unwrap();
+        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o755)).unwrap();
+        p
+    }
+
+    #[test]
+    fn without_a_root_the_section_is_not_available() {
+        let r = trainval_loading_bench(None, None).unwrap();
+        assert!(
+            matches!(&r, Outcome::NotAvailable(w) if w.contains("--trainval-root")),
+            "{r:?}"
+        );
+        let text = render_trainval_loading(&r);
+        assert!(text.contains("5. trainval loading") && text.contains("not available: "), "{text}");
+        let dir = tempfile::tempdir().unwrap();
+        let r = trainval_loading_bench(Some(dir.path()), None).unwrap();
+        assert!(
+            matches!(&r, Outcome::NotAvailable(w) if w.contains("v1.0-trainval")),
+            "{r:?}"
+        );
+    }
+
+    #[test]
+    fn devkit_child_results_and_failures() {
+        let dir = tempfile::tempdir().unwrap();
+        let ok = fake_python(
+            dir.path(),
+            r#"echo progress >&2; echo '{"devkit_version": "1.2.0", "python": "3.11.7", "total_s": 50.0, "load_tables_s": 41.0, "reverse_index_s": 9.0, "peak_rss_bytes": 8000000000, "rows": {"scene": 850}}'"#,
+        );
+        match devkit_load_child(&ok, dir.path(), TRAINVAL_VERSION) {
+            Outcome::Measured(d) => {
+                assert_eq!((d.total_s, d.peak_rss_bytes), (50.0, 8_000_000_000));
+                assert_eq!(d.rows["scene"], 850);
+            }
+            other => panic!("{other:?}"),
+        }
+        let failing = fake_python(dir.path(), "echo 'bench_devkit_load: error: no table folder' >&2; exit 1");
+        let r = devkit_load_child(&failing, dir.path(), TRAINVAL_VERSION);
+        assert!(
+            matches!(&r, Outcome::NotAvailable(w) if w.contains("no table folder")),
+            "{r:?}"
+        );
+        let zero = fake_python(
+            dir.path(),
+            r#"echo '{"devkit_version": "1", "python": "3", "total_s": 0.0, "load_tables_s": 0, "reverse_index_s": 0, "peak_rss_bytes": 1, "rows": {}}'"#,
+        );
+        assert!(matches!(
+            devkit_load_child(&zero, dir.path(), TRAINVAL_VERSION),
+            Outcome::NotAvailable(w) if w.contains("implausible")
+        ));
+        let missing = devkit_load_child(Path::new("/nonexistent/python3"), dir.path(), TRAINVAL_VERSION);
+        assert!(
+            matches!(&missing, Outcome::NotAvailable(w) if w.contains("/nonexistent/python3")),
+            "{missing:?}"
+        );
+    }
+
+    #[test]
+    fn load_only_reports_the_mini_logs() {
+        let Some(root) = std::env::var_os("NUSCENES_DATAROOT")
+            .map(PathBuf::from)
+            .filter(|p| p.join("v1.0-mini").is_dir())
+        else {
+            eprintln!("skipped: NUSCENES_DATAROOT does not hold v1.0-mini");
+            return;
+        };
+        let r = load_only(&root, "v1.0-mini").unwrap();
+        assert_eq!((r.scenes, r.samples, r.ego_states, r.with_map), (10, 404, 1980, 10));
+        assert!(r.wall_s > 0.0 && r.peak_rss_bytes > 0);
+        // The digest of tests/loader_trainval.rs (the loader before the fast path).
+        assert_eq!(
+            r.digest,
+            "1d599fcd73940377f1bb0c9766d76dc6f37a7a2909d9b14a4e9e153194b30b15"
+        );
+        assert!(load_only(&root, "v9-none").is_err());
+    }
+
+    #[test]
+    fn render_shows_ratios_against_the_goals() {
+        let run = |wall_s: f64, rss: u64| LoadOnly {
+            tool: "sim-eval".into(),
+            dataroot: "/d".into(),
+            version: TRAINVAL_VERSION.into(),
+            wall_s,
+            cpu_s: Some(wall_s),
+            peak_rss_bytes: rss,
+            scenes: 850,
+            samples: 34149,
+            annotations: 1_166_187,
+            agents: 64_386,
+            ego_states: 334_196,
+            with_map: 850,
+            digest: "ab".into(),
+        };
+        let b = TrainvalLoadBench {
+            dataroot: "/d".into(),
+            version: TRAINVAL_VERSION.into(),
+            sim_eval: vec![run(4.0, 1 << 28), run(6.0, 1 << 29)],
+            devkit: Outcome::Measured(DevkitLoad {
+                devkit_version: "1.2.0".into(),
+                python: "3.11.7".into(),
+                total_s: 50.0,
+                load_tables_s: 41.0,
+                reverse_index_s: 9.0,
+                peak_rss_bytes: 1 << 33,
+                rows: Default::default(),
+            }),
+            time_ratio: Some(6.0 / 50.0),
+            memory_ratio: Some(1.0 / 16.0),
+            goal_time_ratio: GOAL_TRAINVAL_TIME_RATIO,
+            goal_memory_ratio: GOAL_TRAINVAL_MEMORY_RATIO,
+            load_avg_start: Some(1.0),
+            load_avg_end: Some(2.0),
+        };
+        let text = render_trainval_loading(&Outcome::Measured(b.clone()));
+        assert!(text.contains("time 0.120× (goal ≤ 0.1×: NOT met)"), "{text}");
+        assert!(text.contains("memory 0.062× (goal ≤ 0.25×: met)"), "{text}");
+        assert!(text.contains("nuscenes-devkit 1.2.0") && text.contains("8.00 GiB"), "{text}");
+        let json = serde_json::to_string(&b).unwrap();
+        let back: TrainvalLoadBench = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, b);
+    }
+}
+
+// ---------------------------------------------------------------------------------------
 // Rendering
 
 fn cpu_note(t: &Timing) -> String {
@@ -1594,6 +2104,19 @@ struct BenchArgs {
     /// Write the report as JSON here too.
     #[arg(long, default_value = "reports/bench.json")]
     out: PathBuf,
+    /// Data root holding v1.0-trainval/ (e.g. the synthetic one from
+    /// python/make_synthetic_trainval.py) for the trainval loading section.
+    #[arg(long, env = "SIM_EVAL_TRAINVAL_ROOT")]
+    trainval_root: Option<PathBuf>,
+    /// Python with the nuscenes-devkit (python/devkit-requirements.txt) for that section.
+    #[arg(long, env = "SIM_EVAL_DEVKIT_PYTHON")]
+    devkit_python: Option<PathBuf>,
+    /// Run only the trainval loading section.
+    #[arg(long)]
+    trainval_loading_only: bool,
+    /// Internal (the trainval section's child): load DATAROOT/VERSION, print one JSON line.
+    #[arg(long, num_args = 2, value_names = ["DATAROOT", "VERSION"], hide = true)]
+    load_only: Option<Vec<String>>,
 }
 
 /// highway-env through the bridge next to the Rust kinematic backend, in the same run.
@@ -1628,6 +2151,17 @@ fn highway_section(a: &BenchArgs, report: &BenchReport) -> Result<serde_json::Va
 }
 
 fn run_main(a: BenchArgs) -> Result<()> {
+    if let Some(v) = &a.load_only {
+        return load_only_main(Path::new(&v[0]), &v[1]);
+    }
+    if a.trainval_loading_only {
+        let tv = trainval_loading_bench(a.trainval_root.as_deref(), a.devkit_python.as_deref())?;
+        print!("{}", render_trainval_loading(&tv));
+        let json = serde_json::json!({ "format": BENCH_FORMAT, "trainval_loading": tv });
+        sim_eval::util::io::write_json(&a.out, &json)?;
+        eprintln!("wrote {}", a.out.display());
+        return Ok(());
+    }
     let opts = BenchOptions {
         dataroot: a.dataroot.clone(),
         cache_dir: a.cache_dir.clone(),
@@ -1638,6 +2172,9 @@ fn run_main(a: BenchArgs) -> Result<()> {
     print!("{}", render(&report));
     let mut json = serde_json::to_value(&report)?;
     json["highway_bridge"] = highway_section(&a, &report)?;
+    let tv = trainval_loading_bench(a.trainval_root.as_deref(), a.devkit_python.as_deref())?;
+    print!("{}", render_trainval_loading(&tv));
+    json["trainval_loading"] = serde_json::to_value(&tv)?;
     sim_eval::util::io::write_json(&a.out, &json)?;
     eprintln!("wrote {}", a.out.display());
     Ok(())
