@@ -195,6 +195,43 @@ fn required<T>(v: Option<T>) -> Scan<T> {
     v.ok_or(Stop::Decline("a missing field"))
 }
 
+/// The fields of the big tables in the devkit's order (the scanner matches a key at its
+/// expected place with one comparison; any order is read).
+const SAMPLE_DATA_KEYS: &[&[u8]] = &[
+    b"\"token\"",
+    b"\"sample_token\"",
+    b"\"ego_pose_token\"",
+    b"\"calibrated_sensor_token\"",
+    b"\"timestamp\"",
+    b"\"fileformat\"",
+    b"\"is_key_frame\"",
+    b"\"height\"",
+    b"\"width\"",
+    b"\"filename\"",
+    b"\"prev\"",
+    b"\"next\"",
+];
+const EGO_POSE_KEYS: &[&[u8]] = &[
+    b"\"token\"",
+    b"\"timestamp\"",
+    b"\"rotation\"",
+    b"\"translation\"",
+];
+const ANNOTATION_KEYS: &[&[u8]] = &[
+    b"\"token\"",
+    b"\"sample_token\"",
+    b"\"instance_token\"",
+    b"\"visibility_token\"",
+    b"\"attribute_tokens\"",
+    b"\"translation\"",
+    b"\"size\"",
+    b"\"rotation\"",
+    b"\"prev\"",
+    b"\"next\"",
+    b"\"num_lidar_pts\"",
+    b"\"num_radar_pts\"",
+];
+
 struct SampleDataTable;
 struct SampleDataRow<'a> {
     token: &'a [u8],
@@ -216,14 +253,14 @@ impl Table for SampleDataTable {
     fn parse<'a>(c: &mut Cursor<'a>) -> Scan<SampleDataRow<'a>> {
         let (mut token, mut sample, mut ego, mut calib, mut key, mut prev, mut next) =
             (None, None, None, None, None, None, None);
-        c.object(|c, k| match k {
-            b"token" => first(&mut token, string(c)),
-            b"sample_token" => first(&mut sample, string(c)),
-            b"ego_pose_token" => first(&mut ego, string(c)),
-            b"calibrated_sensor_token" => first(&mut calib, c.token()),
-            b"is_key_frame" => first(&mut key, c.boolean()),
-            b"prev" => first(&mut prev, string(c)),
-            b"next" => first(&mut next, string(c)),
+        c.object_keyed(SAMPLE_DATA_KEYS, |c, k| match k {
+            0 => first(&mut token, string(c)),
+            1 => first(&mut sample, string(c)),
+            2 => first(&mut ego, string(c)),
+            3 => first(&mut calib, c.token()),
+            6 => first(&mut key, c.boolean()),
+            10 => first(&mut prev, string(c)),
+            11 => first(&mut next, string(c)),
             _ => c.skip_value(0),
         })?;
         Ok(SampleDataRow {
@@ -251,11 +288,11 @@ impl Table for EgoPoseTable {
     #[inline]
     fn parse<'a>(c: &mut Cursor<'a>) -> Scan<EgoPoseRow<'a>> {
         let (mut token, mut t, mut tr, mut rot) = (None, None, None, None);
-        c.object(|c, k| match k {
-            b"token" => first(&mut token, c.token()),
-            b"timestamp" => first(&mut t, c.int()),
-            b"translation" => first(&mut tr, c.f64_array::<3>()),
-            b"rotation" => first(&mut rot, c.f64_array::<4>()),
+        c.object_keyed(EGO_POSE_KEYS, |c, k| match k {
+            0 => first(&mut token, c.token()),
+            1 => first(&mut t, c.int()),
+            2 => first(&mut rot, c.f64_array::<4>()),
+            3 => first(&mut tr, c.f64_array::<3>()),
             _ => c.skip_value(0),
         })?;
         Ok(EgoPoseRow {
@@ -285,15 +322,15 @@ impl Table for AnnotationTable {
     fn parse<'a>(c: &mut Cursor<'a>) -> Scan<AnnotationRow<'a>> {
         let (mut token, mut sample, mut instance, mut tr, mut size, mut rot, mut prev, mut next) =
             (None, None, None, None, None, None, None, None);
-        c.object(|c, k| match k {
-            b"token" => first(&mut token, string(c)),
-            b"sample_token" => first(&mut sample, c.token()),
-            b"instance_token" => first(&mut instance, c.token()),
-            b"translation" => first(&mut tr, c.f64_values::<3>()),
-            b"size" => first(&mut size, c.f64_values::<3>()),
-            b"rotation" => first(&mut rot, c.f64_values::<4>()),
-            b"prev" => first(&mut prev, string(c)),
-            b"next" => first(&mut next, string(c)),
+        c.object_keyed(ANNOTATION_KEYS, |c, k| match k {
+            0 => first(&mut token, string(c)),
+            1 => first(&mut sample, c.token()),
+            2 => first(&mut instance, c.token()),
+            5 => first(&mut tr, c.f64_values::<3>()),
+            6 => first(&mut size, c.f64_values::<3>()),
+            7 => first(&mut rot, c.f64_values::<4>()),
+            8 => first(&mut prev, string(c)),
+            9 => first(&mut next, string(c)),
             _ => c.skip_value(0),
         })?;
         Ok(AnnotationRow {

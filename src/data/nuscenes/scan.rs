@@ -35,7 +35,7 @@ pub(super) const NO_TOKEN: u128 = u128::MAX;
 const MAX_DEPTH: usize = 100;
 
 /// Chunk size of the reads.
-const CHUNK: usize = 1 << 20;
+const CHUNK: usize = 1 << 17;
 
 /// Byte classes inside a string: 0 plain, 1 the closing quote, 2 anything the fast path
 /// declines (backslash, control characters, non-ASCII).
@@ -346,6 +346,50 @@ impl<'a> Cursor<'a> {
             }
             b'{' => self.object(|c, _| c.skip_value(depth + 1)),
             _ => self.number().map(|_| ()),
+        }
+    }
+
+    /// An object whose keys are expected in the order of `keys` (each with its quotes, e.g.
+    /// `b"\"token\""`): `on_field(cursor, k)` reads each field's value, `k` the key's index
+    /// in `keys` or `usize::MAX` for any other key. A key where its place in `keys` says is
+    /// matched by one comparison; others are read and looked up.
+    #[inline]
+    pub(super) fn object_keyed(
+        &mut self,
+        keys: &[&[u8]],
+        mut on_field: impl FnMut(&mut Self, usize) -> Scan<()>,
+    ) -> Scan<()> {
+        self.eat(b'{', "an object was expected")?;
+        if self.ws()? == b'}' {
+            self.i += 1;
+            return Ok(());
+        }
+        let mut next = 0;
+        loop {
+            self.ws()?;
+            let k = match keys.get(next) {
+                Some(&k) if self.b.get(self.i..self.i + k.len()) == Some(k) => {
+                    self.i += k.len();
+                    next
+                }
+                _ => {
+                    let key = self.string()?;
+                    keys.iter()
+                        .position(|k| &k[1..k.len() - 1] == key)
+                        .unwrap_or(usize::MAX)
+                }
+            };
+            next = if k == usize::MAX { next + 1 } else { k + 1 };
+            self.eat(b':', "a malformed object")?;
+            on_field(self, k)?;
+            match self.ws()? {
+                b',' => self.i += 1,
+                b'}' => {
+                    self.i += 1;
+                    return Ok(());
+                }
+                _ => return Err(Stop::Decline("a malformed object")),
+            }
         }
     }
 
