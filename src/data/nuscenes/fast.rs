@@ -2,7 +2,7 @@
 //! path of the parent module (the *reference*), at trainval scale.
 //!
 //! * The three big tables (`sample_data`, `ego_pose`, `sample_annotation`: 2.5 GB in
-//!   v1.0-trainval) are streamed in 1 MiB chunks by [`scan`](super::scan), so they are never
+//!   v1.0-trainval) are streamed in 128 KiB chunks by [`scan`](super::scan), so they are never
 //!   held in memory whole; only the rows that are used are kept, in compact form (tokens as
 //!   `u128`, numbers parsed only for the rows that are used).
 //! * `sample_data` and then `ego_pose` are read on one thread, `instance` and
@@ -453,6 +453,14 @@ struct LidarRow {
     next: u128,
 }
 
+/// What one part of `ego_pose.json` gives: the needed poses by slot.
+#[derive(Default)]
+struct EgoPosePart {
+    poses: Vec<(u32, EgoPose)>,
+    /// The slot after the last one found.
+    next_slot: usize,
+}
+
 #[derive(Clone, Copy)]
 struct EgoPose {
     t_us: i64,
@@ -483,6 +491,8 @@ struct PartLidarRow {
 
 #[derive(Default)]
 struct SampleDataPart {
+    /// The last calibrated sensor looked up (rows of one sensor's chain follow each other).
+    last_calib: Option<(u128, bool)>,
     /// The last sample looked up ([`Samples::near`]).
     last: usize,
     rows: Vec<PartLidarRow>,
@@ -507,9 +517,16 @@ fn read_ego_track(
         threads,
         SampleDataPart::default,
         |part, r| {
-            let lidar = *calib
-                .get(&r.calibrated_sensor)
-                .ok_or("a calibrated_sensor_token that is not in calibrated_sensor.json")?;
+            let lidar = match part.last_calib {
+                Some((t, l)) if t == r.calibrated_sensor => l,
+                _ => {
+                    let l = *calib
+                        .get(&r.calibrated_sensor)
+                        .ok_or("a calibrated_sensor_token that is not in calibrated_sensor.json")?;
+                    part.last_calib = Some((r.calibrated_sensor, l));
+                    l
+                }
+            };
             if !lidar {
                 return Ok(());
             }
@@ -568,18 +585,30 @@ fn read_ego_track(
     }
 
     let filter = TokenFilter::new(ego_slot.keys().copied());
-    let parts = scan_parts::<EgoPoseTable, Vec<(u32, EgoPose)>>(
+    // The needed tokens by slot: the order of the LIDAR_TOP rows, which ego_pose.json tends to
+    // follow, so the slot after the last one found is tried before the map.
+    let mut by_slot = vec![0u128; ego_slot.len()];
+    for (&t, &slot) in &ego_slot {
+        by_slot[slot as usize] = t;
+    }
+    let parts = scan_parts::<EgoPoseTable, EgoPosePart>(
         tables,
         "ego_pose.json",
         threads,
-        Vec::new,
+        EgoPosePart::default,
         |part, r| {
             if !filter.may_contain(r.token) {
                 return Ok(());
             }
-            let Some(&slot) = ego_slot.get(&r.token) else {
-                return Ok(());
+            let slot = match by_slot.get(part.next_slot) {
+                Some(&t) if t == r.token => part.next_slot as u32,
+                _ => match ego_slot.get(&r.token) {
+                    Some(&slot) => slot,
+                    None => return Ok(()),
+                },
             };
+            part.next_slot = slot as usize + 1;
+            let part = &mut part.poses;
             let translation = parse_f64s::<3>(r.translation);
             let rotation = parse_f64s::<4>(r.rotation);
             if !(coordinates_ok(&translation)
@@ -599,7 +628,7 @@ fn read_ego_track(
         },
     )?;
     tr.poses = vec![None; ego_slot.len()];
-    for (slot, pose) in parts.into_iter().flatten() {
+    for (slot, pose) in parts.into_iter().flat_map(|p| p.poses) {
         let p = &mut tr.poses[slot as usize];
         if p.is_some() {
             return decline("ego_pose.json: a token in two rows");

@@ -5,12 +5,16 @@
 //! one [`DrivingLog`] per scene.
 //!
 //! The tables of a full download are large (trainval's `sample_data.json` holds every camera,
-//! radar and lidar sweep), so each table is parsed in one streaming pass into typed rows that
-//! borrow from the file's bytes; only the fields used here are read, unknown fields are
-//! ignored, and only the rows that are needed are kept. Every lookup goes through a hash map,
-//! so the whole load is linear in the size of the tables. A UTF-8 byte-order mark at the start
-//! of a table is skipped (line and column numbers then count from after it, as editors show
-//! them); a UTF-16 one is an error.
+//! radar and lidar sweep: 1.3 GB), so [`load_nuscenes`] first tries a fast path (`fast.rs`,
+//! `scan.rs`): the three big tables are streamed in 128 KiB chunks, in parts on threads, and
+//! only the rows used are kept, compactly. It declines anything outside its subset of JSON or
+//! any check that fails, and then the reference loader ([`load_nuscenes_reference`]) runs:
+//! each table parsed by serde_json in one pass into typed rows that borrow from the file's
+//! bytes, only the fields used read, unknown fields ignored, only the rows needed kept. Both
+//! give the same logs; errors are always the reference's. Every lookup goes through a hash
+//! map, so either load is linear in the size of the tables. A UTF-8 byte-order mark at the
+//! start of a table is skipped (line and column numbers then count from after it, as editors
+//! show them); a UTF-16 one is an error.
 //!
 //! Bad input gives an error that names the file and, where possible, the row token, the
 //! missing token, or the line and column of the problem.

@@ -55,22 +55,6 @@ static STRING_CLASS: [u8; 256] = {
     t
 };
 
-/// Value of a lower-case hex digit, 0xFF for any other byte.
-static HEX: [u8; 256] = {
-    let mut t = [0xFFu8; 256];
-    let mut i = 0;
-    while i < 10 {
-        t[b'0' as usize + i] = i as u8;
-        i += 1;
-    }
-    let mut i = 0;
-    while i < 6 {
-        t[b'a' as usize + i] = 10 + i as u8;
-        i += 1;
-    }
-    t
-};
-
 /// A position in a chunk.
 pub(super) struct Cursor<'a> {
     b: &'a [u8],
@@ -469,6 +453,14 @@ fn non_digits(w: u64) -> u64 {
 /// The end of the run of digits that starts at `j`.
 #[inline]
 fn digits_end(b: &[u8], mut j: usize) -> Scan<usize> {
+    // Sixteen bytes without a loop (most numbers of the tables end within them).
+    if let (Some(w0), Some(w1)) = (word(b, j), word(b, j + 8)) {
+        let m = u128::from(non_digits(w0)) | (u128::from(non_digits(w1)) << 64);
+        if m != 0 {
+            return Ok(j + (m.trailing_zeros() / 8) as usize);
+        }
+        j += 16;
+    }
     while let Some(w) = word(b, j) {
         let m = non_digits(w);
         if m != 0 {
@@ -490,13 +482,32 @@ fn digits_end(b: &[u8], mut j: usize) -> Scan<usize> {
 pub(super) fn hex_token(s: &[u8]) -> Option<u128> {
     let s: &[u8; 32] = s.try_into().ok()?;
     let mut v: u128 = 0;
-    let mut bad = 0u8;
-    for &c in s {
-        let d = HEX[c as usize];
-        bad |= d;
-        v = (v << 4) | u128::from(d & 0x0F);
+    for k in 0..4 {
+        let w: [u8; 8] = s[8 * k..8 * k + 8].try_into().ok()?;
+        v = (v << 32) | u128::from(hex8(u64::from_le_bytes(w))?);
     }
-    (bad & 0xF0 == 0 && v != NO_TOKEN).then_some(v)
+    (v != NO_TOKEN).then_some(v)
+}
+
+/// Eight lower-case hex digits (the first in the lowest byte of `x`) as their value, eight
+/// bytes at a time.
+#[inline]
+fn hex8(x: u64) -> Option<u32> {
+    // Per byte, below 0x80: the high bit of (x + 0x80 - lo) & !(x + 0x7F - hi) says lo..=hi.
+    let in_range = |lo: u64, hi: u64| {
+        x.wrapping_add(ONES * (0x80 - lo)) & !x.wrapping_add(ONES * (0x7F - hi)) & HIGH
+    };
+    let valid = in_range(0x30, 0x39) | in_range(0x61, 0x66);
+    if valid != HIGH || x & HIGH != 0 {
+        return None;
+    }
+    // '0'..='9' have the low nibble of their value, 'a'..='f' that minus 9 and bit 6 set.
+    let n = (x & (ONES * 0x0F)) + ((x >> 6) & ONES) * 9;
+    // Pairs of nibbles into bytes (first digit high), then the four bytes in digit order.
+    let pairs = ((n & 0x000F_000F_000F_000F) << 4) | ((n >> 8) & 0x000F_000F_000F_000F);
+    let quads = (pairs | (pairs >> 8)) & 0x0000_FFFF_0000_FFFF;
+    let le = ((quads | (quads >> 16)) & 0xFFFF_FFFF) as u32;
+    Some(le.swap_bytes())
 }
 
 /// Hex token of a string field read by the serde path (`None`: not a plain token).
@@ -1085,6 +1096,40 @@ mod tests {
                 let first = (m != 0).then(|| m.trailing_zeros() as usize);
                 assert_eq!(first, special, "{bytes:?}");
             }
+        }
+    }
+
+    #[test]
+    fn hex_tokens_decode_as_the_digits_say() {
+        use rand::{RngExt, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        for _ in 0..20_000 {
+            let v: u128 = rng.random();
+            let text = format!("{v:032x}");
+            assert_eq!(
+                hex_token(text.as_bytes()),
+                (v != NO_TOKEN).then_some(v),
+                "{text}"
+            );
+            // One byte changed to anything: decoded only when it is still a lower-case digit.
+            let mut bad = text.clone().into_bytes();
+            let k = rng.random_range(0..32);
+            bad[k] = rng.random();
+            let expect = std::str::from_utf8(&bad)
+                .ok()
+                .filter(|t| t.bytes().all(|c| matches!(c, b'0'..=b'9' | b'a'..=b'f')))
+                .map(|t| u128::from_str_radix(t, 16).unwrap())
+                .filter(|&v| v != NO_TOKEN);
+            assert_eq!(hex_token(&bad), expect, "{bad:?}");
+        }
+        for c in 0..=255u8 {
+            let mut t = [b'7'; 32];
+            t[5] = c;
+            assert_eq!(
+                hex_token(&t).is_some(),
+                matches!(c, b'0'..=b'9' | b'a'..=b'f'),
+                "{c}"
+            );
         }
     }
 
