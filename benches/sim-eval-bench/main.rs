@@ -1227,13 +1227,18 @@ pub struct DevkitLoad {
 pub struct TrainvalLoadBench {
     pub dataroot: String,
     pub version: String,
-    /// sim-eval's loader, run before and after the devkit.
+    /// sim-eval's loader, run once before the devkit and twice after it.
     pub sim_eval: Vec<LoadOnly>,
     pub devkit: Outcome<DevkitLoad>,
-    /// The slower sim-eval run's wall time ÷ the devkit's constructor time.
+    /// The median sim-eval wall time ÷ the devkit's constructor time (the goal's figure: a
+    /// 2–4 s run is more exposed to other load's bursts than the devkit's 40–60 s).
     pub time_ratio: Option<f64>,
+    /// The slowest sim-eval run's wall time ÷ the devkit's.
+    pub time_ratio_slowest: Option<f64>,
     /// The larger sim-eval peak RSS ÷ the devkit's.
     pub memory_ratio: Option<f64>,
+    /// Whether sim-eval's scene, sample and annotation counts are the devkit's row counts.
+    pub counts_agree: Option<bool>,
     pub goal_time_ratio: f64,
     pub goal_memory_ratio: f64,
     /// 1-minute load average before the first child and after the last.
@@ -1410,7 +1415,23 @@ fn devkit_load_child(python: &Path, dataroot: &Path, version: &str) -> Outcome<D
     }
 }
 
-/// The section: sim-eval, the devkit, sim-eval again. Without a root: not available.
+/// Read every table of `dir` once, untimed, so that each child starts with the tables in the
+/// page cache (the devkit's 8 GB can push some of them out, and the next child would then
+/// time the disk). Best effort: a table that cannot be read is the child's to report.
+fn warm_page_cache(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    let mut buf = vec![0u8; 1 << 20];
+    for e in entries.flatten() {
+        if let Ok(mut f) = std::fs::File::open(e.path()) {
+            while matches!(std::io::Read::read(&mut f, &mut buf), Ok(n) if n > 0) {}
+        }
+    }
+}
+
+/// The section: sim-eval, the devkit, sim-eval again, each after [`warm_page_cache`].
+/// Without a root: not available.
 pub fn trainval_loading_bench(
     root: Option<&Path>,
     devkit_python: Option<&Path>,
@@ -1427,40 +1448,61 @@ pub fn trainval_loading_bench(
             root.display()
         )));
     }
+    let tables = root.join(version);
     let load_avg_start = load_avg();
+    warm_page_cache(&tables);
     let first = sim_eval_load_child(root, version)?;
     let devkit = match devkit_python {
-        Some(py) => devkit_load_child(py, root, version),
+        Some(py) => {
+            warm_page_cache(&tables);
+            devkit_load_child(py, root, version)
+        }
         None => Outcome::NotAvailable(
             "no devkit interpreter (--devkit-python or $SIM_EVAL_DEVKIT_PYTHON): install python/devkit-requirements.txt into a venv".into(),
         ),
     };
-    let second = sim_eval_load_child(root, version)?;
-    if first.digest != second.digest {
-        bail!(
-            "sim-eval's loader gave two different results on {} ({} then {})",
-            root.display(),
-            first.digest,
-            second.digest
-        );
+    let mut sim_eval = vec![first];
+    for _ in 0..2 {
+        warm_page_cache(&tables);
+        let again = sim_eval_load_child(root, version)?;
+        if again.digest != sim_eval[0].digest {
+            bail!(
+                "sim-eval's loader gave two different results on {} ({} then {})",
+                root.display(),
+                sim_eval[0].digest,
+                again.digest
+            );
+        }
+        sim_eval.push(again);
     }
-    let sim_eval = vec![first, second];
-    let worst_s = sim_eval.iter().map(|r| r.wall_s).fold(0.0, f64::max);
+    let mut walls: Vec<f64> = sim_eval.iter().map(|r| r.wall_s).collect();
+    walls.sort_by(f64::total_cmp);
+    let (median_s, slowest_s) = (walls[walls.len() / 2], walls[walls.len() - 1]);
     let worst_rss = sim_eval.iter().map(|r| r.peak_rss_bytes).max().unwrap_or(0);
-    let (time_ratio, memory_ratio) = match devkit.measured() {
+    let (time_ratio, time_ratio_slowest, memory_ratio) = match devkit.measured() {
         Some(d) => (
-            Some(worst_s / d.total_s),
+            Some(median_s / d.total_s),
+            Some(slowest_s / d.total_s),
             Some(worst_rss as f64 / d.peak_rss_bytes as f64),
         ),
-        None => (None, None),
+        None => (None, None, None),
     };
+    let counts_agree = devkit.measured().map(|d| {
+        let s = &sim_eval[0];
+        let row = |t: &str| d.rows.get(t).copied();
+        row("scene") == Some(s.scenes as u64)
+            && row("sample") == Some(s.samples as u64)
+            && row("sample_annotation") == Some(s.annotations as u64)
+    });
     Ok(Outcome::Measured(TrainvalLoadBench {
         dataroot: root.display().to_string(),
         version: version.into(),
         sim_eval,
         devkit,
         time_ratio,
+        time_ratio_slowest,
         memory_ratio,
+        counts_agree,
         goal_time_ratio: GOAL_TRAINVAL_TIME_RATIO,
         goal_memory_ratio: GOAL_TRAINVAL_MEMORY_RATIO,
         load_avg_start,
@@ -1477,7 +1519,7 @@ pub fn render_trainval_loading(r: &Outcome<TrainvalLoadBench>) -> String {
     let mut o = String::new();
     let _ = writeln!(
         o,
-        "\n5. trainval loading (all scenes with maps; each loader in its own process)"
+        "\n5. trainval loading (all scenes with maps; each loader in its own process, tables in the page cache)"
     );
     let t = match r {
         Outcome::Measured(t) => t,
@@ -1503,7 +1545,11 @@ pub fn render_trainval_loading(r: &Outcome<TrainvalLoadBench>) -> String {
         );
     }
     let _ = writeln!(o, "   {:<36} {:>9} {:>12}", "", "wall s", "peak RSS");
-    let names = ["sim-eval (before the devkit)", "sim-eval (after the devkit)"];
+    let names = [
+        "sim-eval (before the devkit)",
+        "sim-eval (after the devkit)",
+        "sim-eval (after the devkit, again)",
+    ];
     for (s, name) in t.sim_eval.iter().zip(names) {
         let cpu = s
             .cpu_s
@@ -1539,10 +1585,26 @@ pub fn render_trainval_loading(r: &Outcome<TrainvalLoadBench>) -> String {
     };
     let _ = writeln!(
         o,
-        "   sim-eval / devkit: time {}, memory {} (the slower and larger sim-eval run)",
+        "   sim-eval / devkit: time {} (median run; slowest run {}), memory {} (largest run)",
         verdict(t.time_ratio, t.goal_time_ratio),
+        verdict(t.time_ratio_slowest, t.goal_time_ratio),
         verdict(t.memory_ratio, t.goal_memory_ratio)
     );
+    match t.counts_agree {
+        Some(true) => {
+            let _ = writeln!(
+                o,
+                "   scene, sample and annotation counts agree with the devkit's row counts"
+            );
+        }
+        Some(false) => {
+            let _ = writeln!(
+                o,
+                "   warning: scene, sample or annotation counts differ from the devkit's row counts"
+            );
+        }
+        None => {}
+    }
     o
 }
 
@@ -1650,7 +1712,7 @@ mod trainval_loading_tests {
         let b = TrainvalLoadBench {
             dataroot: "/d".into(),
             version: TRAINVAL_VERSION.into(),
-            sim_eval: vec![run(4.0, 1 << 28), run(6.0, 1 << 29)],
+            sim_eval: vec![run(4.0, 1 << 28), run(6.0, 1 << 29), run(7.0, 1 << 28)],
             devkit: Outcome::Measured(DevkitLoad {
                 devkit_version: "1.2.0".into(),
                 python: "3.11.7".into(),
@@ -1661,7 +1723,9 @@ mod trainval_loading_tests {
                 rows: Default::default(),
             }),
             time_ratio: Some(6.0 / 50.0),
+            time_ratio_slowest: Some(7.0 / 50.0),
             memory_ratio: Some(1.0 / 16.0),
+            counts_agree: Some(false),
             goal_time_ratio: GOAL_TRAINVAL_TIME_RATIO,
             goal_memory_ratio: GOAL_TRAINVAL_MEMORY_RATIO,
             load_avg_start: Some(1.0),
@@ -1669,8 +1733,10 @@ mod trainval_loading_tests {
         };
         let text = render_trainval_loading(&Outcome::Measured(b.clone()));
         assert!(text.contains("time 0.120× (goal ≤ 0.1×: NOT met)"), "{text}");
+        assert!(text.contains("slowest run 0.140×") && text.contains("again"), "{text}");
         assert!(text.contains("memory 0.062× (goal ≤ 0.25×: met)"), "{text}");
         assert!(text.contains("nuscenes-devkit 1.2.0") && text.contains("8.00 GiB"), "{text}");
+        assert!(text.contains("counts differ"), "{text}");
         let json = serde_json::to_string(&b).unwrap();
         let back: TrainvalLoadBench = serde_json::from_str(&json).unwrap();
         assert_eq!(back, b);
