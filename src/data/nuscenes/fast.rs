@@ -1039,6 +1039,7 @@ pub(super) fn load(
             agents: std::mem::take(&mut agents[k]),
             map: None,
             lanes: None,
+            source: crate::data::types::LogSource::Nuscenes,
         });
     }
     drop(track);
