@@ -28,17 +28,18 @@ use sim_eval::data::nuscenes::{
 use sim_eval::data::types::DrivingLog;
 use sim_eval::data::{LoadOptions, load_nuscenes};
 
-/// `logs_digest` of the ten mini scenes with maps, from the loader before the fast path
-/// (commit 88e68e3, `sim-eval-bench --load-only $NUSCENES_DATAROOT v1.0-mini`, which loads all
-/// scenes with maps).
+/// `logs_digest` of the ten mini scenes with maps, from the reference loader (first recorded
+/// at commit 88e68e3 before the fast path existed; re-recorded after `wrap_angle` began to
+/// return in-range angles bit for bit, which changes the yaw bits of some ego poses).
 const MINI_DIGEST_WITH_MAPS: &str =
-    "1d599fcd73940377f1bb0c9766d76dc6f37a7a2909d9b14a4e9e153194b30b15";
+    "1ba536cd3da4bda8180335ef1038f4ab00149b68581270e98b7be6a4de062f1b";
 
 /// The same for the synthetic v1.0-trainval root made by `python/make_synthetic_trainval.py
 /// --seed 0` from the mini tables (`sim-eval-bench --load-only /work/synthetic-trainval
-/// v1.0-trainval` at commit 88e68e3: 850 scenes, 334,196 ego states, 1,166,187 annotations).
+/// v1.0-trainval`: 850 scenes, 334,196 ego states, 1,166,187 annotations; re-recorded with the
+/// mini digest).
 const SYNTHETIC_TRAINVAL_DIGEST: &str =
-    "cc516474a64bfa89367508e2b940143074d18f0d3cf85bdb3aeb35f0c3f39ec0";
+    "7be95d9037bac05e0dbca44b3f5c05941a9b478aaca90662015da9c28dab1b44";
 
 fn opts(load_maps: bool, scenes: Option<&[&str]>) -> LoadOptions {
     LoadOptions {
