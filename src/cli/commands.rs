@@ -128,13 +128,23 @@ pub fn run(a: RunArgs, python_env: Option<PathBuf>) -> Result<()> {
     let json = a.reports.join(format!("{}.json", sc.name));
     let png = a.reports.join(format!("{}.png", sc.name));
     crate::output::plot::plot_drift(&out.report, &png)?;
+    let split = a.reports.join(format!("{}-split.png", sc.name));
+    let wrote_split = crate::output::plot::has_split(&out.report);
+    if wrote_split {
+        crate::output::plot::plot_split(&out.report, &split)?;
+    }
     write_report(&json, &out.report)?;
     print!("{}", render_table(&out.report));
     eprintln!(
-        "{} in {elapsed:.2} s; wrote {} and {}",
+        "{} in {elapsed:.2} s; wrote {}, {}{}",
         sc.name,
         json.display(),
-        png.display()
+        png.display(),
+        if wrote_split {
+            format!(" and {}", split.display())
+        } else {
+            String::new()
+        }
     );
     if let Some(rrd) = a.rrd {
         let path = if rrd.as_os_str().is_empty() {

@@ -46,9 +46,13 @@ pub const BASELINE_DIR: &str = "baselines";
 pub const MIN_REL_TOLERANCE: f64 = 1e-9;
 
 /// The metrics checked, in the order rows are reported.
-pub const CHECKED: [Metric; 6] = [
+pub const CHECKED: [Metric; 10] = [
     Metric::DMean,
     Metric::DFinal,
+    Metric::DLatMean,
+    Metric::DLatFinal,
+    Metric::DLonMean,
+    Metric::DLonFinal,
     Metric::TimeToDivergence,
     Metric::CollisionRate,
     Metric::OffroadRate,

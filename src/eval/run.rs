@@ -33,11 +33,15 @@ use crate::util::progress;
 use crate::util::stats::{Verdict, cluster_bootstrap_mean_ci};
 
 /// Metrics compared pairwise between rows.
-pub const PAIRED_RUN_METRICS: [Metric; 5] = [
+pub const PAIRED_RUN_METRICS: [Metric; 9] = [
     Metric::DMean,
     Metric::DFinal,
+    Metric::DLatMean,
+    Metric::DLatFinal,
+    Metric::DLonMean,
     Metric::TimeToDivergence,
     Metric::GapFinal,
+    Metric::CollisionRate,
     Metric::StallRate,
 ];
 /// Bootstrap resamples of the paired intervals.
@@ -294,6 +298,7 @@ pub fn paired_vs_first(rows: &[PlannerResult]) -> Vec<PairedEpisodes> {
     rows.iter()
         .skip(1)
         .flat_map(|r| PAIRED_RUN_METRICS.iter().map(move |&m| paired(r, base, m)))
+        .filter(|p| p.n > 0)
         .collect()
 }
 

@@ -67,16 +67,18 @@ impl Route {
 
     /// The projection of `p` (see the module docs for the ends).
     pub fn frenet(&self, p: [f64; 2]) -> Frenet {
+        self.frenet_within(p, f64::NEG_INFINITY, f64::INFINITY)
+    }
+
+    /// The projection of `p` onto the segments that overlap arc lengths `[s_lo, s_hi]` (the
+    /// local projection near a known arc length, in O(those segments)); the end segments
+    /// still extend past the ends.
+    pub fn frenet_within(&self, p: [f64; 2], s_lo: f64, s_hi: f64) -> Frenet {
         let nseg = self.pts.len() - 1;
-        let mut best = (
-            f64::INFINITY,
-            Frenet {
-                s: 0.0,
-                lateral: 0.0,
-                segment: 0,
-            },
-        );
-        for i in 0..nseg {
+        let first = self.s.partition_point(|&si| si < s_lo).saturating_sub(1);
+        let last = self.s.partition_point(|&si| si <= s_hi).clamp(first + 1, nseg);
+        let mut best = (f64::INFINITY, Frenet { s: 0.0, lateral: 0.0, segment: 0 });
+        for i in first..last {
             let (a, b) = (self.pts[i], self.pts[i + 1]);
             let l = self.s[i + 1] - self.s[i];
             let (ux, uy) = ((b[0] - a[0]) / l, (b[1] - a[1]) / l);
@@ -103,6 +105,11 @@ impl Route {
             }
         }
         best.1
+    }
+
+    /// Arc length of every point (the first is 0).
+    pub fn arc_lengths(&self) -> &[f64] {
+        &self.s
     }
 
     /// Segment index holding arc length `s` (the end segments for `s` outside).
@@ -167,6 +174,12 @@ mod tests {
         let w = r.to_world(12.0, 1.0);
         assert!((w[0] - 12.0).abs() < 1e-12 && (w[1] - 1.0).abs() < 1e-12);
         assert!(Route::new(&[[1.0, 1.0], [1.0, 1.0]]).is_none());
+        // The local projection only looks at the segments near the given arc lengths.
+        let u = Route::new(&[[0.0, 0.0], [10.0, 0.0], [10.0, 4.0], [0.0, 4.0]]).unwrap();
+        let p = [2.0, 1.5];
+        assert!((u.frenet(p).s - 2.0).abs() < 1e-12);
+        let near_end = u.frenet_within(p, 20.0, 30.0);
+        assert!((near_end.s - 22.0).abs() < 1e-12 && (near_end.lateral - 2.5).abs() < 1e-12);
     }
 
     #[test]

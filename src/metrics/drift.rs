@@ -9,17 +9,26 @@
 //!   the log state at t0 (the counterpart's first plan): ‖plan(T) − log(t0 + T)‖. Beside
 //!   d(T) from the same start it gives the matched-horizon compounding factor d(T) / e_OL(T).
 //! - `d_profile`: d at every 0.5 s (for the growth exponent α of d(t) ≈ c·t^α).
+//! - the drift split, from the trace's `lat_lon` (see [`StepRecord::lat_lon`]): d_lat(τ),
+//!   the signed cross-track offset from the log path (left positive), and d_lon(τ), the
+//!   along-track position minus the log's. `d_lat_mean` / `d_lat_final` are the mean over
+//!   τ > 0 and the final value of |d_lat|, `d_lon_mean` / `d_lon_final` the same of |d_lon|,
+//!   `d_lon_final_signed` the signed final d_lon (negative: behind the log); `d_lat_at_s`
+//!   (|d_lat|) and `d_lon_at_s` (signed) every second. `None` (empty) when the world does
+//!   not measure the split.
 
 use serde::{Deserialize, Serialize};
 
 use crate::data::types::wrap_angle;
 use crate::sim::trace::{EpisodeTrace, SIM_DT};
+#[cfg(doc)]
+use crate::sim::trace::StepRecord;
 
 /// d(τ) above this counts as divergence, metres.
 pub const DIVERGENCE_M: f64 = 2.0;
 
 /// The drift family of one episode.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Drift {
     pub d_at_s: Vec<f64>,
     pub d_mean: f64,
@@ -35,6 +44,29 @@ pub struct Drift {
     pub gap_at_s: Vec<f64>,
     pub ol_plan_err_at_s: Vec<f64>,
     pub d_profile: Vec<f64>,
+    #[serde(default)]
+    pub d_lat_mean: Option<f64>,
+    #[serde(default)]
+    pub d_lat_final: Option<f64>,
+    #[serde(default)]
+    pub d_lon_mean: Option<f64>,
+    #[serde(default)]
+    pub d_lon_final: Option<f64>,
+    #[serde(default)]
+    pub d_lon_final_signed: Option<f64>,
+    #[serde(default)]
+    pub d_lat_at_s: Vec<f64>,
+    #[serde(default)]
+    pub d_lon_at_s: Vec<f64>,
+}
+
+/// The drift split of a trace: (|d_lat|, d_lon) per step, when every step has it.
+fn lat_lon(tr: &EpisodeTrace) -> Option<(Vec<f64>, Vec<f64>)> {
+    tr.steps
+        .iter()
+        .map(|s| s.lat_lon.map(|[a, b]| (a.abs(), b)))
+        .collect::<Option<Vec<_>>>()
+        .map(|v| v.into_iter().unzip())
 }
 
 pub(crate) fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -102,7 +134,18 @@ pub fn drift(tr: &EpisodeTrace) -> Drift {
     let d_at_s = every(&d, 1.0);
     let ol_d_at_s = every(&d_ol, 1.0);
     let gap_at_s = d_at_s.iter().zip(&ol_d_at_s).map(|(a, b)| a - b).collect();
+    let split = lat_lon(tr);
+    let lon_abs = split
+        .as_ref()
+        .map(|(_, lon)| lon.iter().map(|v| v.abs()).collect::<Vec<_>>());
     Drift {
+        d_lat_mean: split.as_ref().map(|(lat, _)| mean_after0(lat)),
+        d_lat_final: split.as_ref().map(|(lat, _)| lat[n]),
+        d_lon_mean: lon_abs.as_ref().map(|v| mean_after0(v)),
+        d_lon_final: lon_abs.as_ref().map(|v| v[n]),
+        d_lon_final_signed: split.as_ref().map(|(_, lon)| lon[n]),
+        d_lat_at_s: split.as_ref().map_or_else(Vec::new, |(lat, _)| every(lat, 1.0)),
+        d_lon_at_s: split.as_ref().map_or_else(Vec::new, |(_, lon)| every(lon, 1.0)),
         d_mean: mean_after0(&d),
         d_final: d[n],
         d_max: d.iter().cloned().fold(0.0, f64::max),
@@ -146,5 +189,26 @@ mod tests {
         // The open-loop counterpart sits on the log here: the gap is the whole drift.
         assert_eq!(d.ol_d_mean, 0.0);
         assert!((d.gap_at_s[7] - 4.0).abs() < 1e-9);
+        // All of it is cross-track.
+        assert!((d.d_lat_final.unwrap() - 4.0).abs() < 1e-9);
+        assert!((d.d_lat_mean.unwrap() - 2.025).abs() < 1e-9);
+        assert_eq!(d.d_lon_mean, Some(0.0));
+    }
+
+    #[test]
+    fn lagging_behind_is_along_track_drift() {
+        // The ego drives at 4 m/s beside a 5 m/s log, 0.5 m to its right: d_lon = −t.
+        let tr = crate::metrics::testing::drive(5.0, 8.0, |t, _| {
+            crate::sim::dynamics::VehicleState {
+                pose: crate::data::types::Pose2::new(4.0 * t, -0.5, 0.0),
+                speed: 4.0,
+                ..Default::default()
+            }
+        });
+        let d = drift(&tr);
+        assert!((d.d_lon_final_signed.unwrap() + 8.0).abs() < 1e-9);
+        assert!((d.d_lon_final.unwrap() - 8.0).abs() < 1e-9);
+        assert!((d.d_lat_mean.unwrap() - 0.5).abs() < 1e-9);
+        assert!((d.d_lon_at_s[1] + 2.0).abs() < 1e-9 && d.d_lat_at_s[1] == 0.5);
     }
 }

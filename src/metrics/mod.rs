@@ -110,6 +110,10 @@ macro_rules! metrics {
 metrics! {
     DMean => "d_mean", "m", LowerIsBetter, Relative, "mean distance to the reference over the horizon";
     DFinal => "d_final", "m", LowerIsBetter, Relative, "distance to the reference at the horizon";
+    DLatMean => "d_lat_mean", "m", LowerIsBetter, Relative, "mean |cross-track offset| from the log path (highway-env: from the lane centre)";
+    DLatFinal => "d_lat_final", "m", LowerIsBetter, Relative, "|cross-track offset| at the horizon";
+    DLonMean => "d_lon_mean", "m", LowerIsBetter, Relative, "mean |along-track position − the reference's|";
+    DLonFinal => "d_lon_final", "m", LowerIsBetter, Relative, "|along-track position − the reference's| at the horizon";
     TimeToDivergence => "time_to_divergence_s", "s", HigherIsBetter, Relative, "first time the distance exceeds 2 m";
     GapFinal => "gap_final", "m", LowerIsBetter, Relative, "closed-loop minus open-loop distance at the horizon";
     CollisionRate => "collision_rate", "fraction of episodes", LowerIsBetter, Absolute, "episodes with an ego-agent overlap";
@@ -128,6 +132,10 @@ impl Metric {
         match self {
             Metric::DMean => Some(e.drift.d_mean),
             Metric::DFinal => Some(e.drift.d_final),
+            Metric::DLatMean => e.drift.d_lat_mean,
+            Metric::DLatFinal => e.drift.d_lat_final,
+            Metric::DLonMean => e.drift.d_lon_mean,
+            Metric::DLonFinal => e.drift.d_lon_final,
             Metric::TimeToDivergence => Some(e.drift.time_to_divergence_s),
             Metric::GapFinal => Some(e.drift.d_final - e.drift.ol_d_final),
             Metric::CollisionRate => Some(b(e.safety.collision)),
@@ -143,6 +151,10 @@ impl Metric {
         match self {
             Metric::DMean => Some(a.d_mean.mean),
             Metric::DFinal => Some(a.d_final.mean),
+            Metric::DLatMean => a.d_lat_mean.map(|s| s.mean),
+            Metric::DLatFinal => a.d_lat_final.map(|s| s.mean),
+            Metric::DLonMean => a.d_lon_mean.map(|s| s.mean),
+            Metric::DLonFinal => a.d_lon_final.map(|s| s.mean),
             Metric::TimeToDivergence => Some(a.time_to_divergence_s.mean),
             Metric::GapFinal => Some(a.d_final.mean - a.ol_d_final.mean),
             Metric::CollisionRate => Some(a.collision_rate),
@@ -255,6 +267,15 @@ pub struct Aggregate {
     pub d_mean: Summary,
     pub d_final: Summary,
     pub d_max: Summary,
+    /// The drift split over the episodes that measure it (`None` when none does).
+    #[serde(default)]
+    pub d_lat_mean: Option<Summary>,
+    #[serde(default)]
+    pub d_lat_final: Option<Summary>,
+    #[serde(default)]
+    pub d_lon_mean: Option<Summary>,
+    #[serde(default)]
+    pub d_lon_final: Option<Summary>,
     pub heading_err_mean: Summary,
     pub time_to_divergence_s: Summary,
     pub ol_d_mean: Summary,
@@ -273,6 +294,11 @@ pub struct Aggregate {
     pub d_curve: Vec<f64>,
     pub ol_d_curve: Vec<f64>,
     pub gap_curve: Vec<f64>,
+    /// Mean over episodes of |d_lat| and of the signed d_lon at 1, 2, … s.
+    #[serde(default)]
+    pub d_lat_curve: Vec<f64>,
+    #[serde(default)]
+    pub d_lon_curve: Vec<f64>,
     pub compounding: Compounding,
 }
 
@@ -316,11 +342,19 @@ pub fn aggregate(eps: &[EpisodeMetrics]) -> Aggregate {
         }
     };
     let with_map: Vec<bool> = eps.iter().filter_map(|e| e.safety.offroad).collect();
+    let some = |f: fn(&EpisodeMetrics) -> Option<f64>| {
+        let v: Vec<f64> = eps.iter().filter_map(f).collect();
+        (!v.is_empty()).then(|| summarize(&v))
+    };
     Aggregate {
         episodes: eps.len(),
         d_mean: s(|e| e.drift.d_mean),
         d_final: s(|e| e.drift.d_final),
         d_max: s(|e| e.drift.d_max),
+        d_lat_mean: some(|e| e.drift.d_lat_mean),
+        d_lat_final: some(|e| e.drift.d_lat_final),
+        d_lon_mean: some(|e| e.drift.d_lon_mean),
+        d_lon_final: some(|e| e.drift.d_lon_final),
         heading_err_mean: s(|e| e.drift.heading_err_mean),
         time_to_divergence_s: s(|e| e.drift.time_to_divergence_s),
         ol_d_mean: s(|e| e.drift.ol_d_mean),
@@ -340,6 +374,8 @@ pub fn aggregate(eps: &[EpisodeMetrics]) -> Aggregate {
         d_curve: curve(eps, |e| &e.drift.d_at_s),
         ol_d_curve: curve(eps, |e| &e.drift.ol_d_at_s),
         gap_curve: curve(eps, |e| &e.drift.gap_at_s),
+        d_lat_curve: curve(eps, |e| &e.drift.d_lat_at_s),
+        d_lon_curve: curve(eps, |e| &e.drift.d_lon_at_s),
         compounding: compounding(eps),
     }
 }
@@ -413,6 +449,7 @@ pub(crate) mod testing {
                     collision: false,
                     collided_with: Vec::new(),
                     offroad: None,
+                    lat_lon: Some([s.pose.y, s.pose.x - log.x]),
                 }
             })
             .collect();

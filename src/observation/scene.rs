@@ -547,12 +547,79 @@ enum RouteKind {
     TargetLane(Vec<Route>),
 }
 
+/// The log's own ego path with the arc length of every ego sample: the reference the drift
+/// split (cross-track d_lat, along-track d_lon) and the recovery expert measure against.
+#[derive(Clone, Debug)]
+pub struct LogPath {
+    route: Route,
+    times: Vec<i64>,
+    s: Vec<f64>,
+}
+
+/// Extra arc length searched around the log's own position, beyond the distance to it, m.
+const PATH_SEARCH_MARGIN_M: f64 = 5.0;
+
+impl LogPath {
+    /// `None` when the log's ego has fewer than two distinct positions.
+    pub fn new(log: &DrivingLog) -> Option<LogPath> {
+        let pts: Vec<[f64; 2]> = log.ego.iter().map(|e| e.pose.xy()).collect();
+        let route = Route::new(&pts)?;
+        // The same merging of coincident points as the route's arc length.
+        let mut s = Vec::with_capacity(pts.len());
+        let (mut acc, mut kept) = (0.0, pts[0]);
+        for p in &pts {
+            let l = (p[0] - kept[0]).hypot(p[1] - kept[1]);
+            if l > 1e-6 {
+                acc += l;
+                kept = *p;
+            }
+            s.push(acc);
+        }
+        Some(LogPath {
+            route,
+            times: log.ego.iter().map(|e| e.t_us).collect(),
+            s,
+        })
+    }
+    pub fn route(&self) -> &Route {
+        &self.route
+    }
+    /// The log's arc length at `t`, interpolated between its samples (clamped to its span).
+    pub fn s_at(&self, t: i64) -> f64 {
+        let i = self.times.partition_point(|&ti| ti <= t);
+        if i == 0 {
+            return self.s[0];
+        }
+        if i == self.times.len() {
+            return self.s[i - 1];
+        }
+        let (ta, tb) = (self.times[i - 1], self.times[i]);
+        let u = (t - ta) as f64 / (tb - ta) as f64;
+        self.s[i - 1] + (self.s[i] - self.s[i - 1]) * u
+    }
+    /// `p` in the path's Frenet frame, projected locally around the log's position at `t`
+    /// (within the distance to it plus 5 m of arc length).
+    pub fn frenet_near(&self, p: [f64; 2], t: i64) -> crate::map::Frenet {
+        let s_log = self.s_at(t);
+        let q = self.route.point_at(s_log);
+        let w = (p[0] - q[0]).hypot(p[1] - q[1]) + PATH_SEARCH_MARGIN_M;
+        self.route.frenet_within(p, s_log - w, s_log + w)
+    }
+    /// `[d_lat, d_lon]` of `p` at `t`: its signed cross-track offset from the path (left
+    /// positive) and its along-track position minus the log's at `t`.
+    pub fn drift(&self, p: [f64; 2], t: i64) -> [f64; 2] {
+        let f = self.frenet_near(p, t);
+        [f.lateral, f.s - self.s_at(t)]
+    }
+}
+
 /// The scene of a driving log, with its indexes (build it once per log and share it; the
-/// route and the agent index are built on first use).
+/// route, the log path and the agent index are built on first use).
 pub struct LogScene<'a> {
     pub log: &'a DrivingLog,
     route: std::sync::OnceLock<RouteKind>,
     agents: std::sync::OnceLock<AgentIndex>,
+    path: std::sync::OnceLock<Option<LogPath>>,
 }
 
 /// Lanes farther than this from the ego path are not snapped to, metres.
@@ -631,7 +698,13 @@ impl<'a> LogScene<'a> {
             log,
             route: std::sync::OnceLock::new(),
             agents: std::sync::OnceLock::new(),
+            path: std::sync::OnceLock::new(),
         }
+    }
+
+    /// The log's own ego path ([`LogPath`]); `None` for a log that does not move.
+    pub fn path(&self) -> Option<&LogPath> {
+        self.path.get_or_init(|| LogPath::new(self.log)).as_ref()
     }
 
     fn route_kind(&self) -> &RouteKind {

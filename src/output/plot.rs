@@ -16,6 +16,10 @@
 //!
 //! The image is always a 900×560 PNG, whatever the target's extension; it carries no timestamp.
 //! It is written atomically: rendered to a hidden `.png` sibling of the target, then renamed.
+//!
+//! [`plot_split`] draws the drift split beside d(t), one panel each, the rows' mean
+//! closed-loop curves in the same colours: d(t), |d_lat|(t) (cross-track) and the signed
+//! d_lon(t) (along-track; negative: behind the reference). 1500×480, written the same way.
 
 use anyhow::{Context, Result, anyhow};
 use plotters::coord::types::RangedCoordf64;
@@ -62,6 +66,120 @@ pub fn plot_drift(report: &RunReport, path: &Path) -> Result<()> {
         let _ = std::fs::remove_file(&tmp);
     }
     result
+}
+
+/// Size of the split plot in pixels.
+pub const SPLIT_PLOT_SIZE: (u32, u32) = (1500, 480);
+
+/// Whether any row of `report` measured the drift split (so [`plot_split`] has something to
+/// draw).
+pub fn has_split(report: &RunReport) -> bool {
+    report
+        .planners
+        .iter()
+        .any(|p| !p.aggregate.d_lat_curve.is_empty())
+}
+
+/// Write the split plot of `report` to `path` (see the module docs), atomically like
+/// [`plot_drift`].
+pub fn plot_split(report: &RunReport, path: &Path) -> Result<()> {
+    let tmp = png_temp_for(path)
+        .with_context(|| format!("cannot write drift-split plot {}", path.display()))?;
+    let result = render_split(report, &tmp)
+        .with_context(|| format!("cannot write drift-split plot {}", path.display()))
+        .and_then(|()| commit_temp(&tmp, path));
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+fn render_split(report: &RunReport, file: &Path) -> Result<()> {
+    let root = BitMapBackend::new(file, SPLIT_PLOT_SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    let (main, footer) = root.split_vertically(SPLIT_PLOT_SIZE.1 - 24);
+    let attribution = if report.attribution.is_empty() {
+        NUSCENES_ATTRIBUTION
+    } else {
+        report.attribution.as_str()
+    };
+    footer
+        .draw_text(
+            attribution,
+            &("sans-serif", 13).into_font().color(&RGBColor(90, 90, 90)),
+            (12, 4),
+        )
+        .map_err(draw_err)?;
+    let (title, panels) = main.split_vertically(30);
+    title
+        .draw_text(
+            &format!("{} — drift and its split, mean over episodes", report.scenario),
+            &("sans-serif", 18).into_font().color(&BLACK),
+            (12, 6),
+        )
+        .map_err(draw_err)?;
+    let areas = panels.split_evenly((1, 3));
+    type Pick = fn(&crate::metrics::Aggregate) -> &Vec<f64>;
+    let picks: [(&str, Pick); 3] = [
+        ("d(t) to the reference (m)", |a| &a.d_curve),
+        ("|d_lat|(t) cross-track (m)", |a| &a.d_lat_curve),
+        ("d_lon(t) along-track (m)", |a| &a.d_lon_curve),
+    ];
+    for (area, (label, pick)) in areas.iter().zip(picks) {
+        let curves: Vec<Vec<(f64, f64)>> = report
+            .planners
+            .iter()
+            .map(|p| curve_points(pick(&p.aggregate)))
+            .collect();
+        let ys = || curves.iter().flatten().map(|p| p.1).filter(|y| y.is_finite());
+        let (lo, hi) = (ys().fold(0.0_f64, f64::min), ys().fold(0.0_f64, f64::max));
+        let pad = ((hi - lo) * 0.1).max(0.1);
+        let x_max = report.horizon_s.max(1.0);
+        let mut chart = ChartBuilder::on(area)
+            .margin(10)
+            .x_label_area_size(36)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0.0..x_max, (lo - if lo < 0.0 { pad } else { 0.0 })..hi + pad)
+            .map_err(draw_err)?;
+        let digits = if hi - lo < 2.0 { 2 } else { 1 };
+        chart
+            .configure_mesh()
+            .x_desc("time since start (s)")
+            .y_desc(label)
+            .x_label_formatter(&|x| format!("{x:.0}"))
+            .y_label_formatter(&|y| format!("{y:.digits$}"))
+            .axis_desc_style(("sans-serif", 14))
+            .label_style(("sans-serif", 12))
+            .light_line_style(RGBColor(244, 244, 244))
+            .bold_line_style(RGBColor(215, 215, 215))
+            .draw()
+            .map_err(draw_err)?;
+        for (i, (p, c)) in report.planners.iter().zip(&curves).enumerate() {
+            let style = row_colour(i).stroke_width(2);
+            for run in finite_runs(c) {
+                chart
+                    .draw_series(LineSeries::new(run, style))
+                    .map_err(draw_err)?;
+            }
+            chart
+                .draw_series(std::iter::empty::<PathElement<(f64, f64)>>())
+                .map_err(draw_err)?
+                .label(p.name.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], style));
+        }
+        if !report.planners.is_empty() {
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperLeft)
+                .background_style(WHITE.mix(0.85))
+                .border_style(RGBColor(190, 190, 190))
+                .label_font(("sans-serif", 12))
+                .draw()
+                .map_err(draw_err)?;
+        }
+    }
+    root.present().map_err(draw_err)?;
+    Ok(())
 }
 
 /// [`temp_for`] with `.png` appended, since the bitmap backend picks the format from the name.
@@ -364,6 +482,7 @@ mod tests {
                 d_profile: d.clone(),
                 d_at_s: d,
                 gap_at_s: gap,
+                ..Default::default()
             },
             safety: Safety {
                 collision: false,

@@ -156,6 +156,41 @@ fn metrics_table(out: &mut String, r: &RunReport) {
     }
 }
 
+/// The drift split: |d_lat| and |d_lon| (mean over the horizon, its p90 over episodes, the
+/// final value), with the stall rate beside them (a planner that stops freezes its offset).
+fn split_table(out: &mut String, r: &RunReport) {
+    if r.planners.iter().all(|p| p.aggregate.d_lat_mean.is_none()) {
+        return;
+    }
+    let _ = writeln!(
+        out,
+        "\ndrift split: |d_lat| cross-track, |d_lon| along-track (m; mean over the horizon, p90 over episodes, final)"
+    );
+    let _ = writeln!(
+        out,
+        "{:<26} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>6}",
+        "planner", "lat mean", "lat p90", "lat fin", "lon mean", "lon p90", "lon fin", "stall%"
+    );
+    let f = |s: Option<crate::util::stats::Summary>, g: fn(&crate::util::stats::Summary) -> f64| {
+        s.map_or("-".to_string(), |s| format!("{:.3}", g(&s)))
+    };
+    for p in &r.planners {
+        let a = &p.aggregate;
+        let _ = writeln!(
+            out,
+            "{:<26} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>6}",
+            p.name,
+            f(a.d_lat_mean, |s| s.mean),
+            f(a.d_lat_mean, |s| s.p90),
+            f(a.d_lat_final, |s| s.mean),
+            f(a.d_lon_mean, |s| s.mean),
+            f(a.d_lon_mean, |s| s.p90),
+            f(a.d_lon_final, |s| s.mean),
+            pct(a.stall_rate)
+        );
+    }
+}
+
 /// Closed-loop d(T) against the open-loop error at T of the plan from the same start.
 fn compounding_table(out: &mut String, r: &RunReport) {
     let Some(first) = r.planners.first() else {
@@ -236,6 +271,7 @@ pub fn render_table(r: &RunReport) -> String {
         r.attribution
     );
     metrics_table(&mut out, r);
+    split_table(&mut out, r);
     compounding_table(&mut out, r);
     paired_table(&mut out, r);
     out

@@ -267,6 +267,7 @@ impl<'a> LogReplay<'a> {
             collision: !contacts.is_empty(),
             collided_with: contacts,
             offroad: offroad_at(log, &state.pose),
+            lat_lon: scene.path().map(|p| p.drift(state.pose.xy(), t0)),
         };
         Ok(LogReplay {
             log,
@@ -339,6 +340,10 @@ impl World for LogReplay<'_> {
             log_vehicle_state(log, t_next, &limits)
         })?;
         let offroad = timed(probe, Stage::Offroad, || offroad_at(log, &state.pose));
+        let path = self.scene.path();
+        let lat_lon = timed(probe, Stage::Reference, || {
+            path.map(|p| p.drift(state.pose.xy(), t_next))
+        });
         self.record = StepRecord {
             t_us: t_next,
             sim: state,
@@ -349,6 +354,7 @@ impl World for LogReplay<'_> {
             collision: !contacts.is_empty(),
             collided_with: contacts,
             offroad,
+            lat_lon,
         };
         Ok(())
     }
@@ -459,6 +465,7 @@ impl World for OpenLoopReplay<'_> {
             collision: false,
             collided_with: Vec::new(),
             offroad: None,
+            lat_lon: None,
         }
     }
 }

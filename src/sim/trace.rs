@@ -38,6 +38,12 @@ pub struct StepRecord {
     /// Some corner of the ego box is more than 0.3 m outside the drivable area; `None`
     /// without a map.
     pub offroad: Option<bool>,
+    /// The drift split `[d_lat, d_lon]`, m: log replay: the signed cross-track offset from
+    /// the log path (left positive) and the along-track position minus the log's at this
+    /// time; highway-env: the offset from the lane centre line and the along-lane position
+    /// minus the expert's. `None` where a world does not measure it.
+    #[serde(default)]
+    pub lat_lon: Option<[f64; 2]>,
 }
 
 /// One replan.

@@ -209,6 +209,7 @@ impl World for HighwayEnv<'_, '_> {
             collision: f.crashed,
             collided_with: Vec::new(),
             offroad: Some(!f.on_road),
+            lat_lon: None,
         }
     }
 }
@@ -370,9 +371,29 @@ fn resample(cl: &ClosedLoop, times: &[i64], ol: &Trace) -> Vec<StepRecord> {
                 Vec::new()
             },
             offroad: Some(offroad),
+            lat_lon: Some(highway_lat_lon(cl, t, pose)),
         });
     }
     steps
+}
+
+/// The highway-env drift split at tick `t` for the ego at `pose`: d_lat is highway-env's
+/// offset from the closest lane centre line (interpolated between frames), d_lon the
+/// along-lane position (along that lane's heading) minus the expert's at `t`.
+fn highway_lat_lon(cl: &ClosedLoop, t: i64, pose: Pose2) -> [f64; 2] {
+    let (i, s) = super::bridge::bracket(&cl.frames, t);
+    let a = &cl.frames[i];
+    let (lat, heading) = match cl.frames.get(i + 1).filter(|_| s > 0.0) {
+        Some(b) => (
+            a.lane_offset + (b.lane_offset - a.lane_offset) * s,
+            a.lane_heading + wrap_angle(b.lane_heading - a.lane_heading) * s,
+        ),
+        None => (a.lane_offset, a.lane_heading),
+    };
+    let (first, last) = cl.expert.time_span();
+    let e = cl.expert.pose_clamped(t.clamp(first, last));
+    let (sn, cs) = heading.sin_cos();
+    [lat, (pose.x - e.x) * cs + (pose.y - e.y) * sn]
 }
 
 /// Run one closed-loop highway-env episode (see the module docs of [`super`]): the IDM expert
