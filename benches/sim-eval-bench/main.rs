@@ -1805,7 +1805,10 @@ mod trainval_loading_tests {
             "{r:?}"
         );
         let text = render_trainval_loading(&r);
-        assert!(text.contains("5. trainval loading") && text.contains("not available: "), "{text}");
+        assert!(
+            text.contains("5. trainval loading") && text.contains("not available: "),
+            "{text}"
+        );
         let dir = tempfile::tempdir().unwrap();
         let r = trainval_loading_bench(Some(dir.path()), None).unwrap();
         assert!(
@@ -1828,7 +1831,10 @@ mod trainval_loading_tests {
             }
             other => panic!("{other:?}"),
         }
-        let failing = fake_python(dir.path(), "echo 'bench_devkit_load: error: no table folder' >&2; exit 1");
+        let failing = fake_python(
+            dir.path(),
+            "echo 'bench_devkit_load: error: no table folder' >&2; exit 1",
+        );
         let r = devkit_load_child(&failing, dir.path(), TRAINVAL_VERSION);
         assert!(
             matches!(&r, Outcome::NotAvailable(w) if w.contains("no table folder")),
@@ -1842,7 +1848,11 @@ mod trainval_loading_tests {
             devkit_load_child(&zero, dir.path(), TRAINVAL_VERSION),
             Outcome::NotAvailable(w) if w.contains("implausible")
         ));
-        let missing = devkit_load_child(Path::new("/nonexistent/python3"), dir.path(), TRAINVAL_VERSION);
+        let missing = devkit_load_child(
+            Path::new("/nonexistent/python3"),
+            dir.path(),
+            TRAINVAL_VERSION,
+        );
         assert!(
             matches!(&missing, Outcome::NotAvailable(w) if w.contains("/nonexistent/python3")),
             "{missing:?}"
@@ -1859,7 +1869,10 @@ mod trainval_loading_tests {
             return;
         };
         let r = load_only(&root, "v1.0-mini").unwrap();
-        assert_eq!((r.scenes, r.samples, r.ego_states, r.with_map), (10, 404, 1980, 10));
+        assert_eq!(
+            (r.scenes, r.samples, r.ego_states, r.with_map),
+            (10, 404, 1980, 10)
+        );
         assert!(r.wall_s > 0.0 && r.peak_rss_bytes > 0);
         // The digest of tests/loader_trainval.rs (the loader before the fast path).
         assert_eq!(
@@ -1909,10 +1922,19 @@ mod trainval_loading_tests {
             load_avg_end: Some(2.0),
         };
         let text = render_trainval_loading(&Outcome::Measured(b.clone()));
-        assert!(text.contains("time 0.120× (goal ≤ 0.1×: NOT met)"), "{text}");
-        assert!(text.contains("slowest run 0.140×") && text.contains("again"), "{text}");
+        assert!(
+            text.contains("time 0.120× (goal ≤ 0.1×: NOT met)"),
+            "{text}"
+        );
+        assert!(
+            text.contains("slowest run 0.140×") && text.contains("again"),
+            "{text}"
+        );
         assert!(text.contains("memory 0.062× (goal ≤ 0.25×: met)"), "{text}");
-        assert!(text.contains("nuscenes-devkit 1.2.0") && text.contains("8.00 GiB"), "{text}");
+        assert!(
+            text.contains("nuscenes-devkit 1.2.0") && text.contains("8.00 GiB"),
+            "{text}"
+        );
         assert!(text.contains("counts differ"), "{text}");
         let json = serde_json::to_string(&b).unwrap();
         let back: TrainvalLoadBench = serde_json::from_str(&json).unwrap();

@@ -119,6 +119,7 @@ fn loop_config(sc: &LoadedScenario, dynamics: DynamicsKind) -> LoopConfig {
             seed: q.seed,
         },
         open_loop: true,
+        ..LoopConfig::unperturbed(s.horizon_s, dynamics)
     }
 }
 

@@ -76,8 +76,18 @@ impl Route {
     pub fn frenet_within(&self, p: [f64; 2], s_lo: f64, s_hi: f64) -> Frenet {
         let nseg = self.pts.len() - 1;
         let first = self.s.partition_point(|&si| si < s_lo).saturating_sub(1);
-        let last = self.s.partition_point(|&si| si <= s_hi).clamp(first + 1, nseg);
-        let mut best = (f64::INFINITY, Frenet { s: 0.0, lateral: 0.0, segment: 0 });
+        let last = self
+            .s
+            .partition_point(|&si| si <= s_hi)
+            .clamp(first + 1, nseg);
+        let mut best = (
+            f64::INFINITY,
+            Frenet {
+                s: 0.0,
+                lateral: 0.0,
+                segment: 0,
+            },
+        );
         for i in first..last {
             let (a, b) = (self.pts[i], self.pts[i + 1]);
             let l = self.s[i + 1] - self.s[i];

@@ -20,9 +20,9 @@
 use serde::{Deserialize, Serialize};
 
 use crate::data::types::wrap_angle;
-use crate::sim::trace::{EpisodeTrace, SIM_DT};
 #[cfg(doc)]
 use crate::sim::trace::StepRecord;
+use crate::sim::trace::{EpisodeTrace, SIM_DT};
 
 /// d(τ) above this counts as divergence, metres.
 pub const DIVERGENCE_M: f64 = 2.0;
@@ -144,8 +144,12 @@ pub fn drift(tr: &EpisodeTrace) -> Drift {
         d_lon_mean: lon_abs.as_ref().map(|v| mean_after0(v)),
         d_lon_final: lon_abs.as_ref().map(|v| v[n]),
         d_lon_final_signed: split.as_ref().map(|(_, lon)| lon[n]),
-        d_lat_at_s: split.as_ref().map_or_else(Vec::new, |(lat, _)| every(lat, 1.0)),
-        d_lon_at_s: split.as_ref().map_or_else(Vec::new, |(_, lon)| every(lon, 1.0)),
+        d_lat_at_s: split
+            .as_ref()
+            .map_or_else(Vec::new, |(lat, _)| every(lat, 1.0)),
+        d_lon_at_s: split
+            .as_ref()
+            .map_or_else(Vec::new, |(_, lon)| every(lon, 1.0)),
         d_mean: mean_after0(&d),
         d_final: d[n],
         d_max: d.iter().cloned().fold(0.0, f64::max),
@@ -198,13 +202,12 @@ mod tests {
     #[test]
     fn lagging_behind_is_along_track_drift() {
         // The ego drives at 4 m/s beside a 5 m/s log, 0.5 m to its right: d_lon = −t.
-        let tr = crate::metrics::testing::drive(5.0, 8.0, |t, _| {
-            crate::sim::dynamics::VehicleState {
+        let tr =
+            crate::metrics::testing::drive(5.0, 8.0, |t, _| crate::sim::dynamics::VehicleState {
                 pose: crate::data::types::Pose2::new(4.0 * t, -0.5, 0.0),
                 speed: 4.0,
                 ..Default::default()
-            }
-        });
+            });
         let d = drift(&tr);
         assert!((d.d_lon_final_signed.unwrap() + 8.0).abs() < 1e-9);
         assert!((d.d_lon_final.unwrap() - 8.0).abs() < 1e-9);

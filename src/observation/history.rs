@@ -158,6 +158,68 @@ impl PoseHistory for Vec<(i64, Pose2)> {
     }
 }
 
+/// A perturbed start: the ego offset from the log's pose at t0 by `lateral_m` to the left of
+/// the log heading, turned by `heading_rad`, with its speed scaled by `speed_scale`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StartOffset {
+    pub lateral_m: f64,
+    pub heading_rad: f64,
+    pub speed_scale: f64,
+}
+
+impl Default for StartOffset {
+    fn default() -> Self {
+        StartOffset {
+            lateral_m: 0.0,
+            heading_rad: 0.0,
+            speed_scale: 1.0,
+        }
+    }
+}
+
+impl StartOffset {
+    pub fn is_none(&self) -> bool {
+        *self == StartOffset::default()
+    }
+    /// The perturbed pose of a log pose.
+    pub fn apply(&self, log_pose: &Pose2) -> Pose2 {
+        let (s, c) = log_pose.yaw.sin_cos();
+        Pose2 {
+            x: log_pose.x - s * self.lateral_m,
+            y: log_pose.y + c * self.lateral_m,
+            yaw: wrap_angle(log_pose.yaw + self.heading_rad),
+        }
+    }
+}
+
+/// The past of a (perturbed) start at `t0`: the log's own poses every `dt_us` over `span_us`
+/// before t0 (t0 itself excluded). With `moved = Some((start, speed_scale))` each is moved
+/// with the start — it keeps its place relative to the log's pose at t0, re-anchored at
+/// `start` (rotated and shifted with it, stretched by `speed_scale`), so the history's
+/// kinematics match the start; with `None` it is the log's past as is. The closed loop's
+/// start and the perturbed training windows both build their history with it.
+pub fn moved_history(
+    log: &DrivingLog,
+    t0: i64,
+    moved: Option<(Pose2, f64)>,
+    dt_us: i64,
+    span_us: i64,
+) -> Vec<(i64, Pose2)> {
+    let log_t0 = log.pose_clamped(t0);
+    (0..span_us / dt_us)
+        .map(|k| {
+            let t = t0 - span_us + k * dt_us;
+            let p = log.pose_clamped(t);
+            let Some((start, scale)) = moved else {
+                return (t, p);
+            };
+            let rel = crate::util::geometry::pose_to_local(&log_t0, &p);
+            let scaled = Pose2::new(rel.x * scale, rel.y * scale, rel.yaw);
+            (t, crate::util::geometry::pose_to_world(&start, &scaled))
+        })
+        .collect()
+}
+
 /// Position of a time-sorted pose history at `t` as known at its last sample (interpolated,
 /// clamped to the first sample); `[0, 0]` for an empty history.
 pub fn history_at(history: &[(i64, Pose2)], t: i64) -> [f64; 2] {

@@ -113,7 +113,10 @@ fn render_split(report: &RunReport, file: &Path) -> Result<()> {
     let (title, panels) = main.split_vertically(30);
     title
         .draw_text(
-            &format!("{} — drift and its split, mean over episodes", report.scenario),
+            &format!(
+                "{} — drift and its split, mean over episodes",
+                report.scenario
+            ),
             &("sans-serif", 18).into_font().color(&BLACK),
             (12, 6),
         )
@@ -131,7 +134,13 @@ fn render_split(report: &RunReport, file: &Path) -> Result<()> {
             .iter()
             .map(|p| curve_points(pick(&p.aggregate)))
             .collect();
-        let ys = || curves.iter().flatten().map(|p| p.1).filter(|y| y.is_finite());
+        let ys = || {
+            curves
+                .iter()
+                .flatten()
+                .map(|p| p.1)
+                .filter(|y| y.is_finite())
+        };
         let (lo, hi) = (ys().fold(0.0_f64, f64::min), ys().fold(0.0_f64, f64::max));
         let pad = ((hi - lo) * 0.1).max(0.1);
         let x_max = report.horizon_s.max(1.0);
@@ -139,7 +148,10 @@ fn render_split(report: &RunReport, file: &Path) -> Result<()> {
             .margin(10)
             .x_label_area_size(36)
             .y_label_area_size(50)
-            .build_cartesian_2d(0.0..x_max, (lo - if lo < 0.0 { pad } else { 0.0 })..hi + pad)
+            .build_cartesian_2d(
+                0.0..x_max,
+                (lo - if lo < 0.0 { pad } else { 0.0 })..hi + pad,
+            )
             .map_err(draw_err)?;
         let digits = if hi - lo < 2.0 { 2 } else { 1 };
         chart

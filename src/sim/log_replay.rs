@@ -15,12 +15,13 @@
 
 use anyhow::{Result, bail};
 
-use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, Pose2, wrap_angle};
+use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, Pose2};
+use crate::observation::history::{StartOffset, moved_history};
 use crate::observation::kinematics::LOOKBACK_US;
 use crate::observation::{
-    Command, LogScene, PoseHistory, SceneSource, log_command, log_command_clamped,
+    Command, LogScene, Observation, PoseHistory, SceneSource, log_command, log_command_clamped,
 };
-use crate::planner::Planner;
+use crate::planner::{Planner, recovery_plan_world};
 use crate::sim::control::{Controller, ControllerParams};
 use crate::sim::dynamics::{
     Actuation, AgentBox, Dynamics, DynamicsKind, Limits, VehicleState, make_dynamics,
@@ -28,7 +29,7 @@ use crate::sim::dynamics::{
 use crate::sim::rollout::{NoProbe, NoiseConfig, Probe, RolloutOptions, Stage, rollout, timed};
 use crate::sim::trace::{EpisodeTrace, HISTORY_US, SIM_DT, SIM_DT_US, StepRecord};
 use crate::sim::world::World;
-use crate::util::geometry::{Obb, pose_to_local, pose_to_world};
+use crate::util::geometry::Obb;
 
 /// Off-road tolerance: a box corner further than this outside the drivable area (nuPlan).
 pub const OFFROAD_TOLERANCE_M: f64 = 0.3;
@@ -48,6 +49,9 @@ pub struct LoopConfig {
     pub noise: NoiseConfig,
     /// Also run the open-loop counterpart.
     pub open_loop: bool,
+    /// Time constant of the recovery expert's lateral decay (its labels and β-mixture
+    /// steps), seconds.
+    pub recovery_tau_s: f64,
 }
 
 impl LoopConfig {
@@ -63,6 +67,15 @@ impl LoopConfig {
             speed_scale: 1.0,
             noise: NoiseConfig::default(),
             open_loop: false,
+            recovery_tau_s: crate::planner::RECOVERY_TAU_S,
+        }
+    }
+    /// The start perturbation.
+    pub fn start_offset(&self) -> StartOffset {
+        StartOffset {
+            lateral_m: self.lateral_m,
+            heading_rad: self.heading_rad,
+            speed_scale: self.speed_scale,
         }
     }
     /// Simulation steps over the horizon.
@@ -210,6 +223,7 @@ impl StepClock {
 pub struct LogReplay<'a> {
     log: &'a DrivingLog,
     scene: &'a LogScene<'a>,
+    recovery_tau_s: f64,
     clock: StepClock,
     limits: Limits,
     dynamics: Box<dyn Dynamics>,
@@ -227,34 +241,21 @@ impl<'a> LogReplay<'a> {
         check_start(log, t0, n_steps, cfg.horizon_s)?;
         let mut dynamics = make_dynamics(cfg.dynamics, cfg.limits);
         let log_t0 = log_vehicle_state(log, t0, &cfg.limits)?;
-        let (s, c) = log_t0.pose.yaw.sin_cos();
-        let start_pose = Pose2 {
-            x: log_t0.pose.x - s * cfg.lateral_m,
-            y: log_t0.pose.y + c * cfg.lateral_m,
-            yaw: wrap_angle(log_t0.pose.yaw + cfg.heading_rad),
-        };
         dynamics.reset(VehicleState {
-            pose: start_pose,
+            pose: cfg.start_offset().apply(&log_t0.pose),
             speed: log_t0.speed * cfg.speed_scale,
             ..log_t0
         });
         let state = dynamics.state();
-        // The history at t0 is the log's own past at 10 Hz, moved with the start: a perturbed
-        // start carries its past along (rotated and shifted with it, stretched by the speed
-        // scale), so the history's kinematics match the perturbed start.
-        let perturbed = cfg.lateral_m != 0.0 || cfg.heading_rad != 0.0 || cfg.speed_scale != 1.0;
-        let mut history: Vec<(i64, Pose2)> = (0..(HISTORY_US + LOOKBACK_US) / SIM_DT_US)
-            .map(|k| {
-                let t = t0 - HISTORY_US - LOOKBACK_US + k * SIM_DT_US;
-                let p = log.pose_clamped(t);
-                if !perturbed {
-                    return (t, p);
-                }
-                let rel = pose_to_local(&log_t0.pose, &p);
-                let scaled = Pose2::new(rel.x * cfg.speed_scale, rel.y * cfg.speed_scale, rel.yaw);
-                (t, pose_to_world(&state.pose, &scaled))
-            })
-            .collect();
+        // The history at t0 is the log's own past at 10 Hz, moved with a perturbed start.
+        let offset = cfg.start_offset();
+        let mut history = moved_history(
+            log,
+            t0,
+            (!offset.is_none()).then_some((state.pose, offset.speed_scale)),
+            SIM_DT_US,
+            HISTORY_US + LOOKBACK_US,
+        );
         history.push((t0, state.pose));
         let contacts = geometric_contacts(&state.pose, &agents_at(log, t0));
         let record = StepRecord {
@@ -272,6 +273,7 @@ impl<'a> LogReplay<'a> {
         Ok(LogReplay {
             log,
             scene,
+            recovery_tau_s: cfg.recovery_tau_s,
             clock: StepClock {
                 t0,
                 n_steps,
@@ -309,6 +311,13 @@ impl World for LogReplay<'_> {
     }
     fn scene(&self) -> &dyn SceneSource {
         self.scene
+    }
+    /// The recovery expert from the simulated state back to the log path.
+    fn expert_plan(&self, obs: &Observation) -> Result<Option<Vec<[f64; 2]>>> {
+        Ok(self
+            .scene
+            .path()
+            .map(|p| recovery_plan_world(p, obs.t_us, &obs.origin, self.recovery_tau_s)))
     }
     fn step(&mut self, cmd: Actuation, probe: &mut dyn Probe) -> Result<()> {
         let t_next = self.now() + SIM_DT_US;

@@ -166,12 +166,44 @@ impl ActuationNoise {
     }
 }
 
-/// How a rollout replans and perturbs the actuation.
+/// How the world's expert takes part (on-policy training): label every replan with its plan,
+/// and with probability `beta` track the expert's plan instead of the planner's.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ExpertMix {
+    pub label: bool,
+    /// Probability per replan that the expert drives (0 = the planner always drives).
+    pub beta: f64,
+    /// Seed of the per-replan coin (with the episode's name and the replan time).
+    pub seed: u64,
+}
+
+impl ExpertMix {
+    fn wants_expert(&self) -> bool {
+        self.label || self.beta > 0.0
+    }
+    /// Whether the expert drives after the replan at `t` of episode `name`: a coin from a
+    /// hash of (seed, name, t), so no state is carried and every run repeats.
+    fn expert_drives(&self, name: &str, t: i64) -> bool {
+        if self.beta <= 0.0 {
+            return false;
+        }
+        // FNV, then the splitmix64 finaliser so every bit of the coin is mixed.
+        let mut z = crate::util::hash::fnv(&format!("{}:{name}:{t}", self.seed))
+            .wrapping_add(0x9e37_79b9_7f4a_7c15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^= z >> 31;
+        ((z >> 11) as f64 / (1u64 << 53) as f64) < self.beta
+    }
+}
+
+/// How a rollout replans, perturbs the actuation and uses the expert.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RolloutOptions {
     /// Replanning period, µs.
     pub replan_us: i64,
     pub noise: NoiseConfig,
+    pub expert: ExpertMix,
 }
 
 impl Default for RolloutOptions {
@@ -179,6 +211,7 @@ impl Default for RolloutOptions {
         RolloutOptions {
             replan_us: crate::sim::trace::REPLAN_US,
             noise: NoiseConfig::default(),
+            expert: ExpertMix::default(),
         }
     }
 }
@@ -236,7 +269,21 @@ pub fn rollout(
                     spec.inputs
                 )
             })?;
-            let points = timed(probe, Stage::Plan, || planner.plan_world(&obs));
+            let mut points = timed(probe, Stage::Plan, || planner.plan_world(&obs));
+            let label = if opts.expert.wants_expert() {
+                Some(world.expert_plan(&obs)?.ok_or_else(|| {
+                    anyhow!(
+                        "{}: this world has no expert to label or mix in",
+                        world.name()
+                    )
+                })?)
+            } else {
+                None
+            };
+            let expert_drove = opts.expert.expert_drives(world.name(), t);
+            if expert_drove {
+                points = label.clone().expect("the expert was asked for");
+            }
             if points.iter().flatten().any(|v| !v.is_finite()) {
                 bail!(
                     "{}: planner {} returned a non-finite plan at t = {:.1} s ({} µs)",
@@ -254,6 +301,8 @@ pub fn rollout(
                     .collect(),
                 open_loop: Vec::new(),
                 obs: Some(obs),
+                label,
+                expert_drove,
             });
             active = Some(ActivePlan {
                 t_us: t,

@@ -60,6 +60,14 @@ pub struct ReplanRecord {
     /// groups, on-policy training labels it). Not serialised.
     #[serde(skip)]
     pub obs: Option<Observation>,
+    /// The expert's plan from the same state (world frame), when the rollout asked for
+    /// labels or mixes the expert in.
+    #[serde(skip)]
+    pub label: Option<Vec<[f64; 2]>>,
+    /// Whether the expert's plan, not the planner's, was tracked after this replan (the
+    /// β-mixture of on-policy training).
+    #[serde(default)]
+    pub expert_drove: bool,
 }
 
 /// What one rollout wrote.

@@ -6,7 +6,7 @@
 
 use anyhow::Result;
 
-use crate::observation::{Command, NoScene, PoseHistory, SceneSource};
+use crate::observation::{Command, NoScene, Observation, PoseHistory, SceneSource};
 use crate::sim::dynamics::{Actuation, VehicleState};
 use crate::sim::rollout::Probe;
 use crate::sim::trace::StepRecord;
@@ -31,6 +31,12 @@ pub trait World {
     /// none, so only `ego` planners can drive the world.
     fn scene(&self) -> &dyn SceneSource {
         &NoScene
+    }
+    /// The expert's plan from the current state (world frame, the 6 waypoints at 0.5 s):
+    /// log replay's recovery expert, highway-env's IDM/MOBIL expert queried on a copy of the
+    /// environment. `None`: this world has no expert that labels any state.
+    fn expert_plan(&self, _obs: &Observation) -> Result<Option<Vec<[f64; 2]>>> {
+        Ok(None)
     }
     /// Called at each replan, before the observation is built (the open-loop world resets
     /// the ego to the log here).

@@ -16,7 +16,8 @@ use crate::map::Route;
 use crate::observation::kinematics::{LOOKBACK_US, estimate};
 use crate::observation::scene::{AGENT_VELOCITY_SPAN_US, AgentState};
 use crate::observation::{
-    Command, DT_WP_US, LogScene, N_FUT, N_HIST, PoseHistory, Road, SceneSource, command_towards,
+    Command, DT_WP_US, LogScene, N_FUT, N_HIST, Observation, PoseHistory, Road, SceneSource,
+    command_towards,
 };
 use crate::planner::Planner;
 use crate::sim::control::{Controller, ControllerParams};
@@ -178,6 +179,10 @@ impl World for HighwayEnv<'_, '_> {
     }
     fn scene(&self) -> &dyn SceneSource {
         self
+    }
+    /// The IDM/MOBIL expert queried from the current frame (on a copy of the environment).
+    fn expert_plan(&self, _obs: &Observation) -> Result<Option<Vec<[f64; 2]>>> {
+        Ok(Some(self.bridge.expert_waypoints()?.to_vec()))
     }
     fn step(&mut self, cmd: Actuation, _probe: &mut dyn Probe) -> Result<()> {
         let (an, sn) = action_to_normalized(cmd);
