@@ -23,7 +23,9 @@ use super::compare::scene_folds;
 use super::scenario::{HIGHWAY_ENV, LoadedScenario};
 use super::sources::{SCENARIONET_VERSION, load_logs, training_logs};
 use crate::data::types::DrivingLog;
-use crate::learn::checkpoint::{load_planner, write_checkpoint_files};
+use crate::learn::checkpoint::{
+    TRAINING_KEY_FILE, load_planner, load_planner_files, write_checkpoint_files,
+};
 use crate::learn::train::{DataSpec, TrainSpec, train, training_windows};
 use crate::output::report::RowKind;
 use crate::planner::encoding::Encoding;
@@ -102,6 +104,13 @@ pub fn training_key(spec: &TrainSpec, version: &str, logs: &[DrivingLog]) -> Str
 }
 
 /// Train (or fetch from the cache) the planner of `spec` on `logs`.
+///
+/// An entry is the folder `<cache>/<key[..16]>`, a checkpoint with the full training key
+/// ([`training_key`]: spec, code version and data fingerprint) in its
+/// [`TRAINING_KEY_FILE`], all of it covered by the manifest. It is used only when it
+/// verifies and its key, spec, data version and scene list all equal this job's; anything
+/// else (an entry moved, swapped, edited or half written) is retrained and replaced, as one
+/// unit, with a warning.
 pub fn cached_planner(
     ctx: &RunContext,
     spec: &TrainSpec,
@@ -110,27 +119,31 @@ pub fn cached_planner(
 ) -> Result<crate::planner::LearnedPlanner> {
     let key = training_key(spec, version, logs);
     let dir = ctx.cache_dir.join(&key[..16]);
-    if dir.join("config.json").is_file() && dir.join("model.safetensors").is_file() {
-        match load_planner(&dir) {
-            Ok((cfg, p)) if cfg.train == *spec && cfg.data.version == version => {
-                let names: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
-                if cfg.data.train_scenes == names {
+    if dir.exists() {
+        let names: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
+        let why = match load_planner_files(&dir) {
+            Ok((cfg, p, files)) => {
+                let stored = files.get(TRAINING_KEY_FILE).map(String::from_utf8_lossy);
+                if stored.as_deref().map(str::trim) != Some(key.as_str()) {
+                    match stored {
+                        None => "holds no training key".to_string(),
+                        Some(k) => format!(
+                            "was trained for key {}…, not {}…",
+                            k.trim().chars().take(16).collect::<String>(),
+                            &key[..16]
+                        ),
+                    }
+                } else if cfg.train != *spec || cfg.data.version != version {
+                    "holds another training spec".to_string()
+                } else if cfg.data.train_scenes != names {
+                    "was trained on other scenes".to_string()
+                } else {
                     return Ok(p);
                 }
-                eprintln!(
-                    "warning: cache entry {} was trained on other scenes; retraining",
-                    dir.display()
-                );
             }
-            Ok(_) => eprintln!(
-                "warning: cache entry {} holds another training spec; retraining",
-                dir.display()
-            ),
-            Err(e) => eprintln!(
-                "warning: cached planner {} is unreadable ({e:#}); retraining",
-                dir.display()
-            ),
-        }
+            Err(e) => format!("is unreadable ({e:#})"),
+        };
+        eprintln!("warning: cache entry {} {why}; retraining", dir.display());
     }
     let data = DataSpec {
         version: version.to_string(),
@@ -138,7 +151,8 @@ pub fn cached_planner(
         val_scenes: Vec::new(),
     };
     let trained = train(spec, logs, data, None)?;
-    write_checkpoint_files(&dir, &trained)
+    let key_line = format!("{key}\n");
+    write_checkpoint_files(&dir, &trained, &[(TRAINING_KEY_FILE, key_line.as_bytes())])
         .with_context(|| format!("caching the trained planner in {}", dir.display()))?;
     Ok(trained.planner)
 }

@@ -33,6 +33,165 @@ pub struct ModelConfig {
     pub n_out: usize,
 }
 
+/// Largest hidden layer width a spec or checkpoint may ask for.
+pub const MAX_WIDTH: usize = 4096;
+/// Largest number of weights and biases of a network (200 MB of `f32`).
+pub const MAX_WEIGHTS: usize = 50_000_000;
+
+impl ModelConfig {
+    /// Layer widths `[n_in, hidden…, n_out]`.
+    pub fn widths(&self) -> Vec<usize> {
+        let mut w = vec![self.n_in];
+        w.extend(&self.hidden);
+        w.push(self.n_out);
+        w
+    }
+
+    /// Weights plus biases (saturating, so a huge config cannot overflow).
+    pub fn n_weights(&self) -> usize {
+        self.widths()
+            .windows(2)
+            .map(|p| p[0].saturating_mul(p[1]).saturating_add(p[1]))
+            .fold(0usize, |a, b| a.saturating_add(b))
+    }
+
+    /// Every width in 1..=[`MAX_WIDTH`] and at most [`MAX_WEIGHTS`] weights in all, so that a
+    /// bad spec or config is an error, not a panic or an allocation that aborts.
+    pub fn validate(&self) -> Result<()> {
+        for (what, w) in [("inputs", self.n_in), ("outputs", self.n_out)] {
+            if w == 0 || w > MAX_WIDTH {
+                bail!("the network's {what} must be 1 to {MAX_WIDTH}, got {w}");
+            }
+        }
+        if let Some(&w) = self.hidden.iter().find(|&&w| w == 0 || w > MAX_WIDTH) {
+            bail!(
+                "hidden widths must each be 1 to {MAX_WIDTH}, got {w} in {:?}",
+                self.hidden
+            );
+        }
+        let n = self.n_weights();
+        if n > MAX_WEIGHTS {
+            bail!(
+                "hidden widths {:?} give {n} weights; at most {MAX_WEIGHTS} are allowed",
+                self.hidden
+            );
+        }
+        Ok(())
+    }
+}
+
+/// The tensors a checkpoint of shape `cfg` holds, by name, with their shapes (the layout of
+/// [`crate::learn::mlp_fast::dense_safetensors`] and burn-store).
+fn expected_tensors(cfg: &ModelConfig) -> std::collections::BTreeMap<String, Vec<usize>> {
+    let w = cfg.widths();
+    let last = w.len() - 2;
+    let mut out = std::collections::BTreeMap::new();
+    for (i, p) in w.windows(2).enumerate() {
+        let prefix = if i == last {
+            "output".to_string()
+        } else {
+            format!("hidden.{i}")
+        };
+        out.insert(format!("{prefix}.weight"), vec![p[0], p[1]]);
+        out.insert(format!("{prefix}.bias"), vec![p[1]]);
+    }
+    out
+}
+
+/// Check safetensors `bytes` against `cfg` before anything decodes them: the header parses,
+/// every tensor the config needs is there with its exact shape as little-endian `F32`
+/// inside the file, no other tensor is there, and every value is finite.
+fn check_safetensors(cfg: &ModelConfig, bytes: &[u8], origin: &str) -> Result<()> {
+    let corrupt = |what: String| anyhow::anyhow!("{origin}: corrupt checkpoint: {what}");
+    if bytes.len() < 8 {
+        return Err(corrupt(format!(
+            "{} bytes, shorter than a header",
+            bytes.len()
+        )));
+    }
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let data_start = 8usize
+        .checked_add(n)
+        .filter(|&e| e <= bytes.len())
+        .ok_or_else(|| corrupt(format!("header length {n} exceeds the file")))?;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..data_start])
+            .map_err(|e| corrupt(format!("the header is not a JSON object: {e}")))?;
+    let data = &bytes[data_start..];
+    let want = expected_tensors(cfg);
+    let mismatch = |what: String| {
+        anyhow::anyhow!(
+            "{origin}: the weights do not match the model in config.json (hidden widths {:?}): {what}",
+            cfg.hidden
+        )
+    };
+    let mut unused: Vec<&String> = header
+        .keys()
+        .filter(|k| *k != "__metadata__" && !want.contains_key(*k))
+        .collect();
+    unused.sort();
+    if !unused.is_empty() {
+        return Err(mismatch(format!("unused tensors {unused:?}")));
+    }
+    for (name, shape) in &want {
+        let Some(t) = header.get(name) else {
+            return Err(mismatch(format!(
+                "tensor {name} (shape {shape:?}) is missing"
+            )));
+        };
+        let dtype = t.get("dtype").and_then(|v| v.as_str()).unwrap_or("");
+        if dtype != "F32" {
+            return Err(corrupt(format!(
+                "tensor {name} has dtype {dtype:?}, not \"F32\""
+            )));
+        }
+        let got: Option<Vec<usize>> = t
+            .get("shape")
+            .and_then(|v| v.as_array())
+            .and_then(|a| a.iter().map(|d| d.as_u64().map(|d| d as usize)).collect());
+        let Some(got) = got else {
+            return Err(corrupt(format!("tensor {name} has no valid shape")));
+        };
+        if &got != shape {
+            return Err(mismatch(format!(
+                "tensor {name} has shape {got:?}, the config needs {shape:?}"
+            )));
+        }
+        let offsets: Option<Vec<usize>> = t
+            .get("data_offsets")
+            .and_then(|v| v.as_array())
+            .and_then(|a| a.iter().map(|d| d.as_u64().map(|d| d as usize)).collect());
+        let (a, b) = match offsets.as_deref() {
+            Some(&[a, b]) if a <= b && b <= data.len() => (a, b),
+            _ => {
+                return Err(corrupt(format!(
+                    "tensor {name} has data offsets {offsets:?} outside the {} data bytes",
+                    data.len()
+                )));
+            }
+        };
+        let numel: usize = shape.iter().product();
+        if b - a != 4 * numel {
+            return Err(corrupt(format!(
+                "tensor {name} of shape {shape:?} holds {} bytes, not {}",
+                b - a,
+                4 * numel
+            )));
+        }
+        if let Some((k, v)) = data[a..b]
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .enumerate()
+            .find(|(_, v)| !v.is_finite())
+        {
+            bail!(
+                "{origin}: tensor {name} holds a non-finite weight ({v} at index {k}); every weight must be finite"
+            );
+        }
+    }
+    Ok(())
+}
+
 /// The MLP: hidden ReLU layers, then a linear output layer.
 #[derive(Module, Debug)]
 pub struct Mlp {
@@ -155,7 +314,12 @@ impl Mlp {
     }
 
     /// Rebuild a model of shape `cfg` from safetensors bytes; `origin` names the file in errors.
+    /// The config is validated, and the file checked against it (every tensor present with
+    /// the config's shape, no unused tensor, every weight finite) before burn-store decodes it.
     pub fn from_safetensors(cfg: &ModelConfig, bytes: Vec<u8>, origin: &str) -> Result<Self> {
+        cfg.validate()
+            .with_context(|| format!("{origin}: the model in config.json"))?;
+        check_safetensors(cfg, &bytes, origin)?;
         let device = Device::flex();
         let mut model = Mlp::new(cfg, 0, &device);
         let mut store = SafetensorsStore::from_bytes(Some(bytes)).validate(true);
@@ -401,11 +565,29 @@ impl BurnTrainer {
     }
 }
 
-/// Read a checkpoint file (safetensors) into inference weights.
+/// Read a checkpoint file (safetensors) into inference weights (see
+/// [`Mlp::from_safetensors`] for what is checked).
 pub fn load_checkpoint(path: &std::path::Path, cfg: &ModelConfig) -> Result<InferenceMlp> {
     let bytes = std::fs::read(path)
         .with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-    Mlp::from_safetensors(cfg, bytes, &path.display().to_string())?.to_inference()
+    load_checkpoint_bytes(bytes, cfg, &path.display().to_string())
+}
+
+/// [`load_checkpoint`] on bytes already read; `origin` names the file in errors.
+pub fn load_checkpoint_bytes(
+    bytes: Vec<u8>,
+    cfg: &ModelConfig,
+    origin: &str,
+) -> Result<InferenceMlp> {
+    let mlp = Mlp::from_safetensors(cfg, bytes, origin)?.to_inference()?;
+    if mlp
+        .layers
+        .iter()
+        .any(|l| l.weight.iter().chain(&l.bias).any(|v| !v.is_finite()))
+    {
+        bail!("{origin}: the decoded weights are not all finite");
+    }
+    Ok(mlp)
 }
 
 #[cfg(test)]
@@ -518,6 +700,91 @@ mod tests {
             Mlp::from_safetensors(&cfg, bytes[..bytes.len() / 2].to_vec(), "model.safetensors")
                 .unwrap_err();
         assert!(format!("{err:#}").contains("model.safetensors"), "{err:#}");
+    }
+
+    #[test]
+    fn model_configs_are_bounded() {
+        let cfg = |hidden: Vec<usize>| ModelConfig {
+            n_in: 20,
+            hidden,
+            n_out: 12,
+        };
+        assert!(cfg(vec![256, 256]).validate().is_ok());
+        assert!(cfg(vec![]).validate().is_ok());
+        for (h, want) in [
+            (
+                vec![0, 0],
+                "hidden widths must each be 1 to 4096, got 0 in [0, 0]",
+            ),
+            (
+                vec![4097],
+                "hidden widths must each be 1 to 4096, got 4097 in [4097]",
+            ),
+            (
+                vec![1_000_000_000, 1_000_000_000],
+                "hidden widths must each be 1 to 4096, got 1000000000",
+            ),
+            (
+                vec![4096; 4],
+                "give 50479116 weights; at most 50000000 are allowed",
+            ),
+        ] {
+            let e = cfg(h).validate().unwrap_err().to_string();
+            assert!(e.contains(want), "{e}");
+        }
+        // No overflow on absurd configs.
+        assert_eq!(cfg(vec![usize::MAX, usize::MAX]).n_weights(), usize::MAX);
+    }
+
+    #[test]
+    fn strict_loading_names_unused_missing_misshapen_and_non_finite_tensors() {
+        let cfg = ModelConfig {
+            n_in: 5,
+            hidden: vec![8, 8],
+            n_out: 4,
+        };
+        let m = Mlp::new(&cfg, 7, &Device::flex());
+        let mut layers = m.to_inference().unwrap().layers;
+        let bytes = crate::learn::mlp_fast::dense_safetensors(&layers);
+        let e = |c: &ModelConfig, b: &[u8]| {
+            format!(
+                "{:#}",
+                Mlp::from_safetensors(c, b.to_vec(), "ck/model.safetensors").unwrap_err()
+            )
+        };
+        let one = ModelConfig {
+            hidden: vec![8],
+            ..cfg.clone()
+        };
+        let t = e(&one, &bytes);
+        assert!(
+            t.contains("ck/model.safetensors")
+                && t.contains("unused tensors [\"hidden.1.bias\", \"hidden.1.weight\"]"),
+            "{t}"
+        );
+        let three = ModelConfig {
+            hidden: vec![8, 8, 8],
+            ..cfg.clone()
+        };
+        assert!(e(&three, &bytes).contains("tensor hidden.2.bias (shape [8]) is missing"));
+        let wide = ModelConfig {
+            hidden: vec![16, 8],
+            ..cfg.clone()
+        };
+        assert!(
+            e(&wide, &bytes).contains("tensor hidden.0.bias has shape [8], the config needs [16]")
+        );
+        layers[2].weight[5] = f32::NAN;
+        let t = e(&cfg, &crate::learn::mlp_fast::dense_safetensors(&layers));
+        assert!(
+            t.contains("tensor output.weight holds a non-finite weight (NaN at index 5)"),
+            "{t}"
+        );
+        let zero = ModelConfig {
+            hidden: vec![0, 0],
+            ..cfg.clone()
+        };
+        assert!(e(&zero, &bytes).contains("got 0 in [0, 0]"));
     }
 
     #[test]

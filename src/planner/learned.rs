@@ -27,12 +27,37 @@ impl LearnedPlanner {
         mlp: InferenceMlp,
     ) -> Result<Self> {
         normalizer.check()?;
+        if mlp.layers.is_empty() {
+            bail!("model has no layers");
+        }
         if mlp.n_in() != N_FEATURES || mlp.n_out() != N_OUT {
             bail!(
                 "model maps {} inputs to {} outputs, but this build's inputs have {N_FEATURES} features and {N_OUT} outputs",
                 mlp.n_in(),
                 mlp.n_out()
             );
+        }
+        for (k, l) in mlp.layers.iter().enumerate() {
+            if l.weight.len() != l.n_in * l.n_out || l.bias.len() != l.n_out {
+                bail!(
+                    "layer {k} ({} → {}) has {} weights and {} biases",
+                    l.n_in,
+                    l.n_out,
+                    l.weight.len(),
+                    l.bias.len()
+                );
+            }
+            if k > 0 && mlp.layers[k - 1].n_out != l.n_in {
+                bail!(
+                    "layer {k} takes {} inputs but layer {} gives {}",
+                    l.n_in,
+                    k - 1,
+                    mlp.layers[k - 1].n_out
+                );
+            }
+            if let Some(v) = l.weight.iter().chain(&l.bias).find(|v| !v.is_finite()) {
+                bail!("layer {k} holds a non-finite weight ({v}); every weight must be finite");
+            }
         }
         Ok(LearnedPlanner {
             label,
