@@ -93,9 +93,7 @@ impl TrainSpec {
         if self.batch_size == 0 {
             bail!("batch_size must be at least 1");
         }
-        if self.hidden.iter().any(|&h| h == 0) {
-            bail!("hidden widths must be positive, got {:?}", self.hidden);
-        }
+        self.model_config().validate()?;
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             bail!("lr must be positive, got {}", self.lr);
         }
@@ -105,6 +103,16 @@ impl TrainSpec {
         if let Some(s) = self.stride_s {
             if !(s >= 0.05 && s.is_finite()) {
                 bail!("stride must be at least 0.05 s, got {s}");
+            }
+        }
+        if let Some(p) = self.early_stopping {
+            if p == 0 {
+                bail!("early_stopping (patience) must be at least 1 epoch, got 0");
+            }
+            if self.holdout_scenes == 0 {
+                bail!(
+                    "holdout_scenes = 0 with early stopping: at least 1 train scene must be held out"
+                );
             }
         }
         Ok(())
@@ -200,7 +208,15 @@ pub fn train(
                     names.len()
                 );
             }
-            let (_, held) = holdout_split(&names, spec.holdout_scenes.max(1), spec.seed);
+            let (k, n) = (spec.holdout_scenes, names.len());
+            if k >= n {
+                bail!(
+                    "holdout_scenes = {k} leaves no train scene to fit: {n} were given, \
+                     so at most {} can be held out for early stopping",
+                    n - 1
+                );
+            }
+            let (_, held) = holdout_split(&names, k, spec.seed);
             logs.iter().cloned().partition(|l| !held.contains(&l.name))
         } else {
             (logs.to_vec(), Vec::new())
