@@ -255,13 +255,28 @@ pub struct LoadedScenario {
 /// `NAME` → `scenarios/NAME.toml`; a path ending in `.toml` is used as it is.
 pub fn resolve(name_or_path: &str) -> Result<PathBuf> {
     let p = Path::new(name_or_path);
+    let not_a_file = |p: &Path| {
+        anyhow::anyhow!(
+            "scenario {} is a directory, not a scenario file (give a .toml file or a name from {SCENARIO_DIR}/)",
+            p.display()
+        )
+    };
     if name_or_path.ends_with(".toml") {
+        if p.is_dir() {
+            return Err(not_a_file(p));
+        }
         if !p.is_file() {
             bail!("scenario file {} does not exist", p.display());
         }
         return Ok(p.to_path_buf());
     }
     let path = Path::new(SCENARIO_DIR).join(format!("{name_or_path}.toml"));
+    if path.is_dir() {
+        return Err(not_a_file(&path));
+    }
+    if !path.is_file() && p.is_dir() {
+        return Err(not_a_file(p));
+    }
     if !path.is_file() {
         let known = list()?
             .into_iter()
@@ -297,8 +312,10 @@ pub fn load(name_or_path: &str) -> Result<LoadedScenario> {
     })
 }
 
-/// Parse scenario text; `path` names the file in errors (with line and key).
+/// Parse scenario text; `path` names the file in errors (with line and key). A leading
+/// UTF-8 byte-order mark is accepted (editors on Windows write one).
 pub fn parse(text: &str, path: &Path) -> Result<Scenario> {
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let s: Scenario = toml::from_str(text).map_err(|e| {
         let (line, col) = e
             .span()
@@ -317,10 +334,28 @@ fn line_col(text: &str, offset: usize) -> (usize, usize) {
     (line, col)
 }
 
+/// Longest closed-loop horizon, seconds (a nuScenes scene is 20 s long; the bound keeps a
+/// typo such as `1e13` from running for ever).
+pub const MAX_HORIZON_S: f64 = 60.0;
+/// Largest initial lateral offset, metres (a few lane widths).
+pub const MAX_LATERAL_M: f64 = 20.0;
+
 fn validate(s: &Scenario) -> Result<()> {
-    if !(s.horizon_s > 0.0 && s.horizon_s.is_finite()) {
-        bail!("horizon_s must be positive, got {}", s.horizon_s);
+    if !(s.horizon_s > 0.0 && s.horizon_s <= MAX_HORIZON_S) {
+        bail!(
+            "horizon_s must be in (0, {MAX_HORIZON_S}] seconds, got {}",
+            s.horizon_s
+        );
     }
+    if s.source.max_starts_per_scene == Some(0) {
+        bail!(
+            "source.max_starts_per_scene = 0 drives no episode: give at least 1, or leave it out for every start"
+        );
+    }
+    if s.source.scenes.as_ref().is_some_and(|v| v.is_empty()) {
+        bail!("source.scenes is empty: list at least one scene, or use `split`");
+    }
+    s.controller.validate()?;
     let every = s.source.start_every_s;
     if !(every > 0.0) || ((every / 0.5) - (every / 0.5).round()).abs() > 1e-9 {
         bail!(
@@ -397,8 +432,20 @@ fn validate(s: &Scenario) -> Result<()> {
             bail!("perturbation.{name} must be finite, got {v}");
         }
     }
-    if q.speed_scale < 0.0 || q.accel_noise_std < 0.0 || q.steer_noise_std < 0.0 {
-        bail!("perturbation.speed_scale and the noise standard deviations must be ≥ 0");
+    if q.lateral_m.abs() > MAX_LATERAL_M {
+        bail!(
+            "perturbation.lateral_m must be within ±{MAX_LATERAL_M} m, got {}",
+            q.lateral_m
+        );
+    }
+    for (name, v) in [
+        ("speed_scale", q.speed_scale),
+        ("accel_noise_std", q.accel_noise_std),
+        ("steer_noise_std", q.steer_noise_std),
+    ] {
+        if v < 0.0 {
+            bail!("perturbation.{name} must be ≥ 0, got {v}");
+        }
     }
     Ok(())
 }
@@ -475,5 +522,141 @@ expert = true
         let text = format!("{MIN}[dynamics]\nmodel = \"bullet\"\n");
         let e = format!("{:#}", parse(&text, Path::new("t.toml")).unwrap_err());
         assert!(e.contains("bullet") && e.contains("kinematic"), "{e}");
+    }
+
+    fn parse_err(text: &str) -> String {
+        format!("{:#}", parse(text, Path::new("bad.toml")).unwrap_err())
+    }
+
+    #[test]
+    fn out_of_range_settings_name_the_field_and_value() {
+        for (extra, want) in [
+            (
+                "horizon_s = 1e13\n",
+                "horizon_s must be in (0, 60] seconds, got 10000000000000",
+            ),
+            (
+                "horizon_s = 0.0\n",
+                "horizon_s must be in (0, 60] seconds, got 0",
+            ),
+            (
+                "horizon_s = nan\n",
+                "horizon_s must be in (0, 60] seconds, got NaN",
+            ),
+            (
+                "horizon_s = inf\n",
+                "horizon_s must be in (0, 60] seconds, got inf",
+            ),
+        ] {
+            let e = parse_err(&format!("{extra}{MIN}"));
+            assert!(
+                e.contains("bad.toml: invalid scenario") && e.contains(want),
+                "{e}"
+            );
+        }
+        assert!(parse(&format!("horizon_s = 60.0\n{MIN}"), Path::new("t.toml")).is_ok());
+        for (table, want) in [
+            (
+                "[perturbation]\nlateral_m = 25.0\n",
+                "perturbation.lateral_m must be within ±20 m, got 25",
+            ),
+            (
+                "[perturbation]\nlateral_m = -20.5\n",
+                "perturbation.lateral_m must be within ±20 m, got -20.5",
+            ),
+            (
+                "[perturbation]\nspeed_scale = -1.0\n",
+                "perturbation.speed_scale must be ≥ 0, got -1",
+            ),
+            (
+                "[controller]\nspeed_kp = -3.0\n",
+                "controller.speed_kp must be positive and finite, got -3",
+            ),
+            (
+                "[controller]\nlookahead_gain = nan\n",
+                "controller.lookahead_gain must be positive and finite, got NaN",
+            ),
+            (
+                "[controller]\nlookahead_max = inf\n",
+                "controller.lookahead_max must be positive and finite, got inf",
+            ),
+            (
+                "[controller]\nlookahead_min = 16.0\n",
+                "controller.lookahead_min (16) must be at most controller.lookahead_max (15)",
+            ),
+            (
+                "[controller]\npreview = -0.5\n",
+                "controller.preview must be ≥ 0 and finite, got -0.5",
+            ),
+        ] {
+            let e = parse_err(&format!("{MIN}{table}"));
+            assert!(e.contains(want), "{table}: {e}");
+        }
+        assert!(
+            parse(
+                &format!("{MIN}[perturbation]\nlateral_m = -20.0\n"),
+                Path::new("t.toml")
+            )
+            .is_ok()
+        );
+    }
+
+    #[test]
+    fn empty_and_zero_selections_are_named_as_such() {
+        let text = MIN.replace(
+            "split = \"mini_val\"",
+            "split = \"mini_val\"\nmax_starts_per_scene = 0",
+        );
+        let e = parse_err(&text);
+        assert!(
+            e.contains("source.max_starts_per_scene = 0 drives no episode"),
+            "{e}"
+        );
+        assert!(!e.contains("history"), "{e}");
+        let text = MIN.replace("split = \"mini_val\"", "scenes = []");
+        let e = parse_err(&text);
+        assert!(e.contains("source.scenes is empty"), "{e}");
+        let text = MIN
+            .replace("expert = true", "[planner.train]\nencoding = \"delta\"")
+            .replace("[planner]\n", "[planner]\nencodings = []\n");
+        let e = parse_err(&text);
+        assert!(e.contains("planner.encodings is empty"), "{e}");
+    }
+
+    #[test]
+    fn a_byte_order_mark_is_accepted() {
+        let s = parse(&format!("\u{feff}{MIN}"), Path::new("t.toml")).unwrap();
+        assert_eq!(s, parse(MIN, Path::new("t.toml")).unwrap());
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("bom.toml");
+        std::fs::write(&p, format!("\u{feff}{MIN}")).unwrap();
+        let l = load(p.to_str().unwrap()).unwrap();
+        assert_eq!(l.scenario.description, "test");
+        // A key error after a BOM still names the right line.
+        let text = format!(
+            "\u{feff}{}",
+            MIN.replace("expert = true", "expert = true\nencodng = 1")
+        );
+        let e = parse_err(&text);
+        assert!(e.contains("bad.toml:7") && e.contains("encodng"), "{e}");
+    }
+
+    #[test]
+    fn a_directory_is_not_reported_as_missing() {
+        let d = tempfile::tempdir().unwrap();
+        let sub = d.path().join("x.toml");
+        std::fs::create_dir(&sub).unwrap();
+        for arg in [sub.to_str().unwrap(), d.path().to_str().unwrap()] {
+            let e = format!("{:#}", resolve(arg).unwrap_err());
+            assert!(
+                e.contains("is a directory, not a scenario file") && !e.contains("does not exist"),
+                "{e}"
+            );
+        }
+        let e = format!(
+            "{:#}",
+            resolve(d.path().join("nope.toml").to_str().unwrap()).unwrap_err()
+        );
+        assert!(e.contains("does not exist"), "{e}");
     }
 }

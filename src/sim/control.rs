@@ -70,6 +70,38 @@ impl Default for ControllerParams {
     }
 }
 
+impl ControllerParams {
+    /// Refuse tunings the controller would only survive by clamping: the lookaheads, the
+    /// lookahead gain and `speed_kp` must be positive and finite, `lookahead_min` at most
+    /// `lookahead_max`, `preview` finite and ≥ 0. Errors name the `[controller]` key and value.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        for (name, v) in [
+            ("lookahead_min", self.lookahead_min),
+            ("lookahead_gain", self.lookahead_gain),
+            ("lookahead_max", self.lookahead_max),
+            ("speed_kp", self.speed_kp),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                anyhow::bail!("controller.{name} must be positive and finite, got {v}");
+            }
+        }
+        if self.lookahead_min > self.lookahead_max {
+            anyhow::bail!(
+                "controller.lookahead_min ({}) must be at most controller.lookahead_max ({})",
+                self.lookahead_min,
+                self.lookahead_max
+            );
+        }
+        if !(self.preview >= 0.0 && self.preview.is_finite()) {
+            anyhow::bail!(
+                "controller.preview must be ≥ 0 and finite, got {}",
+                self.preview
+            );
+        }
+        Ok(())
+    }
+}
+
 /// Pure pursuit + speed P-control tracking controller (see the module docs).
 #[derive(Clone, Debug)]
 pub struct Controller {
@@ -325,6 +357,64 @@ mod tests {
 
     const DT: f64 = 0.1;
     const DT_US: i64 = 100_000;
+
+    #[test]
+    fn validate_refuses_negative_non_finite_and_crossed_tunings() {
+        assert!(ControllerParams::default().validate().is_ok());
+        let d = ControllerParams::default();
+        for (p, want) in [
+            (
+                ControllerParams {
+                    speed_kp: -1.0,
+                    ..d
+                },
+                "controller.speed_kp must be positive and finite, got -1",
+            ),
+            (
+                ControllerParams {
+                    lookahead_gain: f64::NAN,
+                    ..d
+                },
+                "controller.lookahead_gain must be positive and finite, got NaN",
+            ),
+            (
+                ControllerParams {
+                    lookahead_max: f64::INFINITY,
+                    ..d
+                },
+                "controller.lookahead_max must be positive and finite, got inf",
+            ),
+            (
+                ControllerParams {
+                    lookahead_min: 0.0,
+                    ..d
+                },
+                "controller.lookahead_min must be positive and finite, got 0",
+            ),
+            (
+                ControllerParams {
+                    lookahead_min: 20.0,
+                    ..d
+                },
+                "controller.lookahead_min (20) must be at most controller.lookahead_max (15)",
+            ),
+            (
+                ControllerParams { preview: -0.1, ..d },
+                "controller.preview must be ≥ 0 and finite, got -0.1",
+            ),
+            (
+                ControllerParams {
+                    preview: f64::NAN,
+                    ..d
+                },
+                "controller.preview must be ≥ 0 and finite, got NaN",
+            ),
+        ] {
+            let e = p.validate().unwrap_err().to_string();
+            assert_eq!(e, want);
+        }
+        assert!(ControllerParams { preview: 0.0, ..d }.validate().is_ok());
+    }
 
     #[test]
     fn control_params_serde_defaults_and_unknown_fields() {

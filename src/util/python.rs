@@ -45,6 +45,12 @@ pub fn resolve_python_env(flag: Option<&Path>) -> Result<PythonEnv> {
             ),
         },
     };
+    if venv.exists() && !venv.is_dir() {
+        bail!(
+            "Python environment {} is a file, not a venv folder (pass the folder that holds lib/python3.*/site-packages). To create one: {INSTALL_HINT}",
+            venv.display()
+        );
+    }
     if !venv.is_dir() {
         bail!(
             "Python environment {} does not exist. To create it: {INSTALL_HINT}",
@@ -122,6 +128,16 @@ mod tests {
             .to_string();
         assert!(
             e.contains("/nonexistent/venv") && e.contains("pip install -r python/requirements.txt"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_file_is_not_reported_as_missing() {
+        let f = tempfile::NamedTempFile::new().unwrap();
+        let e = resolve_python_env(Some(f.path())).unwrap_err().to_string();
+        assert!(
+            e.contains("is a file, not a venv folder") && !e.contains("does not exist"),
             "{e}"
         );
     }
