@@ -384,12 +384,23 @@ pub fn record_run(
             record_episode(&rec, root, tr, log_of(out, r, i)?)
                 .with_context(|| format!("recording episode {root}"))?;
         }
-        rec.flush_blocking().map_err(|e| anyhow::anyhow!("{e}"))
+        // No explicit flush: rerun's `FileSink::flush_blocking` waits for ever when its writer
+        // thread dies (e.g. on a full disk) after the flush was queued. Dropping the stream
+        // below flushes all the same, and only joins the threads.
+        Ok(())
     })();
     // Dropping the last handle finishes the file (the footer is written by the writer thread).
     drop(rec);
     logged.with_context(ctx)?;
-    check_rrd_file(&tmp).with_context(ctx)?;
+    // A writer that failed (it only logs why) leaves a file without its footer.
+    check_rrd_file(&tmp)
+        .with_context(|| {
+            format!(
+                "the recording's writer thread could not finish {} (is the disk full?)",
+                tmp.display()
+            )
+        })
+        .with_context(ctx)?;
     commit_temp(&tmp, path).with_context(ctx)?;
     guard.armed = false;
     Ok(selected.len())
