@@ -432,6 +432,12 @@ fn validate(s: &Scenario) -> Result<()> {
             bail!("perturbation.{name} must be finite, got {v}");
         }
     }
+    let t = &s.thresholds;
+    for (name, v) in [("drift_rel", t.drift_rel), ("rate_abs", t.rate_abs)] {
+        if !(v >= 0.0 && v.is_finite()) {
+            bail!("thresholds.{name} must be ≥ 0 and finite, got {v}");
+        }
+    }
     if q.lateral_m.abs() > MAX_LATERAL_M {
         bail!(
             "perturbation.lateral_m must be within ±{MAX_LATERAL_M} m, got {}",
@@ -587,6 +593,14 @@ expert = true
             (
                 "[controller]\npreview = -0.5\n",
                 "controller.preview must be ≥ 0 and finite, got -0.5",
+            ),
+            (
+                "[thresholds]\ndrift_rel = nan\n",
+                "thresholds.drift_rel must be ≥ 0 and finite, got NaN",
+            ),
+            (
+                "[thresholds]\nrate_abs = -0.1\n",
+                "thresholds.rate_abs must be ≥ 0 and finite, got -0.1",
             ),
         ] {
             let e = parse_err(&format!("{MIN}{table}"));
