@@ -22,6 +22,7 @@ use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 use sim_eval::data::types::DrivingLog;
 use sim_eval::data::{LoadOptions, load_nuscenes};
+use sim_eval::eval::scenario;
 use sim_eval::map::DrivableArea;
 
 /// Prefix of the temporary folders the targets write their input to.
@@ -29,6 +30,7 @@ const FILE_MARK: &str = "sim-eval-fuzz-";
 const DEFAULT_SEED: u64 = 0x5eed_da7a;
 const TABLE_CASES: u64 = 1500;
 const GEOJSON_CASES: u64 = 3000;
+const SCENARIO_CASES: u64 = 3000;
 
 // ---------------------------------------------------------------------------------------------
 // The harness.
@@ -156,6 +158,7 @@ fn error_kind(text: &str) -> &'static str {
                 "outside the physical range",
                 "unit quaternion",
                 "outside the accepted range",
+                "invalid scenario",
             ],
         ),
         (
@@ -465,6 +468,66 @@ fn geojson_target(data: &[u8]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The scenario parser on one file: `scenario::load` reads it (UTF-8, an optional BOM) and
+/// calls `scenario::parse`, which the text is also given to directly.
+fn scenario_target(data: &[u8]) -> anyhow::Result<()> {
+    let root = temp_root();
+    let p = root.path().join("s.toml");
+    std::fs::write(&p, data).unwrap();
+    let loaded = scenario::load(p.to_str().unwrap())?;
+    let s = &loaded.scenario;
+    let direct = scenario::parse(std::str::from_utf8(data).unwrap(), &p).unwrap();
+    assert_eq!(&direct, s, "load and parse disagree");
+    check_scenario(s);
+    Ok(())
+}
+
+/// What an `Ok` scenario promises (a violation panics, which fails the case).
+fn check_scenario(s: &scenario::Scenario) {
+    assert!(
+        s.horizon_s > 0.0 && s.horizon_s <= 60.0,
+        "horizon_s {}",
+        s.horizon_s
+    );
+    let every = s.source.start_every_s;
+    assert!(
+        every > 0.0 && ((every / 0.5) - (every / 0.5).round()).abs() <= 1e-9,
+        "start_every_s {every}"
+    );
+    assert!(s.source.scenes.as_ref().is_none_or(|v| !v.is_empty()));
+    assert_ne!(s.source.max_starts_per_scene, Some(0));
+    let q = &s.perturbation;
+    for v in [
+        q.lateral_m,
+        q.heading_deg,
+        q.speed_scale,
+        q.accel_noise_std,
+        q.steer_noise_std,
+    ] {
+        assert!(v.is_finite(), "{q:?}");
+    }
+    assert!(q.lateral_m.abs() <= 20.0 && q.speed_scale >= 0.0, "{q:?}");
+    assert!(
+        q.accel_noise_std >= 0.0 && q.steer_noise_std >= 0.0,
+        "{q:?}"
+    );
+    s.controller.validate().unwrap();
+    let t = &s.thresholds;
+    assert!(t.drift_rel >= 0.0 && t.drift_rel.is_finite(), "{t:?}");
+    assert!(t.rate_abs >= 0.0 && t.rate_abs.is_finite(), "{t:?}");
+    let p = &s.planner;
+    assert_eq!(
+        p.checkpoint.is_some() as u8 + p.train.is_some() as u8 + p.expert as u8,
+        1
+    );
+    if let Some(spec) = &p.train {
+        spec.validate().unwrap();
+    }
+    if let Some(h) = &s.highway {
+        h.validate().unwrap();
+    }
+}
+
 fn corpus(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests")
@@ -505,6 +568,11 @@ fn fuzz_nuscenes_tables() {
 #[test]
 fn fuzz_geojson() {
     run("geojson", geojson_target, GEOJSON_CASES);
+}
+
+#[test]
+fn fuzz_scenarios() {
+    run("scenarios", scenario_target, SCENARIO_CASES);
 }
 
 #[test]
