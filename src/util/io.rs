@@ -272,10 +272,13 @@ fn exchange(_: &Path, _: &Path) -> std::io::Result<bool> {
     Ok(false)
 }
 
+/// A rename that failed because the target folder exists (Linux says `ENOTEMPTY` or
+/// `EEXIST` for a non-empty one).
 fn is_exists(e: &std::io::Error) -> bool {
-    e.kind() == std::io::ErrorKind::AlreadyExists
-        || e.kind() == std::io::ErrorKind::DirectoryNotEmpty
-        || matches!(e.raw_os_error(), Some(17) | Some(39) | Some(66))
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::AlreadyExists | std::io::ErrorKind::DirectoryNotEmpty
+    )
 }
 
 /// Write the folder `dir` as one unit: `files` (name, bytes) go into a temporary sibling
