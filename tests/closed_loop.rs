@@ -137,6 +137,7 @@ fn checkpoint_trained_on_other_data_is_rejected() {
         .unwrap()
         .replace("\"v1.0-mini\"", "\"v1.0-trainval\"");
     std::fs::write(&cfg, text).unwrap();
+    sim_eval::learn::checkpoint::reseal(&ck).unwrap();
     let e = run_err(&format!(
         "description = \"x\"\n[source]\nsplit = \"mini_val\"\n[planner]\ncheckpoint = \"{}\"\n",
         ck.display()
@@ -151,6 +152,7 @@ fn checkpoint_trained_on_other_data_is_rejected() {
         .unwrap()
         .replace("\"v1.0-trainval\"", "\"v1.0-mini\"");
     std::fs::write(&cfg, text).unwrap();
+    sim_eval::learn::checkpoint::reseal(&ck).unwrap();
     let e = run_err(&format!(
         "description = \"x\"\n[source]\nsplit = \"mini_val\"\n[planner]\ncheckpoint = \"{}\"\n",
         ck.display()

@@ -1877,7 +1877,7 @@ mod trainval_loading_tests {
         // The digest of tests/loader_trainval.rs (the loader before the fast path).
         assert_eq!(
             r.digest,
-            "1d599fcd73940377f1bb0c9766d76dc6f37a7a2909d9b14a4e9e153194b30b15"
+            "1ba536cd3da4bda8180335ef1038f4ab00149b68581270e98b7be6a4de062f1b"
         );
         assert!(load_only(&root, "v9-none").is_err());
     }

@@ -29,6 +29,9 @@ impl LearnedPlanner {
     ) -> Result<Self> {
         let n_in = spec.inputs.n_features();
         normalizer.check(n_in)?;
+        if mlp.layers.is_empty() {
+            bail!("model has no layers");
+        }
         if mlp.n_in() != n_in || mlp.n_out() != N_OUT {
             bail!(
                 "model maps {} inputs to {} outputs, but inputs {} have {n_in} features and plans {N_OUT} outputs",
@@ -36,6 +39,28 @@ impl LearnedPlanner {
                 mlp.n_out(),
                 spec.inputs
             );
+        }
+        for (k, l) in mlp.layers.iter().enumerate() {
+            if l.weight.len() != l.n_in * l.n_out || l.bias.len() != l.n_out {
+                bail!(
+                    "layer {k} ({} → {}) has {} weights and {} biases",
+                    l.n_in,
+                    l.n_out,
+                    l.weight.len(),
+                    l.bias.len()
+                );
+            }
+            if k > 0 && mlp.layers[k - 1].n_out != l.n_in {
+                bail!(
+                    "layer {k} takes {} inputs but layer {} gives {}",
+                    l.n_in,
+                    k - 1,
+                    mlp.layers[k - 1].n_out
+                );
+            }
+            if let Some(v) = l.weight.iter().chain(&l.bias).find(|v| !v.is_finite()) {
+                bail!("layer {k} holds a non-finite weight ({v}); every weight must be finite");
+            }
         }
         Ok(LearnedPlanner {
             label,
