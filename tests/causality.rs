@@ -230,3 +230,44 @@ fn observe_on_a_simulated_history_ignores_samples_after_t() {
     .unwrap();
     assert_same_history_features(&a, &b, "sampled history");
 }
+
+/// Training and simulation compute inputs with the same function: at a keyframe, the
+/// training window's features (every group) equal the features the open-loop counterpart and
+/// the unperturbed closed loop build at their first replan.
+#[test]
+fn training_windows_and_the_loops_see_the_same_features() {
+    let log = scene("scene-0103");
+    let scene = LogScene::new(&log);
+    let inputs = InputSet::all();
+    let mut checked = 0;
+    for &k in log.keyframes.iter().skip(4).step_by(3) {
+        let t = log.ego[k].t_us;
+        let Some(w) = ego_window(&log, t, all_inputs(), &scene) else {
+            continue;
+        };
+        let want = w.obs.features(inputs);
+        let mut ol =
+            OpenLoopReplay::new(&scene, t, 1, DynamicsKind::Kinematic, Limits::default()).unwrap();
+        ol.begin_replan().unwrap();
+        let cfg = LoopConfig::unperturbed(1.0, DynamicsKind::Kinematic);
+        let Ok(cl) = LogReplay::new(&scene, t, &cfg) else {
+            continue;
+        };
+        for (what, got) in [
+            ("open-loop counterpart", world_observation(&ol)),
+            ("closed loop", world_observation(&cl)),
+        ] {
+            let got = got.features(inputs);
+            let names = inputs.feature_names();
+            for (i, (a, b)) in want.iter().zip(&got).enumerate() {
+                assert!(
+                    (a - b).abs() <= 1e-6 * (1.0 + a.abs()) || (a.is_nan() && b.is_nan()),
+                    "{what} at t = {t}: feature {} is {b}, the training window has {a}",
+                    names[i]
+                );
+            }
+        }
+        checked += 1;
+    }
+    assert!(checked >= 5, "{checked} keyframes checked");
+}

@@ -66,8 +66,19 @@ pub fn compare(a: CompareArgs) -> Result<()> {
     if a.cv == 1 {
         bail!("--cv needs at least 2 folds (or 0 to turn it off)");
     }
-    let base = a.spec.spec(Encoding::Relative, Loss::L1, a.seed);
+    let base = TrainSpec {
+        inputs: a.inputs[0],
+        ..a.spec.spec(Encoding::Relative, Loss::L1, a.seed)
+    };
     base.validate()?;
+    for &inputs in &a.inputs {
+        TrainSpec {
+            inputs,
+            ..base.clone()
+        }
+        .validate()
+        .with_context(|| format!("--inputs {inputs}"))?;
+    }
     let root = resolve_dataroot(a.data.dataroot.as_deref())?;
     let train_logs = load_split(&root, &a.data.version, "train")?;
     let val_logs = load_split(&root, &a.data.version, "val")?;
@@ -79,6 +90,7 @@ pub fn compare(a: CompareArgs) -> Result<()> {
     };
     let opts = CompareOptions {
         base,
+        inputs: a.inputs.clone(),
         encodings: a.encodings.clone(),
         losses: a.losses.clone(),
         seeds: (a.seed..a.seed + a.seeds as u64).collect(),
@@ -97,7 +109,11 @@ pub fn compare(a: CompareArgs) -> Result<()> {
     };
     let started = std::time::Instant::now();
     let report = run_compare(&opts, &train_logs, &val_logs)?;
-    let command = format!("sim-eval compare --seeds {} --cv {}", a.seeds, a.cv);
+    let mut command = format!("sim-eval compare --seeds {} --cv {}", a.seeds, a.cv);
+    if a.inputs != [crate::observation::InputSet::ego()] {
+        let sets: Vec<String> = a.inputs.iter().map(|i| i.label()).collect();
+        command.push_str(&format!(" --inputs {}", sets.join(" ")));
+    }
     let md = render_markdown(&report, &command);
     let json_path = a.report.with_extension("json");
     write_json(&json_path, &report).with_context(|| format!("writing {}", json_path.display()))?;

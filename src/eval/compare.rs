@@ -1,6 +1,7 @@
-//! `sim-eval compare`: every encoding × loss over K training seeds, on the official val split
-//! and by scene-level cross-validation, beside the constant-velocity and linear-regression
-//! baselines, with paired comparisons against `relative`.
+//! `sim-eval compare`: every input set × encoding × loss over K training seeds, on the
+//! official val split and by scene-level cross-validation, beside the constant-velocity and
+//! linear-regression baselines, with paired comparisons against `relative` (same inputs and
+//! loss) and, with several input sets, against the first input set (same encoding and loss).
 //!
 //! Statistics (the project's standard):
 //! - each window's figure for a row is its mean over the seeds;
@@ -23,7 +24,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
 use crate::learn::openloop::{OlMetric, WindowScore, aggregate, evaluate};
 use crate::learn::train::{DataSpec, TrainSpec, train, training_windows};
-use crate::observation::{WindowOptions, build_windows};
+use crate::observation::{InputSet, WindowOptions, build_windows};
 use crate::planner::encoding::{Encoding, Loss};
 use crate::planner::{ConstantVelocity, LinearRegression, Planner};
 use crate::util::stats::{Verdict, cluster_bootstrap_mean_ci, mean, std};
@@ -48,6 +49,9 @@ pub fn scene_folds(names: &[String], k: usize) -> Vec<Vec<String>> {
 #[derive(Clone, Debug)]
 pub struct CompareOptions {
     pub base: TrainSpec,
+    /// Input sets to train with (the first is the reference of the inputs comparison; the
+    /// baselines read the base spec's inputs).
+    pub inputs: Vec<InputSet>,
     pub encodings: Vec<Encoding>,
     pub losses: Vec<Loss>,
     /// Training seeds.
@@ -82,10 +86,13 @@ pub struct Row {
     pub std: BTreeMap<OlMetric, f64>,
 }
 
-/// A paired difference row − relative on the same windows.
+/// A paired difference row − reference row on the same windows.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Paired {
     pub planner: String,
+    /// The reference row (relative with the same inputs, or the same encoding with the first
+    /// input set).
+    pub against: String,
     /// The loss both rows were trained with (the baselines are compared against `relative`
     /// trained with it).
     pub loss: String,
@@ -119,6 +126,7 @@ pub struct CompareReport {
     pub data: String,
     pub seeds: Vec<u64>,
     pub spec: TrainSpec,
+    pub inputs: Vec<InputSet>,
     pub val: SplitReport,
     pub cv_folds: Vec<Vec<String>>,
     pub cv: Option<SplitReport>,
@@ -130,29 +138,53 @@ type Parts = Vec<(Vec<DrivingLog>, Vec<DrivingLog>)>;
 /// Window scores of one row on a test set, per seed (folds concatenated in fold order).
 type SeedScores = Vec<Vec<WindowScore>>;
 
+/// Test windows carry every group any row reads (each row reads only its own).
 fn eval_opts(o: &CompareOptions) -> WindowOptions {
-    WindowOptions {
+    let mut w = WindowOptions {
         agent_vehicles: false,
         ..o.base.window_options()
+    };
+    w.spec.inputs = o.inputs.iter().fold(o.base.inputs, |u, s| u.union(*s));
+    w
+}
+
+/// One learned configuration of the comparison.
+type Variant = (InputSet, Encoding, Loss);
+
+impl CompareOptions {
+    /// The table name of a learned row.
+    fn row_name(&self, (inputs, e, _): Variant) -> String {
+        if self.inputs.len() > 1 {
+            format!("{e} [{inputs}]")
+        } else {
+            e.name().to_string()
+        }
     }
 }
 
-/// Train every (encoding, loss, seed, part) of `parts` on the worker threads and score it.
+/// Train every (inputs, encoding, loss, seed, part) of `parts` on the worker threads and
+/// score it.
 fn learned_scores(
     o: &CompareOptions,
     parts: &Parts,
     bar: &indicatif::ProgressBar,
-) -> Result<BTreeMap<(Encoding, Loss), SeedScores>> {
+) -> Result<BTreeMap<Variant, SeedScores>> {
     let mut jobs = Vec::new();
-    for &e in &o.encodings {
-        for &l in &o.losses {
-            for &seed in &o.seeds {
-                for part in 0..parts.len() {
-                    jobs.push((e, l, seed, part));
+    for &inputs in &o.inputs {
+        for &e in &o.encodings {
+            for &l in &o.losses {
+                for &seed in &o.seeds {
+                    for part in 0..parts.len() {
+                        jobs.push(((inputs, e, l), seed, part));
+                    }
                 }
             }
         }
     }
+    let windows: Vec<_> = parts
+        .iter()
+        .map(|(_, te)| build_windows(te, &eval_opts(o)))
+        .collect::<Result<_>>()?;
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Result<Vec<WindowScore>>>>> =
         Mutex::new((0..jobs.len()).map(|_| None).collect());
@@ -164,10 +196,11 @@ fn learned_scores(
                     if i >= jobs.len() {
                         break;
                     }
-                    let (encoding, loss, seed, part) = jobs[i];
+                    let ((inputs, encoding, loss), seed, part) = jobs[i];
                     let (tr, te) = &parts[part];
                     let r = (|| {
                         let spec = TrainSpec {
+                            inputs,
                             encoding,
                             loss,
                             seed,
@@ -179,21 +212,20 @@ fn learned_scores(
                             val_scenes: te.iter().map(|l| l.name.clone()).collect(),
                         };
                         let trained = train(&spec, tr, data, Some(bar))?;
-                        let windows = build_windows(te, &eval_opts(o))?;
-                        Ok(evaluate(&trained.planner, &windows, te))
+                        Ok(evaluate(&trained.planner, &windows[part], te))
                     })();
                     results.lock().expect("no worker panics holding the lock")[i] = Some(r);
                 }
             });
         }
     });
-    let mut out: BTreeMap<(Encoding, Loss), SeedScores> = BTreeMap::new();
-    for (&(e, l, seed, part), r) in jobs
+    let mut out: BTreeMap<Variant, SeedScores> = BTreeMap::new();
+    for (&(variant, seed, part), r) in jobs
         .iter()
         .zip(results.into_inner().expect("workers finished"))
     {
         let scores = r.expect("every job ran")?;
-        let per_seed = out.entry((e, l)).or_default();
+        let per_seed = out.entry(variant).or_default();
         let k = o
             .seeds
             .iter()
@@ -258,6 +290,7 @@ fn window_means(per_seed: &SeedScores, m: OlMetric) -> Vec<f64> {
 fn paired(
     o: &CompareOptions,
     planner: &str,
+    against: &str,
     loss: Loss,
     m: OlMetric,
     row: &SeedScores,
@@ -286,6 +319,7 @@ fn paired(
     distinct.dedup();
     Paired {
         planner: planner.into(),
+        against: against.into(),
         loss: loss.name().into(),
         metric: m,
         windows: diffs.len(),
@@ -309,26 +343,43 @@ fn split_report(
     let [cv, lr] = baseline_scores(o, parts)?;
     let mut rows = Vec::new();
     let mut pairs = Vec::new();
-    for &l in &o.losses {
-        for &e in &o.encodings {
-            rows.push(row(e.name(), l.name(), &learned[&(e, l)]));
+    let mut push_pairs = |name: &str, against: &str, l: Loss, row: &SeedScores, rel: &SeedScores| {
+        for m in PAIRED_METRICS {
+            let m = m.unwrap_or(OlMetric::loss(l));
+            pairs.push(paired(o, name, against, l, m, row, rel));
         }
-        let Some(rel) = learned.get(&(Encoding::Relative, l)) else {
-            continue;
-        };
-        let others = o
-            .encodings
-            .iter()
-            .filter(|e| **e != Encoding::Relative)
-            .map(|e| (e.name(), &learned[&(*e, l)]));
-        let baselines = [
-            ("constant-velocity", vec![cv.clone()]),
-            ("linear-regression", vec![lr.clone()]),
-        ];
-        for (name, scores) in others.chain(baselines.iter().map(|(n, s)| (*n, s))) {
-            for m in PAIRED_METRICS {
-                let m = m.unwrap_or(OlMetric::loss(l));
-                pairs.push(paired(o, name, l, m, scores, rel));
+    };
+    let baselines = [
+        ("constant-velocity", vec![cv.clone()]),
+        ("linear-regression", vec![lr.clone()]),
+    ];
+    for &l in &o.losses {
+        for (k, &inputs) in o.inputs.iter().enumerate() {
+            for &e in &o.encodings {
+                let v = (inputs, e, l);
+                rows.push(row(&o.row_name(v), l.name(), &learned[&v]));
+            }
+            let rel_v = (inputs, Encoding::Relative, l);
+            let Some(rel) = learned.get(&rel_v) else {
+                continue;
+            };
+            let rel_name = o.row_name(rel_v);
+            for &e in o.encodings.iter().filter(|e| **e != Encoding::Relative) {
+                let v = (inputs, e, l);
+                push_pairs(&o.row_name(v), &rel_name, l, &learned[&v], rel);
+            }
+            // The baselines against relative with the first (reference) input set.
+            if k == 0 {
+                for (name, scores) in &baselines {
+                    push_pairs(name, &rel_name, l, scores, rel);
+                }
+            }
+        }
+        // Each input set against the first, encoding by encoding.
+        for &inputs in o.inputs.iter().skip(1) {
+            for &e in &o.encodings {
+                let (v, r) = ((inputs, e, l), (o.inputs[0], e, l));
+                push_pairs(&o.row_name(v), &o.row_name(r), l, &learned[&v], &learned[&r]);
             }
         }
     }
@@ -358,7 +409,11 @@ pub fn run_compare(
     } else {
         Vec::new()
     };
-    let trainings = opts.encodings.len() * opts.losses.len() * opts.seeds.len() * (1 + folds.len());
+    let trainings = opts.inputs.len()
+        * opts.encodings.len()
+        * opts.losses.len()
+        * opts.seeds.len()
+        * (1 + folds.len());
     let bar = crate::util::progress::bar(
         (trainings * opts.base.epochs) as u64,
         "compare",
@@ -385,6 +440,7 @@ pub fn run_compare(
         data: opts.data_label.clone(),
         seeds: opts.seeds.clone(),
         spec: opts.base.clone(),
+        inputs: opts.inputs.clone(),
         val,
         cv_folds: folds,
         cv,
@@ -425,15 +481,16 @@ fn table(out: &mut String, rows: &[Row]) {
 fn paired_table(out: &mut String, rows: &[Paired]) {
     let _ = writeln!(
         out,
-        "| row vs relative | trained loss | metric | windows / scenes | mean diff | scene-bootstrap 95% CI | change | 95% CI | per-seed diffs | verdict |"
+        "| row | vs | trained loss | metric | windows / scenes | mean diff | scene-bootstrap 95% CI | change | 95% CI | per-seed diffs | verdict |"
     );
-    let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|");
     for p in rows {
         let seeds: Vec<String> = p.per_seed.iter().map(|v| format!("{v:+.3}")).collect();
         let _ = writeln!(
             out,
-            "| {} | {} | {} | {} / {} | {:+.4} | [{:+.4}, {:+.4}] | {:+.1}% | [{:+.1}%, {:+.1}%] | {} | {} |",
+            "| {} | {} | {} | {} | {} / {} | {:+.4} | [{:+.4}, {:+.4}] | {:+.1}% | [{:+.1}%, {:+.1}%] | {} | {} |",
             p.planner,
+            p.against,
             p.loss,
             p.metric.name(),
             p.windows,
@@ -454,7 +511,9 @@ fn paired_table(out: &mut String, rows: &[Paired]) {
 pub fn claim_verdict(paired: &[Paired]) -> String {
     let mut out = String::new();
     for p in paired.iter().filter(|p| {
-        p.planner == "residual-chain" && matches!(p.metric, OlMetric::LossL1 | OlMetric::LossL2)
+        p.planner.split(' ').next() == Some("residual-chain")
+            && p.against.starts_with("relative")
+            && matches!(p.metric, OlMetric::LossL1 | OlMetric::LossL2)
     }) {
         let claim = if p.verdict == Verdict::HoldsLower && p.change_pct_ci95[1] <= -15.0 {
             "the claim holds: 15% or more lower, with 95% confidence and the seeds agreeing"
@@ -468,8 +527,10 @@ pub fn claim_verdict(paired: &[Paired]) -> String {
         let seeds: Vec<String> = p.per_seed.iter().map(|v| format!("{v:+.4}")).collect();
         let _ = writeln!(
             out,
-            "- {} loss: residual-chain vs relative {:+.1}% (scene-bootstrap 95% CI [{:+.1}%, {:+.1}%]; {} windows from {} scenes; per-seed differences {}). The paper claims −15%: {claim}.",
+            "- {} loss: {} vs {} {:+.1}% (scene-bootstrap 95% CI [{:+.1}%, {:+.1}%]; {} windows from {} scenes; per-seed differences {}). The paper claims −15%: {claim}.",
             p.loss.to_uppercase(),
+            p.planner,
+            p.against,
             p.change_pct,
             p.change_pct_ci95[0],
             p.change_pct_ci95[1],
@@ -488,10 +549,7 @@ fn split_section(out: &mut String, title: &str, s: &SplitReport) {
         s.windows, s.scenes
     );
     table(out, &s.rows);
-    let _ = writeln!(
-        out,
-        "\nPaired differences vs `relative` on the same windows:\n"
-    );
+    let _ = writeln!(out, "\nPaired differences on the same windows:\n");
     paired_table(out, &s.paired);
 }
 
@@ -507,7 +565,7 @@ pub fn render_markdown(r: &CompareReport, command: &str) -> String {
     );
     let _ = writeln!(
         out,
-        "Training: MLP {:?} ReLU, AdamW lr {} weight decay {}, batch {}, {} epochs, frame {:?}, stride {}, mirror augmentation {}, agent vehicles {}, early stopping {:?}; seeds {:?} (tables: mean ± std over seeds). Inputs: causal kinematics (backward differences).\n",
+        "Training: MLP {:?} ReLU, AdamW lr {} weight decay {}, batch {}, {} epochs, frame {:?}, stride {}, mirror augmentation {}, agent vehicles {}, early stopping {:?}; seeds {:?} (tables: mean ± std over seeds). Inputs {} (docs/inputs.md; causal kinematics, backward differences); the baselines read {}.\n",
         s.hidden,
         s.lr,
         s.weight_decay,
@@ -518,7 +576,13 @@ pub fn render_markdown(r: &CompareReport, command: &str) -> String {
         s.augment_mirror,
         s.agents_vehicles,
         s.early_stopping,
-        r.seeds
+        r.seeds,
+        r.inputs
+            .iter()
+            .map(|i| format!("[{i}]"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        s.inputs
     );
     let _ = writeln!(
         out,

@@ -70,7 +70,7 @@ impl PlannerRow {
 
 /// Version of the training code in the planner cache key: bump it whenever training or
 /// its inputs change, so that old cache entries are never taken for new ones.
-pub const TRAINING_CODE_VERSION: &str = "training-v2 (causal kinematics)";
+pub const TRAINING_CODE_VERSION: &str = "training-v3 (scene-aware inputs)";
 
 /// Content hash of a training spec plus the data it trains on.
 pub fn training_key(spec: &TrainSpec, version: &str, logs: &[DrivingLog]) -> String {
@@ -89,12 +89,29 @@ pub fn training_key(spec: &TrainSpec, version: &str, logs: &[DrivingLog]) -> Str
             }
         }
         h.update((log.keyframes.len() as u64).to_le_bytes());
+        // The map the `drivable` and `route` inputs read.
+        h.update(format!("{:?}", log.source).as_bytes());
+        if let Some(m) = &log.map {
+            h.update(m.name().as_bytes());
+            h.update((m.num_edges() as u64).to_le_bytes());
+            let (lo, hi) = m.bounds();
+            for v in lo.iter().chain(&hi) {
+                h.update(v.to_bits().to_le_bytes());
+            }
+        }
+        if let Some(l) = &log.lanes {
+            h.update((l.lanes().len() as u64).to_le_bytes());
+            h.update((l.num_segments() as u64).to_le_bytes());
+            h.update((l.road_lines().len() as u64).to_le_bytes());
+        }
         h.update((log.agents.len() as u64).to_le_bytes());
+        // Every agent pose and box: the `agents` inputs read them.
         for a in &log.agents {
             h.update(a.id.as_bytes());
             h.update((a.poses.len() as u64).to_le_bytes());
-            if let (Some(f), Some(l)) = (a.poses.first(), a.poses.last()) {
-                for v in [f.pose.x, f.pose.y, l.pose.x, l.pose.y] {
+            for p in &a.poses {
+                h.update(p.t_us.to_le_bytes());
+                for v in [p.pose.x, p.pose.y, p.pose.yaw] {
                     h.update(v.to_bits().to_le_bytes());
                 }
             }
@@ -272,7 +289,45 @@ fn folds<'a>(
     })
 }
 
-/// The learned rows (one per encoding, each with every seed) and the baseline rows of an
+/// The learned variants of an inline spec: (row name, spec) — one per `rows` entry, or one
+/// per encoding, or the spec alone.
+fn variants(sc: &LoadedScenario, base: &TrainSpec) -> Result<Vec<(String, TrainSpec)>> {
+    let p = &sc.scenario.planner;
+    if let Some(rows) = &p.rows {
+        return rows
+            .iter()
+            .map(|r| Ok((r.name.clone(), r.spec(base)?)))
+            .collect::<Result<_>>()
+            .with_context(|| sc.path.display().to_string());
+    }
+    let encodings = p.encodings.clone().unwrap_or_else(|| vec![base.encoding]);
+    Ok(encodings
+        .into_iter()
+        .map(|encoding| {
+            (
+                encoding.to_string(),
+                TrainSpec {
+                    encoding,
+                    ..base.clone()
+                },
+            )
+        })
+        .collect())
+}
+
+/// How a variant was trained, for the report.
+fn describe_spec(s: &TrainSpec) -> String {
+    let mut d = format!(
+        "{} {} {} epochs, inputs {}",
+        s.encoding, s.loss, s.epochs, s.inputs
+    );
+    if s.state_dropout > 0.0 {
+        d.push_str(&format!(", state dropout {}", s.state_dropout));
+    }
+    d
+}
+
+/// The learned rows (one per variant, each with every seed) and the baseline rows of an
 /// inline spec.
 fn inline_rows(
     ctx: &RunContext,
@@ -286,18 +341,17 @@ fn inline_rows(
         .train
         .clone()
         .context("planner needs `checkpoint`, `train` or `expert`")?;
-    let encodings = p.encodings.clone().unwrap_or_else(|| vec![base.encoding]);
+    let variants = variants(sc, &base)?;
     let seeds = p.seeds.clone().unwrap_or_else(|| vec![base.seed]);
     let f = folds(ctx, sc, scenes, logs, version)?;
     let mut jobs = Vec::new();
-    for &e in &encodings {
+    for (_, spec) in &variants {
         for &seed in &seeds {
             for (train_logs, _) in &f.parts {
                 jobs.push(Job {
                     spec: TrainSpec {
-                        encoding: e,
                         seed,
-                        ..base.clone()
+                        ..spec.clone()
                     },
                     version: &f.version,
                     logs: train_logs,
@@ -311,7 +365,7 @@ fn inline_rows(
         .map_or(String::new(), |v| format!("; a transfer test to {v}"));
     let mut rows = Vec::new();
     let mut k = 0;
-    for &e in &encodings {
+    for (name, spec) in &variants {
         let mut per_seed = Vec::new();
         for &seed in &seeds {
             let mut by_scene = BTreeMap::new();
@@ -327,12 +381,13 @@ fn inline_rows(
             });
         }
         rows.push(PlannerRow {
-            name: e.to_string(),
+            name: name.clone(),
             kind: RowKind::Learned,
-            encoding: Some(e),
+            encoding: Some(spec.encoding),
             origin: format!(
-                "inline spec ({e} {} {} epochs, seeds {seeds:?}) {}{transfer}",
-                base.loss, base.epochs, f.describe
+                "inline spec ({}, seeds {seeds:?}) {}{transfer}",
+                describe_spec(spec),
+                f.describe
             ),
             seeds: per_seed,
         });

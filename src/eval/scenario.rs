@@ -118,6 +118,11 @@ pub struct PlannerSpec {
     /// Compare these encodings on identical starts (one planner each); default: the spec's own.
     #[serde(default)]
     pub encodings: Option<Vec<Encoding>>,
+    /// Or compare these named variants of the inline spec (`[[planner.rows]]`, each with a
+    /// `name` and a `train` table of fields that override `[planner.train]`, e.g.
+    /// `train = { inputs = ["ego", "route"] }`). Exclusive with `encodings`.
+    #[serde(default)]
+    pub rows: Option<Vec<RowSpec>>,
     /// Scene-level cross-validation: every scene of `source` is driven by a planner trained
     /// on the other folds' scenes (one planner per fold and encoding). 0: off.
     #[serde(default)]
@@ -133,6 +138,39 @@ pub struct PlannerSpec {
     /// dynamics (default true; fitted on the same training scenes as the learned rows).
     #[serde(default = "default_true")]
     pub baselines: bool,
+}
+
+/// One named variant of the inline training spec.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RowSpec {
+    pub name: String,
+    /// `[planner.train]` fields this row changes (any field but `seed`).
+    #[serde(default)]
+    pub train: toml::Table,
+}
+
+impl RowSpec {
+    /// `base` with this row's fields applied.
+    pub fn spec(&self, base: &TrainSpec) -> Result<TrainSpec> {
+        if self.train.contains_key("seed") {
+            bail!(
+                "planner.rows {:?}: `seed` cannot differ per row (the rows share planner.seeds)",
+                self.name
+            );
+        }
+        let mut t = toml::Table::try_from(base)
+            .with_context(|| format!("planner.rows {:?}: base spec", self.name))?;
+        for (k, v) in &self.train {
+            t.insert(k.clone(), v.clone());
+        }
+        let spec: TrainSpec = toml::Value::Table(t)
+            .try_into()
+            .map_err(|e| anyhow::anyhow!("planner.rows {:?}: train: {e}", self.name))?;
+        spec.validate()
+            .with_context(|| format!("planner.rows {:?}", self.name))?;
+        Ok(spec)
+    }
 }
 
 fn default_true() -> bool {
@@ -400,8 +438,32 @@ fn validate(s: &Scenario) -> Result<()> {
     if p.cv_folds == 1 {
         bail!("planner.cv_folds must be 0 (off) or at least 2");
     }
-    if (p.cv_folds > 0 || p.encodings.is_some() || p.seeds.is_some()) && p.train.is_none() {
-        bail!("planner.cv_folds, planner.encodings and planner.seeds need an inline `train` spec");
+    if (p.cv_folds > 0 || p.encodings.is_some() || p.rows.is_some() || p.seeds.is_some())
+        && p.train.is_none()
+    {
+        bail!(
+            "planner.cv_folds, planner.encodings, planner.rows and planner.seeds need an inline `train` spec"
+        );
+    }
+    if p.encodings.is_some() && p.rows.is_some() {
+        bail!(
+            "planner.encodings and planner.rows are exclusive: give each row its encoding in `train = {{ encoding = ... }}`"
+        );
+    }
+    if let (Some(rows), Some(base)) = (&p.rows, &p.train) {
+        if rows.is_empty() {
+            bail!("planner.rows is empty: list at least one row, or leave it out");
+        }
+        let mut names = std::collections::BTreeSet::new();
+        for r in rows {
+            if r.name.trim().is_empty() {
+                bail!("planner.rows: a row has an empty name");
+            }
+            if !names.insert(r.name.as_str()) {
+                bail!("planner.rows: the name {:?} is used twice", r.name);
+            }
+            r.spec(base)?;
+        }
     }
     if p.encodings.as_ref().is_some_and(|e| e.is_empty()) {
         bail!("planner.encodings is empty: list at least one encoding, or leave it out");
@@ -672,5 +734,58 @@ expert = true
             resolve(d.path().join("nope.toml").to_str().unwrap()).unwrap_err()
         );
         assert!(e.contains("does not exist"), "{e}");
+    }
+
+    const ROWS: &str = r#"
+description = "test"
+[source]
+split = "mini_val"
+[planner]
+seeds = [0, 1]
+[[planner.rows]]
+name = "ego"
+[[planner.rows]]
+name = "seeing"
+train = { inputs = ["ego", "route"], state_dropout = 0.2 }
+[planner.train]
+encoding = "delta"
+epochs = 3
+"#;
+
+    #[test]
+    fn rows_override_the_inline_spec_field_by_field() {
+        let s = parse(ROWS, Path::new("t.toml")).unwrap();
+        let base = s.planner.train.clone().unwrap();
+        let rows = s.planner.rows.clone().unwrap();
+        assert_eq!(rows[0].spec(&base).unwrap(), base);
+        let seeing = rows[1].spec(&base).unwrap();
+        assert_eq!(seeing.inputs.label(), "ego+route");
+        assert_eq!(seeing.state_dropout, 0.2);
+        assert_eq!((seeing.encoding, seeing.epochs), (base.encoding, 3));
+        for (edit, want) in [
+            (
+                ("name = \"seeing\"", "name = \"ego\""),
+                "the name \"ego\" is used twice",
+            ),
+            (
+                ("state_dropout = 0.2", "seed = 3"),
+                "`seed` cannot differ per row",
+            ),
+            (
+                ("state_dropout = 0.2", "epoch = 3"),
+                "planner.rows \"seeing\": train: unknown field `epoch`",
+            ),
+            (
+                ("state_dropout = 0.2", "state_dropout = 1.5"),
+                "state_dropout is a probability in [0, 1), got 1.5",
+            ),
+            (
+                ("[planner]\n", "[planner]\nencodings = [\"relative\"]\n"),
+                "planner.encodings and planner.rows are exclusive",
+            ),
+        ] {
+            let e = parse_err(&ROWS.replace(edit.0, edit.1));
+            assert!(e.contains(want), "{edit:?}: {e}");
+        }
     }
 }

@@ -34,14 +34,14 @@ pub enum Demos {
     },
 }
 
-/// The logs of a named split.
+/// The logs of a named split, with their drivable areas (the `drivable` inputs read them).
 pub fn load_split(dataroot: &Path, version: &str, split: &str) -> Result<Vec<DrivingLog>> {
     load_nuscenes(
         dataroot,
         &LoadOptions {
             version: version.to_string(),
             scenes: Some(split_scenes(version, split)?),
-            load_maps: false,
+            load_maps: true,
         },
     )
 }
@@ -162,7 +162,7 @@ pub fn evaluate_checkpoint(dir: &Path, dataroot: &Path, version: &str) -> Result
             &LoadOptions {
                 version: version.to_string(),
                 scenes: Some(names.to_vec()),
-                load_maps: false,
+                load_maps: true,
             },
         )
     };

@@ -183,6 +183,10 @@ impl InputSet {
     pub fn ego() -> Self {
         InputSet::default()
     }
+    /// Every group of either set.
+    pub fn union(self, other: InputSet) -> Self {
+        InputSet(self.0 | other.0)
+    }
     /// The groups, in feature order (ego, route, agents, drivable).
     pub fn groups(&self) -> Vec<InputGroup> {
         InputGroup::ALL
