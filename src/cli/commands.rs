@@ -46,7 +46,7 @@ pub fn train(a: TrainArgs, python_env: Option<PathBuf>) -> Result<()> {
     bar.finish_and_clear();
     print!("{}", render_checkpoint_metrics(&metrics));
     println!(
-        "wrote {}/{{model.safetensors,config.json,metrics.json}}",
+        "wrote {}/{{model.safetensors,config.json,metrics.json,manifest.json}}",
         a.out.display()
     );
     Ok(())
