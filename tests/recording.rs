@@ -321,3 +321,139 @@ fn several_planner_rows_get_a_planner_level_and_a_fair_share() {
         "{paths:?}"
     );
 }
+
+/// A learned planner trained inline (2 epochs, one hidden layer of 16) with `inputs`, driven
+/// on one short episode per mini_val scene; 2-fold cross-validation over those two scenes
+/// (each driven by a planner trained on the other), so that training reads the same logs,
+/// with their maps, as the rollouts.
+fn learned_scenario(inputs: &str) -> String {
+    format!(
+        r#"
+description = "recording test: a tiny learned planner with scene inputs or without"
+horizon_s = 2.0
+
+[source]
+version = "v1.0-mini"
+split = "mini_val"
+max_starts_per_scene = 1
+
+[planner]
+cv_folds = 2
+baselines = false
+
+[planner.train]
+encoding = "relative"
+inputs = {inputs}
+epochs = 2
+hidden = [16]
+"#
+    )
+}
+
+fn run_toml(name: &str, toml: &str) -> RunOutput {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join(format!("{name}.toml"));
+    std::fs::write(&path, toml).expect("write the scenario");
+    let sc = sim_eval::eval::scenario::load(path.to_str().expect("UTF-8 temp path"))
+        .expect("load the scenario");
+    let ctx = RunContext {
+        dataroot: dataroot(),
+        cache_dir: dir.path().join("cache"),
+        threads: 2,
+        progress: false,
+        python_env: None,
+    };
+    run_scenario(&ctx, &sc).expect("run the scenario")
+}
+
+const OBS_ENTITIES: [&str; 4] = [
+    "obs/route",
+    "obs/agents",
+    "obs/agent_velocities",
+    "obs/rays",
+];
+
+/// Record `out`; return the expected paths and, with the rerun CLI, the entity paths
+/// `rerun rrd stats` lists.
+fn record_and_list(out: &RunOutput) -> (Vec<String>, Option<Vec<String>>) {
+    let opts = RecordOptions { max_episodes: 12 };
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("run.rrd");
+    record_run(&path, "sim_eval_test", out, &opts).expect("record");
+    check_rrd_file(&path).expect("a finished RRD file");
+    let paths = expected_entity_paths(out, &opts).unwrap();
+    let listed = rerun_cli().map(|cli| {
+        let verify = Command::new(&cli)
+            .args(["rrd", "verify"])
+            .arg(&path)
+            .output()
+            .expect("run rerun rrd verify");
+        assert!(
+            verify.status.success(),
+            "rerun rrd verify failed:\n{}",
+            String::from_utf8_lossy(&verify.stderr)
+        );
+        let stats = Command::new(&cli)
+            .args(["rrd", "stats"])
+            .arg(&path)
+            .output()
+            .expect("run rerun rrd stats");
+        assert!(stats.status.success());
+        String::from_utf8_lossy(&stats.stdout)
+            .lines()
+            .filter_map(|l| {
+                l.strip_prefix('/')?
+                    .split_once(": ")
+                    .map(|(p, _)| p.to_string())
+            })
+            .filter(|p| p.starts_with("episodes"))
+            .collect()
+    });
+    (paths, listed)
+}
+
+#[test]
+fn a_scene_aware_planner_records_what_it_saw_and_an_ego_only_one_does_not() {
+    let aware = run_toml(
+        "scene-aware",
+        &learned_scenario(r#"["ego", "route", "agents", "drivable"]"#),
+    );
+    assert_eq!(aware.traces.len(), 1, "one planner row");
+    assert_eq!(aware.traces[0].len(), 2, "one start per mini_val scene");
+    let (paths, listed) = record_and_list(&aware);
+    for i in 0..aware.traces[0].len() {
+        let root = episode_root(&aware, 0, i).unwrap();
+        for e in OBS_ENTITIES {
+            let p = format!("{root}/{e}");
+            assert!(paths.contains(&p), "{p} missing from {paths:?}");
+            if let Some(l) = &listed {
+                assert!(l.contains(&p), "rerun rrd stats does not list /{p}: {l:?}");
+            }
+        }
+    }
+    if let Some(l) = &listed {
+        assert_eq!(l.len(), paths.len(), "{l:?} vs {paths:?}");
+    }
+    // What the planner saw is in the trace, and it is what gets drawn: every replan holds
+    // all three scene groups.
+    for tr in &aware.traces[0] {
+        assert!(!tr.replans.is_empty());
+        for p in &tr.replans {
+            let obs = p.obs.as_ref().expect("the rollout keeps the observation");
+            assert!(obs.scene.route.is_some() && obs.scene.agents.is_some());
+            assert!(obs.scene.rays.is_some());
+        }
+    }
+
+    let ego = run_toml("ego-only", &learned_scenario(r#"["ego"]"#));
+    let (paths, listed) = record_and_list(&ego);
+    assert!(
+        paths.iter().all(|p| !p.contains("/obs/")),
+        "an ego-only planner's recording has obs entities: {paths:?}"
+    );
+    assert!(paths.iter().any(|p| p.ends_with("/plan/closed_loop")));
+    if let Some(l) = &listed {
+        assert!(l.iter().all(|p| !p.contains("/obs/")), "{l:?}");
+        assert_eq!(l.len(), paths.len(), "{l:?} vs {paths:?}");
+    }
+}

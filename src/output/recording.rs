@@ -31,6 +31,10 @@
 //! | `ego/trail` | `LineStrips2D` | every step: the simulated path so far |
 //! | `plan/closed_loop` | `LineStrips2D` | every replan (2 Hz): the closed-loop plan from the simulated pose |
 //! | `plan/open_loop` | `LineStrips2D` | every replan: the open-loop plan from the log's state (only when the run has one) |
+//! | `obs/route` | `Points2D` | every replan: the 10 route points the planner saw (only when it reads `route`) |
+//! | `obs/agents` | `LineStrips2D` | every replan: the boxes of the agent slots the planner saw, valid slots only (only when it reads `agents`) |
+//! | `obs/agent_velocities` | `Arrows2D` | every replan: those agents' observed velocities, arrows over 1 s (only when it reads `agents`) |
+//! | `obs/rays` | `LineStrips2D` | every replan: the 16 drivable-area rays, from the ego to their signed distance's end (capped at 30 m; red where negative, i.e. off the road) (only when it reads `drivable`) |
 //! | `agents` | `LineStrips2D` | every 5th step (2 Hz, the annotation rate) and every step in or just after a collision: log agents (vehicles, pedestrians, cyclists) within 60 m of the simulated ego |
 //! | `metrics/d` | `Scalars` | every step: distance simulated ↔ log, m |
 //! | `metrics/heading_error` | `Scalars` | every step: \|simulated − log yaw\|, rad |
@@ -51,7 +55,13 @@
 //!
 //! Colours are fixed ([`COLOR_EXPERT_LOG`], [`COLOR_SIM_EGO`], [`COLOR_CLOSED_LOOP`],
 //! [`COLOR_OPEN_LOOP`], [`COLOR_AGENTS`], [`COLOR_AGENT_IN_COLLISION`],
-//! [`COLOR_DRIVABLE_AREA`]; RGBA).
+//! [`COLOR_DRIVABLE_AREA`], [`COLOR_OBS_ROUTE`], [`COLOR_OBS_AGENTS`], [`COLOR_OBS_RAY`],
+//! [`COLOR_OBS_RAY_OFFROAD`]; RGBA).
+//!
+//! The `obs/*` entities are what the planner's observation held at that replan (its scene
+//! groups, see [`crate::observation::scene`]), converted from the planner's frame back to the
+//! map frame with the observation's frame and origin. A group the planner does not read is
+//! not logged at all; non-finite values are left out.
 //!
 //! # Size
 //!
@@ -72,13 +82,15 @@ use std::path::{Path, PathBuf};
 
 use rerun::blueprint::{Blueprint, Horizontal, Spatial2DView, Tabs, TimePanel, TimeSeriesView};
 use rerun::{
-    LineStrips2D, RecordingStream, RecordingStreamBuilder, Scalars, TextDocument, TimeColumn,
-    Transform3D,
+    Arrows2D, LineStrips2D, Points2D, RecordingStream, RecordingStreamBuilder, Scalars,
+    TextDocument, TimeColumn, Transform3D,
 };
 
 use crate::data::types::{
     DrivingLog, EGO_LENGTH, EGO_WIDTH, NUSCENES_ATTRIBUTION, Pose2, US_PER_S, wrap_angle,
 };
+use crate::observation::scene::{N_RAYS, ray_direction};
+use crate::observation::{InputGroup, Observation};
 use crate::output::report::RunOutput;
 use crate::sim::trace::{EpisodeTrace, StepRecord};
 use crate::util::geometry::Obb;
@@ -98,6 +110,17 @@ pub const COLOR_AGENTS: [u8; 4] = [140, 86, 75, 255];
 pub const COLOR_AGENT_IN_COLLISION: [u8; 4] = [214, 39, 40, 255];
 /// Drivable-area boundary, RGBA: light grey `#B4B4B4`.
 pub const COLOR_DRIVABLE_AREA: [u8; 4] = [180, 180, 180, 255];
+
+/// The route points the planner saw, RGBA: cyan `#17BECF`.
+pub const COLOR_OBS_ROUTE: [u8; 4] = [23, 190, 207, 255];
+/// The agent boxes (and velocity arrows) the planner saw, RGBA: yellow `#FFD700`.
+pub const COLOR_OBS_AGENTS: [u8; 4] = [255, 215, 0, 255];
+/// A drivable-area ray with a positive distance (on the road), RGBA: olive `#BCBD22`, 60 %.
+pub const COLOR_OBS_RAY: [u8; 4] = [188, 189, 34, 153];
+/// A drivable-area ray with a negative distance (off the road), RGBA: red `#D62728`, 60 %.
+pub const COLOR_OBS_RAY_OFFROAD: [u8; 4] = [214, 39, 40, 153];
+/// Velocity arrows show the distance covered in this long, seconds.
+pub const VELOCITY_ARROW_S: f64 = 1.0;
 
 /// Margin around an episode's bounding box within which map edges are drawn, metres.
 pub const MAP_MARGIN_M: f64 = 30.0;
@@ -122,12 +145,17 @@ pub const TIMELINE_STEP: &str = "step";
 pub const STATIC_ENTITIES: [&str; 3] = ["attribution", "map/drivable_area", "log/path"];
 /// Entities (relative to an episode root) on the `sim_time` and `step` timelines.
 /// `plan/open_loop` only when the run has open-loop plans, `metrics/offroad` only with a map.
-pub const TEMPORAL_ENTITIES: [&str; 13] = [
+/// `obs/*` only for the groups the planner reads (route; agents and their velocities; drivable).
+pub const TEMPORAL_ENTITIES: [&str; 17] = [
     "log/box",
     "ego/box",
     "ego/trail",
     "plan/closed_loop",
     "plan/open_loop",
+    "obs/route",
+    "obs/agents",
+    "obs/agent_velocities",
+    "obs/rays",
     "agents",
     "metrics/d",
     "metrics/heading_error",
@@ -250,7 +278,8 @@ pub fn episode_root(out: &RunOutput, row: usize, index: usize) -> Result<String>
 /// Every entity path [`record_run`] writes for `out` and `opts` (without a leading `/`), in
 /// recording order: [`EPISODES_ENTITY`], then per episode [`STATIC_ENTITIES`] and
 /// [`TEMPORAL_ENTITIES`] under its root, less those the episode has no data for (no map:
-/// no `map/drivable_area` nor `metrics/offroad`; no open-loop plans: no `plan/open_loop`).
+/// no `map/drivable_area` nor `metrics/offroad`; no open-loop plans: no `plan/open_loop`;
+/// `obs/*` only for the scene groups the planner's observations hold).
 pub fn expected_entity_paths(out: &RunOutput, opts: &RecordOptions) -> Result<Vec<String>> {
     let mut paths = vec![EPISODES_ENTITY.to_string()];
     for (r, i) in selected_episodes(out, opts) {
@@ -262,6 +291,9 @@ pub fn expected_entity_paths(out: &RunOutput, opts: &RecordOptions) -> Result<Ve
                 "map/drivable_area" => !has_map,
                 "plan/open_loop" => !tr.replans.iter().any(|p| !p.open_loop.is_empty()),
                 "metrics/offroad" => tr.steps.iter().all(|s| s.offroad.is_none()),
+                "obs/route" => !reads(tr, InputGroup::Route),
+                "obs/agents" | "obs/agent_velocities" => !reads(tr, InputGroup::Agents),
+                "obs/rays" => !reads(tr, InputGroup::Drivable),
                 _ => false,
             };
             if !skip {
@@ -270,6 +302,25 @@ pub fn expected_entity_paths(out: &RunOutput, opts: &RecordOptions) -> Result<Ve
         }
     }
     Ok(paths)
+}
+
+/// Whether some replan of `tr` holds an observation with group `g` built (what the `obs/*`
+/// entities draw).
+fn reads(tr: &EpisodeTrace, g: InputGroup) -> bool {
+    tr.replans
+        .iter()
+        .filter_map(|p| p.obs.as_ref())
+        .any(|o| obs_has(o, g))
+}
+
+fn obs_has(o: &Observation, g: InputGroup) -> bool {
+    o.inputs.has(g)
+        && match g {
+            InputGroup::Ego => true,
+            InputGroup::Route => o.scene.route.is_some(),
+            InputGroup::Agents => o.scene.agents.is_some(),
+            InputGroup::Drivable => o.scene.rays.is_some(),
+        }
 }
 
 /// Check the framing of a finished `.rrd` file: it starts with [`RRD_MAGIC`] and ends with
@@ -592,6 +643,126 @@ fn record_agents(
     Ok(())
 }
 
+fn finite2(p: [f64; 2]) -> bool {
+    p[0].is_finite() && p[1].is_finite()
+}
+
+/// The observation's route points, in the world frame (non-finite ones left out).
+fn obs_route_world(obs: &Observation) -> Option<Vec<[f64; 2]>> {
+    if !obs_has(obs, InputGroup::Route) {
+        return None;
+    }
+    let route = obs.scene.route?;
+    Some(
+        route
+            .iter()
+            .map(|&p| obs.to_world(p))
+            .filter(|&p| finite2(p))
+            .collect(),
+    )
+}
+
+/// The valid agent slots of the observation, in the world frame: `(pose, length, width,
+/// velocity)` (slots with a non-finite value left out).
+fn obs_agents_world(obs: &Observation) -> Option<Vec<(Pose2, f64, f64, [f64; 2])>> {
+    if !obs_has(obs, InputGroup::Agents) {
+        return None;
+    }
+    let slots = obs.scene.agents?;
+    Some(
+        slots
+            .iter()
+            .filter(|f| f[8] > 0.5 && f.iter().all(|v| v.is_finite()))
+            .map(|f| {
+                // The frame maps points affinely, so directions come back as differences.
+                let c = obs.to_world([f[0], f[1]]);
+                let ahead = obs.to_world([f[0] + f[2], f[1] + f[3]]);
+                let tip = obs.to_world([f[0] + f[4], f[1] + f[5]]);
+                let yaw = (ahead[1] - c[1]).atan2(ahead[0] - c[0]);
+                (
+                    Pose2::new(c[0], c[1], yaw),
+                    f[6],
+                    f[7],
+                    [tip[0] - c[0], tip[1] - c[1]],
+                )
+            })
+            .collect(),
+    )
+}
+
+/// The observation's rays in the world frame: `(end point, distance)`, from the ego along
+/// ray k's direction by |distance| (rays are cast in the world frame from the ego's pose).
+fn obs_rays_world(obs: &Observation) -> Option<Vec<([f64; 2], f64)>> {
+    if !obs_has(obs, InputGroup::Drivable) {
+        return None;
+    }
+    let rays = obs.scene.rays?;
+    let o = obs.origin;
+    Some(
+        (0..N_RAYS)
+            .filter(|&k| rays[k].is_finite())
+            .map(|k| {
+                let d = ray_direction(o.yaw, k);
+                let r = rays[k].abs();
+                ([o.x + r * d[0], o.y + r * d[1]], rays[k])
+            })
+            .collect(),
+    )
+}
+
+/// What the planner saw at one replan: its route points, agent boxes (with velocity arrows)
+/// and drivable-area rays, in the world frame; nothing for groups it does not read.
+fn record_obs(rec: &RecordingStream, root: &str, obs: &Observation) -> Result<()> {
+    if let Some(route) = obs_route_world(obs) {
+        rec.log(
+            format!("{root}/obs/route"),
+            &Points2D::new(route.into_iter().map(f32x2))
+                .with_colors([rgba(COLOR_OBS_ROUTE)])
+                .with_radii([rerun::Radius::new_ui_points(3.0)])
+                .with_draw_order(3.2),
+        )?;
+    }
+    if let Some(agents) = obs_agents_world(obs) {
+        let boxes: Vec<Vec<[f32; 2]>> = agents
+            .iter()
+            .flat_map(|(pose, l, w, _)| box_strips(pose, *l, *w, true))
+            .collect();
+        rec.log(
+            format!("{root}/obs/agents"),
+            &strips(boxes, COLOR_OBS_AGENTS, 2.0, 2.6),
+        )?;
+        rec.log(
+            format!("{root}/obs/agent_velocities"),
+            &Arrows2D::from_vectors(
+                agents
+                    .iter()
+                    .map(|a| f32x2([a.3[0] * VELOCITY_ARROW_S, a.3[1] * VELOCITY_ARROW_S])),
+            )
+            .with_origins(agents.iter().map(|a| f32x2(a.0.xy())))
+            .with_colors([rgba(COLOR_OBS_AGENTS)])
+            .with_radii([rerun::Radius::new_ui_points(1.5)])
+            .with_draw_order(2.7),
+        )?;
+    }
+    if let Some(rays) = obs_rays_world(obs) {
+        let from = f32x2(obs.origin.xy());
+        rec.log(
+            format!("{root}/obs/rays"),
+            &LineStrips2D::new(rays.iter().map(|&(end, _)| vec![from, f32x2(end)]))
+                .with_colors(rays.iter().map(|&(_, d)| {
+                    rgba(if d < 0.0 {
+                        COLOR_OBS_RAY_OFFROAD
+                    } else {
+                        COLOR_OBS_RAY
+                    })
+                }))
+                .with_radii([rerun::Radius::new_ui_points(0.75)])
+                .with_draw_order(1.5),
+        )?;
+    }
+    Ok(())
+}
+
 /// Per-step scalars, one column per metric (see the module docs for units).
 fn record_scalars(
     rec: &RecordingStream,
@@ -728,6 +899,9 @@ fn record_episode(
                     ),
                 )?;
             }
+            if let Some(obs) = &p.obs {
+                record_obs(rec, root, obs)?;
+            }
         }
         // Agents at 2 Hz, and at every step in (or just after) a collision.
         let after_collision = i > 0 && steps[i - 1].collision;
@@ -761,6 +935,85 @@ mod tests {
         assert_eq!(s.len(), 2);
         assert_eq!(s[0], vec![[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]);
         assert_eq!(s[1].len(), 2);
+    }
+
+    /// An observation in the ego frame of an ego at (10, 5) heading +y (yaw 90°).
+    fn ego_frame_obs(inputs: crate::observation::InputSet) -> Observation {
+        use crate::observation::scene::{AGENT_FEATURES, MAX_AGENTS, ROUTE_POINTS};
+        use crate::observation::{Command, Frame, PlannerInput, SceneObs};
+        let mut route = [[0.0; 2]; ROUTE_POINTS];
+        for (k, p) in route.iter_mut().enumerate() {
+            *p = [4.0 * (k + 1) as f64, 1.5];
+        }
+        let mut agents = [[0.0; AGENT_FEATURES]; MAX_AGENTS];
+        // 10 m ahead, heading as the ego, 2 m/s forward, 4.5 × 1.8 m; slot 1 padding.
+        agents[0] = [10.0, 0.0, 1.0, 0.0, 2.0, 0.0, 4.5, 1.8, 1.0];
+        let mut rays = [5.0; N_RAYS];
+        rays[0] = 3.0;
+        rays[4] = -2.0;
+        rays[8] = f64::NAN;
+        Observation {
+            t_us: 0,
+            origin: Pose2::new(10.0, 5.0, std::f64::consts::FRAC_PI_2),
+            frame: Frame::Ego,
+            inputs,
+            input: PlannerInput {
+                past: [[0.0; 2]; 4],
+                speed: 0.0,
+                accel: 0.0,
+                yaw_rate: 0.0,
+                heading: 0.0,
+                command: Command::Forward,
+            },
+            scene: SceneObs {
+                route: inputs.has(InputGroup::Route).then_some(route),
+                agents: inputs.has(InputGroup::Agents).then_some(agents),
+                rays: inputs.has(InputGroup::Drivable).then_some(rays),
+            },
+        }
+    }
+
+    fn close(a: [f64; 2], b: [f64; 2]) -> bool {
+        (a[0] - b[0]).abs() < 1e-9 && (a[1] - b[1]).abs() < 1e-9
+    }
+
+    #[test]
+    fn obs_groups_come_back_to_the_world_frame() {
+        let obs = ego_frame_obs(crate::observation::InputSet::all());
+        // Route point k at 4(k+1) m ahead, 1.5 m left: ahead is +y, left is −x.
+        let route = obs_route_world(&obs).unwrap();
+        assert_eq!(route.len(), 10);
+        assert!(close(route[0], [8.5, 9.0]), "{:?}", route[0]);
+        assert!(close(route[9], [8.5, 45.0]), "{:?}", route[9]);
+        // The one valid agent: 10 m ahead → (10, 15), heading +y, 2 m/s along +y.
+        let agents = obs_agents_world(&obs).unwrap();
+        assert_eq!(agents.len(), 1, "padding slots are not drawn");
+        let (pose, l, w, v) = agents[0];
+        assert!(close(pose.xy(), [10.0, 15.0]), "{pose:?}");
+        assert!((pose.yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-9);
+        assert_eq!((l, w), (4.5, 1.8));
+        assert!(close(v, [0.0, 2.0]), "{v:?}");
+        // Ray 0 along the heading (+y) 3 m; ray 4 a quarter turn left (−x), −2 m (off the
+        // road: drawn 2 m long); ray 8 (NaN) left out.
+        let rays = obs_rays_world(&obs).unwrap();
+        assert_eq!(rays.len(), 15);
+        assert!(close(rays[0].0, [10.0, 8.0]), "{:?}", rays[0]);
+        assert!(
+            close(rays[4].0, [8.0, 5.0]) && rays[4].1 == -2.0,
+            "{:?}",
+            rays[4]
+        );
+    }
+
+    #[test]
+    fn groups_the_planner_does_not_read_are_not_drawn() {
+        let obs = ego_frame_obs(crate::observation::InputSet::ego());
+        assert!(obs_route_world(&obs).is_none());
+        assert!(obs_agents_world(&obs).is_none());
+        assert!(obs_rays_world(&obs).is_none());
+        let obs = ego_frame_obs(crate::observation::InputSet::parse("ego,route").unwrap());
+        assert!(obs_route_world(&obs).is_some());
+        assert!(obs_agents_world(&obs).is_none() && obs_rays_world(&obs).is_none());
     }
 
     #[test]
