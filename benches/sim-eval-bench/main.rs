@@ -13,9 +13,12 @@
 //!    backward 4) against a square f32 matmul on one thread in the same run, through the fast
 //!    trainer's own sgemm and through burn flex (the `gemm` crate).
 //! 3. **Closed-loop simulated steps per second**, kinematic and rapier2d, with the scenario's
-//!    learned planner replanning at 2 Hz on one thread, open-loop counterpart off; plus a
-//!    per-component profile with plain timers (each part replayed alone over the recorded
-//!    episodes).
+//!    learned planner replanning at 2 Hz on one thread, open-loop counterpart off, and the
+//!    kinematic backend again with a planner that reads every scene group
+//!    ([`scene_aware_planner`]); plus a per-component profile with plain timers (each part
+//!    replayed alone over the recorded episodes). Beside them, highway-env's frames/s through
+//!    the bridge in the same run, and each kinematic figure as a multiple of it (goal
+//!    [`GOAL_OVER_HIGHWAY_ENV`] with the scene-aware inputs).
 //! 4. **`sim-eval run` wall time** of the scenario ([`run::run_scenario`]) with a warm planner
 //!    cache, split into its log loading, planner building and episodes.
 //!
@@ -44,14 +47,15 @@ use sim_eval::eval::planners::{Driver, SharedPlanner, build_planners};
 use sim_eval::eval::run::run_scenario;
 use sim_eval::eval::scenario;
 use sim_eval::eval::sources::{SCENARIONET_VERSION, source_logs};
-use sim_eval::learn::mlp_fast::{FastTrainer, Isa};
+use sim_eval::learn::mlp_fast::{FastTrainer, Isa, init_layers};
 use sim_eval::learn::model::TrainBackend;
 use sim_eval::learn::model::{
     Mlp, ModelConfig, OptimConfig, Trainer, encoding_loss, training_device,
 };
 use sim_eval::learn::train::TrainSpec;
-use sim_eval::observation::{LogScene, N_FEATURES, N_OUT};
+use sim_eval::observation::{Frame, InputSet, LogScene, N_FEATURES, N_OUT, Normalizer, ObsSpec};
 use sim_eval::planner::encoding::{Encoding, Loss};
+use sim_eval::planner::learned::{InferenceMlp, LearnedPlanner};
 use sim_eval::planner::{LogExpert, Planner};
 use sim_eval::sim::dynamics::DynamicsKind;
 use sim_eval::sim::log_replay::{
@@ -68,6 +72,9 @@ pub const GOAL_TRAIN_OVER_TORCH: f64 = 1.2;
 pub const GOAL_TRAIN_FRACTION_OF_MATMUL: f64 = 0.85;
 /// Goal for closed-loop throughput on one core with the kinematic backend.
 pub const GOAL_SIM_STEPS_PER_S: f64 = 100_000.0;
+/// Goal for the kinematic closed loop with the scene-aware inputs, as a multiple of
+/// highway-env's frames per second through the bridge in the same run (issue #12).
+pub const GOAL_OVER_HIGHWAY_ENV: f64 = 1000.0;
 /// Goal for `sim-eval run nuscenes-mini-val` with a warm planner cache, seconds.
 pub const GOAL_RUN_WALL_S: f64 = 2.0;
 /// The PyTorch side of the training benchmark.
@@ -331,6 +338,11 @@ pub struct ProfilePart {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BackendBench {
     pub dynamics: String,
+    /// The planner driving these passes, and the input groups it reads.
+    #[serde(default)]
+    pub planner: String,
+    #[serde(default)]
+    pub inputs: String,
     /// Passes over all episodes.
     pub passes: usize,
     pub steps: usize,
@@ -1160,19 +1172,45 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
     let mean_agents_per_step =
         agent_counts.iter().sum::<usize>() as f64 / agent_counts.len().max(1) as f64;
     let log_scenes: Vec<LogScene> = logs.iter().map(LogScene::new).collect();
+    let planner_name = planner
+        .as_ref()
+        .map_or_else(|| "expert-log".to_string(), |p| p.name());
+    let planner_inputs = planner
+        .as_ref()
+        .map_or_else(String::new, |p| p.inputs().label());
+    let aware = scene_aware_planner(opts.seed)?;
+    // Every backend with the scenario's planner, then the kinematic one with a planner that
+    // reads every scene group, on the same episodes.
+    let mut runs: Vec<(DynamicsKind, Option<&SharedPlanner>, String, String)> = DynamicsKind::ALL
+        .into_iter()
+        .map(|k| {
+            (
+                k,
+                planner.as_ref(),
+                planner_name.clone(),
+                planner_inputs.clone(),
+            )
+        })
+        .collect();
+    runs.push((
+        DynamicsKind::Kinematic,
+        Some(&aware),
+        aware.name(),
+        aware.inputs().label(),
+    ));
     let mut backends = Vec::new();
-    for kind in DynamicsKind::ALL {
+    for (kind, planner, planner_name, inputs) in runs {
         let cfg = loop_config(s.horizon_s, kind);
         // One untimed pass warms the caches.
         for &(i, t0) in &episodes {
-            black_box(drive(&log_scenes[i], t0, planner.as_ref(), &cfg, None)?);
+            black_box(drive(&log_scenes[i], t0, planner, &cfg, None)?);
         }
         let mut passes = 0;
         let mut steps = 0;
         let sw = Stopwatch::start();
         while passes == 0 || sw.wall.elapsed().as_secs_f64() < opts.closed_loop_min_s {
             for &(i, t0) in &episodes {
-                let tr = drive(&log_scenes[i], t0, planner.as_ref(), &cfg, None)?;
+                let tr = drive(&log_scenes[i], t0, planner, &cfg, None)?;
                 steps += tr.steps.len() - 1;
                 black_box(tr);
             }
@@ -1184,7 +1222,7 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
             profile_parts(
                 &log_scenes,
                 &episodes,
-                planner.as_ref(),
+                planner,
                 &cfg,
                 opts.closed_loop_min_s,
             )?
@@ -1193,6 +1231,8 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
         };
         backends.push(BackendBench {
             dynamics: kind.to_string(),
+            planner: planner_name,
+            inputs,
             passes,
             steps,
             steps_per_s: steps as f64 / timing.wall_s,
@@ -1209,13 +1249,43 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
         steps_per_episode,
         replan_hz: 1.0 / (STEPS_PER_REPLAN as f64 * SIM_DT),
         mean_agents_per_step,
-        planner: planner
-            .as_ref()
-            .map_or_else(|| "expert-log".to_string(), |p| p.name()),
+        planner: planner_name,
         planner_prep_s,
         backends,
         goal_steps_per_s: GOAL_SIM_STEPS_PER_S,
     })
+}
+
+/// The scene-aware planner of the closed-loop section: an untrained MLP of the default shape
+/// (hidden widths of [`TrainSpec::default`]) that reads every input group (ego, route,
+/// agents, drivable; 124 features), weights initialised as training starts them
+/// ([`init_layers`] with `seed`), identity normalisation, relative encoding, ego frame. Its
+/// plans mean nothing; what it costs per step is what a trained one of that shape costs.
+pub fn scene_aware_planner(seed: u64) -> Result<SharedPlanner> {
+    let inputs = InputSet::all();
+    let n_in = inputs.n_features();
+    let cfg = ModelConfig {
+        n_in,
+        hidden: TrainSpec::default().hidden,
+        n_out: N_OUT,
+    };
+    let widths: Vec<String> = cfg.widths().iter().map(|w| w.to_string()).collect();
+    let p = LearnedPlanner::new(
+        format!("untrained MLP {} (all inputs)", widths.join("→")),
+        Encoding::Relative,
+        ObsSpec {
+            frame: Frame::Ego,
+            inputs,
+        },
+        Normalizer {
+            mean: vec![0.0; n_in],
+            std: vec![1.0; n_in],
+        },
+        InferenceMlp {
+            layers: init_layers(&cfg, seed),
+        },
+    )?;
+    Ok(std::sync::Arc::new(p))
 }
 
 /// One episode with the scenario's planner, or the log expert when it has none; with a
@@ -2117,8 +2187,8 @@ pub fn render(r: &BenchReport) -> String {
             );
             let _ = writeln!(
                 o,
-                "   {:<12} {:>8} {:>10} {:>14} {:>10}  goal",
-                "dynamics", "passes", "steps", "sim steps/s", "µs/step"
+                "   {:<12} {:<44} {:<26} {:>7} {:>9} {:>12} {:>8}  goal",
+                "dynamics", "planner", "inputs", "passes", "steps", "sim steps/s", "µs/step"
             );
             for b in &c.backends {
                 let goal = if b.dynamics == "kinematic" {
@@ -2132,8 +2202,10 @@ pub fn render(r: &BenchReport) -> String {
                 };
                 let _ = writeln!(
                     o,
-                    "   {:<12} {:>8} {:>10} {:>14.0} {:>10.2}  {goal}{}",
+                    "   {:<12} {:<44} {:<26} {:>7} {:>9} {:>12.0} {:>8.2}  {goal}{}",
                     b.dynamics,
+                    b.planner,
+                    b.inputs,
                     b.passes,
                     b.steps,
                     b.steps_per_s,
@@ -2144,9 +2216,10 @@ pub fn render(r: &BenchReport) -> String {
             for b in c.backends.iter().filter(|b| !b.profile.is_empty()) {
                 let _ = writeln!(
                     o,
-                    "   where a {} step's {:.2} µs go (parts timed alone on the recorded episodes):",
+                    "   where a {} step's {:.2} µs go with inputs {} (parts timed alone on the recorded episodes):",
                     b.dynamics,
-                    b.ns_per_step / 1e3
+                    b.ns_per_step / 1e3,
+                    b.inputs
                 );
                 for p in &b.profile {
                     let _ = writeln!(
@@ -2400,7 +2473,11 @@ mod tests {
         let r = run_bench(&opts).unwrap();
         let c = r.closed_loop.measured().expect("closed loop measured");
         assert_eq!(c.episodes, 4);
-        assert_eq!(c.backends.len(), 2);
+        // Both backends with the scenario's planner, and the kinematic one scene-aware.
+        assert_eq!(c.backends.len(), 3);
+        assert_eq!(c.backends[2].dynamics, "kinematic");
+        assert_eq!(c.backends[2].inputs, "ego+route+agents+drivable");
+        assert_eq!(c.backends[0].inputs, "ego");
         for b in &c.backends {
             assert_eq!(b.steps, b.passes * 4 * 80);
             assert!(b.steps_per_s > 0.0);
@@ -2449,6 +2526,9 @@ struct BenchArgs {
     /// Run only the trainval loading section.
     #[arg(long)]
     trainval_loading_only: bool,
+    /// Run only the closed-loop section (3) and the highway-env comparison beside it.
+    #[arg(long)]
+    closed_loop_only: bool,
     /// Internal (the trainval section's child): load DATAROOT/VERSION, print one JSON line.
     #[arg(long, num_args = 2, value_names = ["DATAROOT", "VERSION"], hide = true)]
     load_only: Option<Vec<String>>,
@@ -2462,11 +2542,11 @@ fn highway_section(a: &BenchArgs, report: &BenchReport) -> Result<serde_json::Va
     };
     let cfg = sim_eval::sim::highway::HighwayConfig::default();
     let b = sim_eval::sim::highway::bench_bridge(&env, &cfg, 0, 400)?;
-    let rust = report.closed_loop.measured().and_then(|c| {
+    let kinematic: Vec<&BackendBench> = report.closed_loop.measured().map_or(Vec::new(), |c| {
         c.backends
             .iter()
-            .find(|x| x.dynamics == "kinematic")
-            .map(|x| x.steps_per_s)
+            .filter(|x| x.dynamics == "kinematic")
+            .collect()
     });
     println!(
         "\nhighway-env {} ({} Hz): {:.0} sim frames/s through the bridge, {:.0} from pure Python (bridge overhead {:+.1}%)",
@@ -2476,13 +2556,37 @@ fn highway_section(a: &BenchArgs, report: &BenchReport) -> Result<serde_json::Va
         b.python_frames_per_s,
         100.0 * (b.python_frames_per_s / b.bridge_frames_per_s - 1.0)
     );
-    if let Some(r) = rust {
+    let mut ratios = Vec::new();
+    for k in &kinematic {
+        let x = k.steps_per_s / b.bridge_frames_per_s;
+        // The goal is for the scene-aware inputs; the ego-only row is shown beside it.
+        let goal = if k.inputs.contains("drivable") {
+            format!(
+                "goal ≥ {GOAL_OVER_HIGHWAY_ENV:.0}×: {}",
+                if x >= GOAL_OVER_HIGHWAY_ENV {
+                    "met"
+                } else {
+                    "NOT met"
+                }
+            )
+        } else {
+            "-".into()
+        };
         println!(
-            "Rust kinematic closed loop: {r:.0} sim steps/s = {:.0}× highway-env's frames through the bridge",
-            r / b.bridge_frames_per_s
+            "Rust kinematic closed loop, inputs {:<26} {:>9.0} sim steps/s = {x:>6.0}× highway-env's frames through the bridge  {goal}",
+            k.inputs, k.steps_per_s
         );
+        ratios.push(serde_json::json!({
+            "inputs": k.inputs,
+            "planner": k.planner,
+            "sim_steps_per_s": k.steps_per_s,
+            "over_highway_env_bridge": x,
+        }));
     }
-    Ok(serde_json::to_value(&b)?)
+    let mut v = serde_json::to_value(&b)?;
+    v["kinematic_over_bridge"] = serde_json::Value::Array(ratios);
+    v["goal_over_bridge"] = serde_json::json!(GOAL_OVER_HIGHWAY_ENV);
+    Ok(v)
 }
 
 fn run_main(a: BenchArgs) -> Result<()> {
@@ -2497,16 +2601,29 @@ fn run_main(a: BenchArgs) -> Result<()> {
         eprintln!("wrote {}", a.out.display());
         return Ok(());
     }
-    let opts = BenchOptions {
+    let mut opts = BenchOptions {
         dataroot: a.dataroot.clone(),
         cache_dir: a.cache_dir.clone(),
         torch_python: a.torch_python.clone(),
         ..Default::default()
     };
+    if a.closed_loop_only {
+        opts.sections = Sections {
+            training: false,
+            flops: false,
+            closed_loop: true,
+            run: false,
+        };
+    }
     let report = run_bench(&opts)?;
     print!("{}", render(&report));
     let mut json = serde_json::to_value(&report)?;
     json["highway_bridge"] = highway_section(&a, &report)?;
+    if a.closed_loop_only {
+        sim_eval::util::io::write_json(&a.out, &json)?;
+        eprintln!("wrote {}", a.out.display());
+        return Ok(());
+    }
     let tv = trainval_loading_bench(a.trainval_root.as_deref(), a.devkit_python.as_deref())?;
     print!("{}", render_trainval_loading(&tv));
     json["trainval_loading"] = serde_json::to_value(&tv)?;
