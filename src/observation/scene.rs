@@ -23,7 +23,6 @@
 
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
 
 use super::Frame;
 use super::history::PoseHistory;
@@ -454,10 +453,14 @@ const AGENT_BUCKET_REACH_M: f64 = 25.0;
 /// A spatial index of a log's agents (collision partners): per 0.5 s bucket, the agents by
 /// grid cell of their position at the bucket's start. Queries visit only the cells around
 /// the query point, then compute each candidate's causal state exactly.
+///
+/// Stored flat: per bucket, `(id, cell)` of every indexed agent, ids ascending; a query
+/// keeps those whose cell lies in the query's cell range (the same candidates as looking the
+/// cells up one by one, without a map lookup per cell).
 #[derive(Clone, Debug, Default)]
 pub struct AgentIndex {
     t_first: i64,
-    buckets: Vec<BTreeMap<(i64, i64), Vec<u32>>>,
+    buckets: Vec<Vec<(u32, (i64, i64))>>,
 }
 
 fn cell_of(p: [f64; 2]) -> (i64, i64) {
@@ -471,7 +474,7 @@ impl AgentIndex {
     pub fn new(log: &DrivingLog) -> Self {
         let (t_first, t_last) = log.time_span();
         let n = ((t_last - t_first).max(0) / AGENT_BUCKET_US + 1) as usize;
-        let mut buckets = vec![BTreeMap::<(i64, i64), Vec<u32>>::new(); n];
+        let mut buckets = vec![Vec::<(u32, (i64, i64))>::new(); n];
         for (id, a) in log.agents.iter().enumerate() {
             if !a.class.is_collision_partner() {
                 continue;
@@ -491,7 +494,7 @@ impl AgentIndex {
                 }) else {
                     continue;
                 };
-                bucket.entry(cell_of(p.xy())).or_default().push(id as u32);
+                bucket.push((id as u32, cell_of(p.xy())));
             }
         }
         AgentIndex { t_first, buckets }
@@ -511,15 +514,97 @@ impl AgentIndex {
             cell_of([at[0] - r, at[1] - r]),
             cell_of([at[0] + r, at[1] + r]),
         );
-        for i in lo.0..=hi.0 {
-            for j in lo.1..=hi.1 {
-                if let Some(ids) = bucket.get(&(i, j)) {
-                    out.extend_from_slice(ids);
+        // Ids ascending, each once (agents are pushed in id order, once per bucket).
+        out.extend(
+            bucket
+                .iter()
+                .filter(|(_, (i, j))| lo.0 <= *i && *i <= hi.0 && lo.1 <= *j && *j <= hi.1)
+                .map(|e| e.0),
+        );
+    }
+}
+
+/// Where each collision partner's *interpolated* box ([`crate::data::types::AgentTrack::pose_at`])
+/// can be within each 0.5 s bucket: per bucket, `(id, min, max)` with the box around every
+/// annotation the interpolation can use there, grown by the agent's half diagonal, ids
+/// ascending. A box the ego can overlap at `t` has its centre within the ego's reach plus that
+/// half diagonal on each axis, so it lies in the grown box: culling with it before the exact
+/// box tests changes no contact.
+#[derive(Clone, Debug, Default)]
+pub struct BoxIndex {
+    t_first: i64,
+    t_last: i64,
+    buckets: Vec<Vec<(u32, [f64; 2], [f64; 2])>>,
+}
+
+impl BoxIndex {
+    pub fn new(log: &DrivingLog) -> Self {
+        let (t_first, t_last) = log.time_span();
+        let n = ((t_last - t_first).max(0) / AGENT_BUCKET_US + 1) as usize;
+        let mut buckets = vec![Vec::new(); n];
+        for (id, a) in log.agents.iter().enumerate() {
+            if !a.class.is_collision_partner() || a.poses.is_empty() {
+                continue;
+            }
+            let half = 0.5 * a.size[1].hypot(a.size[0]);
+            for (b, bucket) in buckets.iter_mut().enumerate() {
+                let t = t_first + b as i64 * AGENT_BUCKET_US;
+                let end = t + AGENT_BUCKET_US;
+                // `pose_at(q)`, q in [t, end), reads poses[i − 1] and poses[i] with
+                // i = partition_point(< q): i within [partition_point(< t), partition_point(< end)].
+                let lo = a.poses.partition_point(|p| p.t_us < t).saturating_sub(1);
+                let hi = a
+                    .poses
+                    .partition_point(|p| p.t_us < end)
+                    .min(a.poses.len() - 1);
+                // `pose_at` is `None` outside the annotated span.
+                if a.poses[a.poses.len() - 1].t_us < t || a.poses[0].t_us >= end {
+                    continue;
                 }
+                let (mut mn, mut mx) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+                for p in &a.poses[lo..=hi] {
+                    for (k, v) in [p.pose.x, p.pose.y].into_iter().enumerate() {
+                        mn[k] = mn[k].min(v);
+                        mx[k] = mx[k].max(v);
+                    }
+                }
+                bucket.push((
+                    id as u32,
+                    [mn[0] - half, mn[1] - half],
+                    [mx[0] + half, mx[1] + half],
+                ));
             }
         }
-        out.sort_unstable();
-        out.dedup();
+        BoxIndex {
+            t_first,
+            t_last,
+            buckets,
+        }
+    }
+
+    /// Ids (ascending) of the partners whose box may reach into `[min, max]` at `t`; `None`
+    /// when `t` is outside the log's span (the caller then tests every agent).
+    pub fn candidates(
+        &self,
+        t: i64,
+        min: [f64; 2],
+        max: [f64; 2],
+        out: &mut Vec<u32>,
+    ) -> Option<()> {
+        if t < self.t_first || t > self.t_last {
+            return None;
+        }
+        let b = ((t - self.t_first) / AGENT_BUCKET_US) as usize;
+        let bucket = self.buckets.get(b)?;
+        out.extend(
+            bucket
+                .iter()
+                .filter(|(_, lo, hi)| {
+                    lo[0] <= max[0] && hi[0] >= min[0] && lo[1] <= max[1] && hi[1] >= min[1]
+                })
+                .map(|e| e.0),
+        );
+        Some(())
     }
 }
 
@@ -619,6 +704,7 @@ pub struct LogScene<'a> {
     pub log: &'a DrivingLog,
     route: std::sync::OnceLock<RouteKind>,
     agents: std::sync::OnceLock<AgentIndex>,
+    boxes: std::sync::OnceLock<BoxIndex>,
     path: std::sync::OnceLock<Option<LogPath>>,
 }
 
@@ -698,8 +784,14 @@ impl<'a> LogScene<'a> {
             log,
             route: std::sync::OnceLock::new(),
             agents: std::sync::OnceLock::new(),
+            boxes: std::sync::OnceLock::new(),
             path: std::sync::OnceLock::new(),
         }
+    }
+
+    /// The log's index of interpolated partner boxes ([`BoxIndex`]), built on first use.
+    pub fn box_index(&self) -> &BoxIndex {
+        self.boxes.get_or_init(|| BoxIndex::new(self.log))
     }
 
     /// The log's own ego path ([`LogPath`]); `None` for a log that does not move.
@@ -753,8 +845,13 @@ impl SceneSource for LogScene<'_> {
             .candidates(t, at, radius, &mut ids);
         for id in ids {
             let a = &self.log.agents[id as usize];
-            if let Some(s) = agent_state(a, a.size[1], a.size[0], t) {
-                if (s.pose.x - at[0]).hypot(s.pose.y - at[1]) <= radius {
+            // The distance test on the pose first: the velocity only for agents kept
+            // (what [`agent_state`] gives, without its second lookup for the others).
+            let Some(p) = a.pose_known_at(t, t) else {
+                continue;
+            };
+            if (p.x - at[0]).hypot(p.y - at[1]) <= radius {
+                if let Some(s) = agent_state(a, a.size[1], a.size[0], t) {
                     out.push(s);
                 }
             }

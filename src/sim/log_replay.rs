@@ -154,6 +154,33 @@ pub fn agents_at(log: &DrivingLog, t: i64) -> Vec<AgentBox> {
         .collect()
 }
 
+/// The agent boxes at `t` (as [`agents_at`], ids ascending) that can overlap an ego box at
+/// `pose`: culled with the scene's [`crate::observation::scene::BoxIndex`] first, so
+/// [`geometric_contacts`] on them equals it on every box. Outside the log's span, every box.
+pub fn agents_near_pose(scene: &LogScene<'_>, t: i64, pose: &Pose2) -> Vec<AgentBox> {
+    let log = scene.log;
+    let reach = 0.5 * EGO_LENGTH.hypot(EGO_WIDTH);
+    let mut ids = Vec::new();
+    let (lo, hi) = (
+        [pose.x - reach, pose.y - reach],
+        [pose.x + reach, pose.y + reach],
+    );
+    if scene.box_index().candidates(t, lo, hi, &mut ids).is_none() {
+        return agents_at(log, t);
+    }
+    ids.into_iter()
+        .filter_map(|id| {
+            let a = &log.agents[id as usize];
+            a.pose_at(t).map(|pose| AgentBox {
+                id: id as usize,
+                pose,
+                length: a.size[1],
+                width: a.size[0],
+            })
+        })
+        .collect()
+}
+
 /// Ids of agents whose boxes overlap the ego box at `pose`.
 pub fn geometric_contacts(pose: &Pose2, agents: &[AgentBox]) -> Vec<usize> {
     let ego = Obb::from_pose(pose, EGO_LENGTH, EGO_WIDTH);
@@ -322,7 +349,15 @@ impl World for LogReplay<'_> {
     fn step(&mut self, cmd: Actuation, probe: &mut dyn Probe) -> Result<()> {
         let t_next = self.now() + SIM_DT_US;
         let log = self.log;
-        let agents = timed(probe, Stage::Agents, || agents_at(log, t_next));
+        // A backend that simulates the agents gets every box; for one that does not, only
+        // the boxes that can touch the ego's new pose are interpolated, after the step
+        // ([`agents_near_pose`]: the same contacts as testing every box).
+        let simulates_agents = self.dynamics.detects_collisions();
+        let agents = if simulates_agents {
+            timed(probe, Stage::Agents, || agents_at(log, t_next))
+        } else {
+            Vec::new()
+        };
         let dynamics = &mut self.dynamics;
         let outcome = timed(probe, Stage::Dynamics, || {
             dynamics.step(cmd, SIM_DT, &agents)
@@ -335,11 +370,15 @@ impl World for LogReplay<'_> {
                 t_next
             );
         }
-        let contacts = if self.dynamics.detects_collisions() {
+        let contacts = if simulates_agents {
             outcome.contacts
         } else {
+            let scene = self.scene;
+            let near = timed(probe, Stage::Agents, || {
+                agents_near_pose(scene, t_next, &state.pose)
+            });
             timed(probe, Stage::Collision, || {
-                geometric_contacts(&state.pose, &agents)
+                geometric_contacts(&state.pose, &near)
             })
         };
         self.history.push((t_next, state.pose));

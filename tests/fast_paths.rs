@@ -1,0 +1,100 @@
+//! The closed loop's fast paths against their slow references, on every nuScenes mini scene
+//! (`NUSCENES_DATAROOT`): the culled agent boxes of a step against every box
+//! ([`agents_near_pose`] vs [`agents_at`]), and the indexed `agents_near` of the observation
+//! against a scan over every agent.
+
+mod common;
+
+use sim_eval::data::nuscenes::{LoadOptions, load_nuscenes};
+use sim_eval::data::types::{DrivingLog, Pose2};
+use sim_eval::observation::scene::{AGENT_RADIUS_M, agent_state};
+use sim_eval::observation::{LogScene, SceneSource};
+use sim_eval::sim::log_replay::{agents_at, agents_near_pose, geometric_contacts};
+
+fn mini() -> Vec<DrivingLog> {
+    load_nuscenes(
+        &common::dataroot(),
+        &LoadOptions {
+            version: "v1.0-mini".into(),
+            scenes: None,
+            load_maps: false,
+        },
+    )
+    .expect("load v1.0-mini")
+}
+
+/// Query times every 0.1 s plus 37 ms (off the annotation times), over each log's span.
+fn times(log: &DrivingLog) -> impl Iterator<Item = i64> {
+    let (t0, t1) = log.time_span();
+    (0..)
+        .map(move |k| t0 + 37_000 + k * 100_000)
+        .take_while(move |&t| t <= t1)
+}
+
+#[test]
+fn culled_agent_boxes_give_the_same_contacts_as_every_box() {
+    let logs = mini();
+    assert_eq!(logs.len(), 10);
+    let (mut queries, mut with_contacts) = (0usize, 0usize);
+    for log in &logs {
+        let scene = LogScene::new(log);
+        for t in times(log) {
+            let all = agents_at(log, t);
+            // Poses on and next to every agent (so that contacts happen), and the log ego's.
+            let mut poses: Vec<Pose2> = vec![log.pose_clamped(t)];
+            for a in &all {
+                for (dx, dy, dyaw) in [(0.0, 0.0, 0.3), (2.5, 1.0, 1.2), (-3.9, -1.7, 0.0)] {
+                    poses.push(Pose2::new(a.pose.x + dx, a.pose.y + dy, a.pose.yaw + dyaw));
+                }
+            }
+            for pose in &poses {
+                let near = agents_near_pose(&scene, t, pose);
+                // The culled boxes are boxes of `agents_at`, ids ascending.
+                assert!(near.windows(2).all(|w| w[0].id < w[1].id));
+                for b in &near {
+                    assert!(
+                        all.contains(b),
+                        "{} at {t}: {b:?} not in agents_at",
+                        log.name
+                    );
+                }
+                let fast = geometric_contacts(pose, &near);
+                let slow = geometric_contacts(pose, &all);
+                assert_eq!(fast, slow, "{} at t = {t}, pose {pose:?}", log.name);
+                queries += 1;
+                with_contacts += usize::from(!slow.is_empty());
+            }
+        }
+    }
+    assert!(queries > 10_000, "{queries} queries");
+    assert!(
+        with_contacts > queries / 4,
+        "{with_contacts} of {queries} with contacts"
+    );
+}
+
+#[test]
+fn indexed_agents_near_equals_a_scan_over_every_agent() {
+    let logs = mini();
+    let mut found = 0usize;
+    for log in &logs {
+        let scene = LogScene::new(log);
+        for t in times(log).step_by(2) {
+            let at = log.pose_clamped(t).xy();
+            for radius in [AGENT_RADIUS_M, 10.0] {
+                let mut fast = Vec::new();
+                assert!(scene.agents_near(t, at, radius, &mut fast));
+                let slow: Vec<_> = log
+                    .agents
+                    .iter()
+                    .filter(|a| a.class.is_collision_partner())
+                    .filter_map(|a| agent_state(a, a.size[1], a.size[0], t))
+                    .filter(|s| (s.pose.x - at[0]).hypot(s.pose.y - at[1]) <= radius)
+                    .collect();
+                assert_eq!(fast, slow, "{} at t = {t}, radius {radius}", log.name);
+                found += fast.len();
+            }
+        }
+    }
+    assert!(found > 1000, "only {found} agents found in all");
+}
