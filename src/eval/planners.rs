@@ -497,7 +497,7 @@ fn checkpoint_rows(
         }],
     }];
     if sc.scenario.planner.baselines && cfg.data.version != HIGHWAY_ENV {
-        let train_logs = load_logs(ctx, &cfg.data.version, &cfg.data.train_scenes, false)?;
+        let train_logs = load_logs(ctx, &cfg.data.version, &cfg.data.train_scenes, true)?;
         let parts = vec![(train_logs, scenes.to_vec())];
         rows.extend(baseline_rows(
             &cfg.train,

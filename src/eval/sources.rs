@@ -141,7 +141,7 @@ pub(crate) fn training_logs(
     }
     let version = &s.source.version;
     let names = split_scenes(version, &p.train_split)?;
-    let logs = load_logs(ctx, version, &names, false)?;
+    let logs = load_logs(ctx, version, &names, true)?;
     let what = format!(
         "nuScenes {version} {} ({} scenes)",
         p.train_split,
