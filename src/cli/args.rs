@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use crate::data::resolve_dataroot;
 use crate::eval::RunContext;
-use crate::learn::train::TrainSpec;
+use crate::learn::train::{TrainMode, TrainSpec};
 use crate::observation::{Frame, InputSet};
 use crate::planner::encoding::{Encoding, Loss};
 
@@ -27,7 +27,8 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
-    /// Train a planner open loop (behaviour cloning) and write a checkpoint folder.
+    /// Train a planner (behaviour cloning, or on-policy data with `--mode perturb|dagger`) and
+    /// write a checkpoint folder.
     Train(TrainArgs),
     /// Print the open-loop metrics table of a checkpoint on its train and val splits.
     Eval(EvalArgs),
@@ -234,6 +235,7 @@ impl SpecArgs {
             augment_mirror: self.augment == AugmentArg::Mirror,
             early_stopping: self.early_stopping,
             holdout_scenes: self.holdout_scenes,
+            ..TrainSpec::default()
         }
     }
 }
@@ -256,6 +258,13 @@ pub struct TrainArgs {
     pub inputs: InputSet,
     #[command(flatten)]
     pub spec: SpecArgs,
+    /// Training data: `bc` (behaviour cloning on the log windows), `perturb` (plus K = 4
+    /// perturbed copies of each window, ±1.5 m, ±10°, labelled by the recovery expert) or
+    /// `dagger` (behaviour cloning, then N = 4 rounds of closed-loop rollouts on the train
+    /// scenes labelled by the recovery expert, aggregated and retrained; nuScenes/ScenarioNet
+    /// only). See docs/onpolicy.md.
+    #[arg(long, value_enum, default_value_t = TrainMode::Bc)]
+    pub mode: TrainMode,
     /// Train split (`mini_train`, or `train` for v1.0-trainval).
     #[arg(long, default_value = "train")]
     pub train_split: String,

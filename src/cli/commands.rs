@@ -25,6 +25,7 @@ use crate::util::python::resolve_python_env;
 pub fn train(a: TrainArgs, python_env: Option<PathBuf>) -> Result<()> {
     let spec = TrainSpec {
         inputs: a.inputs,
+        mode: a.mode,
         ..a.spec.spec(a.encoding, a.loss, a.seed)
     };
     let demos = match a.source {
@@ -41,7 +42,7 @@ pub fn train(a: TrainArgs, python_env: Option<PathBuf>) -> Result<()> {
             seed: a.seed,
         },
     };
-    let bar = crate::util::progress::bar(spec.epochs as u64, "train", "epochs", true);
+    let bar = crate::util::progress::bar(spec.total_epochs() as u64, "train", "epochs", true);
     let metrics = train_checkpoint(&spec, &demos, &a.out, Some(&bar))?;
     bar.finish_and_clear();
     print!("{}", render_checkpoint_metrics(&metrics));

@@ -55,7 +55,94 @@ pub struct TrainSpec {
     pub early_stopping: Option<usize>,
     /// How many train scenes to hold out from fitting for early stopping (never val).
     pub holdout_scenes: usize,
+    /// Where the training data comes from: the log windows (`bc`), plus perturbed copies
+    /// labelled by the recovery expert (`perturb`), or plus the states the planner visits in
+    /// closed loop (`dagger`). See [`super::onpolicy`]. The fields below are left out of the
+    /// serialised spec while they hold their defaults, so a `bc` spec serialises (and keys the
+    /// planner cache) as before.
+    #[serde(skip_serializing_if = "is_default")]
+    pub mode: TrainMode,
+    /// `perturb`: perturbed copies per log window (K).
+    #[serde(skip_serializing_if = "is_default_copies")]
+    pub perturb_copies: usize,
+    /// `perturb` and `dagger` starts: lateral offset ~ U(−σ, σ), metres.
+    #[serde(skip_serializing_if = "is_default_lateral")]
+    pub perturb_lateral_m: f64,
+    /// `perturb` and `dagger` starts: heading offset ~ U(−σ, σ), degrees.
+    #[serde(skip_serializing_if = "is_default_heading")]
+    pub perturb_heading_deg: f64,
+    /// `dagger`: iterations after the behaviour-cloned iteration 0 (N).
+    #[serde(skip_serializing_if = "is_default_iterations")]
+    pub dagger_iterations: usize,
+    /// `dagger`: probability that the expert drives a replan in iteration 1; it halves every
+    /// iteration (β_i = β0 · 0.5^(i−1)).
+    #[serde(skip_serializing_if = "is_default_beta0")]
+    pub dagger_beta0: f64,
+    /// `dagger`: closed-loop horizon of each rollout, seconds.
+    #[serde(skip_serializing_if = "is_default_horizon")]
+    pub dagger_horizon_s: f64,
+    /// `dagger`: spacing of rollout starts (log keyframes), seconds.
+    #[serde(skip_serializing_if = "is_default_start_every")]
+    pub dagger_start_every_s: f64,
+    /// `dagger`: per-step Gaussian noise on the commanded acceleration, m/s².
+    #[serde(skip_serializing_if = "is_default_accel_noise")]
+    pub dagger_accel_noise_std: f64,
+    /// `dagger`: per-step Gaussian noise on the commanded steering, rad.
+    #[serde(skip_serializing_if = "is_default_steer_noise")]
+    pub dagger_steer_noise_std: f64,
+    /// Time constant of the recovery expert's lateral decay, seconds (`perturb`, `dagger`).
+    #[serde(skip_serializing_if = "is_default_tau")]
+    pub recovery_tau_s: f64,
 }
+
+/// How a planner's training data is made.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum TrainMode {
+    /// Behaviour cloning on the log windows.
+    #[default]
+    Bc,
+    /// The log windows plus K perturbed copies of each, labelled by the recovery expert.
+    Perturb,
+    /// DAgger: behaviour cloning, then N rounds of closed-loop rollouts labelled by the
+    /// expert, aggregated, retrained.
+    Dagger,
+}
+
+impl std::fmt::Display for TrainMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            TrainMode::Bc => "bc",
+            TrainMode::Perturb => "perturb",
+            TrainMode::Dagger => "dagger",
+        })
+    }
+}
+
+fn is_default<T: Default + PartialEq>(v: &T) -> bool {
+    *v == T::default()
+}
+macro_rules! default_is {
+    ($($name:ident: $t:ty = $field:ident),* $(,)?) => {
+        $(fn $name(v: &$t) -> bool {
+            *v == TrainSpec::default().$field
+        })*
+    };
+}
+default_is!(
+    is_default_copies: usize = perturb_copies,
+    is_default_lateral: f64 = perturb_lateral_m,
+    is_default_heading: f64 = perturb_heading_deg,
+    is_default_iterations: usize = dagger_iterations,
+    is_default_beta0: f64 = dagger_beta0,
+    is_default_horizon: f64 = dagger_horizon_s,
+    is_default_start_every: f64 = dagger_start_every_s,
+    is_default_accel_noise: f64 = dagger_accel_noise_std,
+    is_default_steer_noise: f64 = dagger_steer_noise_std,
+    is_default_tau: f64 = recovery_tau_s,
+);
 
 impl Default for TrainSpec {
     fn default() -> Self {
@@ -76,6 +163,17 @@ impl Default for TrainSpec {
             augment_mirror: true,
             early_stopping: None,
             holdout_scenes: 1,
+            mode: TrainMode::Bc,
+            perturb_copies: 4,
+            perturb_lateral_m: 1.5,
+            perturb_heading_deg: 10.0,
+            dagger_iterations: 4,
+            dagger_beta0: 0.5,
+            dagger_horizon_s: 8.0,
+            dagger_start_every_s: 2.0,
+            dagger_accel_noise_std: 0.2,
+            dagger_steer_noise_std: 0.01,
+            recovery_tau_s: crate::planner::RECOVERY_TAU_S,
         }
     }
 }
@@ -148,7 +246,82 @@ impl TrainSpec {
                 );
             }
         }
+        self.validate_onpolicy()
+    }
+
+    /// The on-policy parameters (checked in every mode, so a bad value is never silently
+    /// carried in a spec).
+    fn validate_onpolicy(&self) -> Result<()> {
+        let finite_in = |name: &str, v: f64, lo: f64, hi: f64, unit: &str| -> Result<()> {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                bail!("{name} must be within [{lo}, {hi}]{unit}, got {v}");
+            }
+            Ok(())
+        };
+        if !(1..=64).contains(&self.perturb_copies) {
+            bail!(
+                "perturb_copies must be within 1..=64, got {}",
+                self.perturb_copies
+            );
+        }
+        finite_in("perturb_lateral_m", self.perturb_lateral_m, 0.0, 20.0, " m")?;
+        finite_in(
+            "perturb_heading_deg",
+            self.perturb_heading_deg,
+            0.0,
+            90.0,
+            "°",
+        )?;
+        if !(1..=20).contains(&self.dagger_iterations) {
+            bail!(
+                "dagger_iterations must be within 1..=20, got {}",
+                self.dagger_iterations
+            );
+        }
+        finite_in("dagger_beta0", self.dagger_beta0, 0.0, 1.0, "")?;
+        if !(self.dagger_horizon_s > 0.0 && self.dagger_horizon_s <= 60.0) {
+            bail!(
+                "dagger_horizon_s must be within (0, 60] s, got {}",
+                self.dagger_horizon_s
+            );
+        }
+        finite_in(
+            "dagger_start_every_s",
+            self.dagger_start_every_s,
+            0.5,
+            60.0,
+            " s",
+        )?;
+        finite_in(
+            "dagger_accel_noise_std",
+            self.dagger_accel_noise_std,
+            0.0,
+            10.0,
+            " m/s²",
+        )?;
+        finite_in(
+            "dagger_steer_noise_std",
+            self.dagger_steer_noise_std,
+            0.0,
+            1.0,
+            " rad",
+        )?;
+        if !(self.recovery_tau_s > 0.0 && self.recovery_tau_s <= 60.0) {
+            bail!(
+                "recovery_tau_s must be within (0, 60] s, got {}",
+                self.recovery_tau_s
+            );
+        }
         Ok(())
+    }
+
+    /// Epochs over all the fits of a run (a `dagger` run fits N + 1 times): the length of a
+    /// progress bar.
+    pub fn total_epochs(&self) -> usize {
+        match self.mode {
+            TrainMode::Dagger => self.epochs * (self.dagger_iterations + 1),
+            _ => self.epochs,
+        }
     }
 }
 
@@ -252,7 +425,15 @@ pub fn training_windows(
     spec: &TrainSpec,
     logs: &[DrivingLog],
 ) -> Result<(Vec<Window>, Normalizer)> {
-    let mut windows = build_windows(logs, &spec.window_options())?;
+    Ok(augmented(
+        spec,
+        build_windows(logs, &spec.window_options())?,
+    ))
+}
+
+/// `windows` with their mirrored copies appended (when the spec mirrors), and the normaliser
+/// fitted on all of them.
+pub(crate) fn augmented(spec: &TrainSpec, mut windows: Vec<Window>) -> (Vec<Window>, Normalizer) {
     if spec.augment_mirror {
         let mirrored: Vec<Window> = windows.iter().map(Window::mirror).collect();
         windows.extend(mirrored);
@@ -261,51 +442,99 @@ pub fn training_windows(
         .iter()
         .map(|w| w.obs.features(spec.inputs))
         .collect();
-    Ok((windows, Normalizer::fit(&feats)))
+    let norm = Normalizer::fit(&feats);
+    (windows, norm)
 }
 
 /// Train a planner on `logs` (all of them train split). `data` is recorded in the config.
+/// The spec's [`TrainMode`] decides the data ([`train_with_report`] also returns how it was
+/// made).
 pub fn train(
     spec: &TrainSpec,
     logs: &[DrivingLog],
     data: DataSpec,
     progress: Option<&ProgressBar>,
 ) -> Result<TrainedModel> {
+    Ok(train_with_report(spec, logs, data, progress)?.0)
+}
+
+/// [`train`], with the report of the on-policy data (dataset sizes per fit, timings).
+pub fn train_with_report(
+    spec: &TrainSpec,
+    logs: &[DrivingLog],
+    data: DataSpec,
+    progress: Option<&ProgressBar>,
+) -> Result<(TrainedModel, super::onpolicy::OnPolicyReport)> {
     spec.validate()?;
-    let (fit_logs, holdout_logs): (Vec<DrivingLog>, Vec<DrivingLog>) =
-        if spec.early_stopping.is_some() {
-            let names: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
-            if names.len() < 2 {
-                bail!(
-                    "early stopping holds out train scenes, but only {} train scene(s) were given",
-                    names.len()
-                );
-            }
-            let (k, n) = (spec.holdout_scenes, names.len());
-            if k >= n {
-                bail!(
-                    "holdout_scenes = {k} leaves no train scene to fit: {n} were given, \
-                     so at most {} can be held out for early stopping",
-                    n - 1
-                );
-            }
-            let (_, held) = holdout_split(&names, k, spec.seed);
-            logs.iter().cloned().partition(|l| !held.contains(&l.name))
-        } else {
-            (logs.to_vec(), Vec::new())
-        };
-    let (windows, normalizer) = training_windows(spec, &fit_logs)?;
-    let holdout = if holdout_logs.is_empty() {
-        Vec::new()
-    } else {
-        build_windows(
-            &holdout_logs,
-            &WindowOptions {
-                agent_vehicles: false,
-                ..spec.window_options()
-            },
-        )?
-    };
+    let (fit_logs, holdout_logs) = split_holdout(spec, logs)?;
+    let holdout = holdout_windows(spec, &holdout_logs)?;
+    match spec.mode {
+        TrainMode::Bc => {
+            let (windows, normalizer) = training_windows(spec, &fit_logs)?;
+            let n = windows.len();
+            let m = fit(spec, &windows, normalizer, &holdout, data, progress)?;
+            Ok((m, super::onpolicy::OnPolicyReport::single(TrainMode::Bc, n)))
+        }
+        TrainMode::Perturb => {
+            super::onpolicy::train_perturb(spec, &fit_logs, &holdout, data, progress)
+        }
+        TrainMode::Dagger => {
+            super::onpolicy::train_dagger(spec, &fit_logs, &holdout, data, progress)
+        }
+    }
+}
+
+/// The train scenes fitted on and those held out for early stopping.
+fn split_holdout(
+    spec: &TrainSpec,
+    logs: &[DrivingLog],
+) -> Result<(Vec<DrivingLog>, Vec<DrivingLog>)> {
+    if spec.early_stopping.is_none() {
+        return Ok((logs.to_vec(), Vec::new()));
+    }
+    let names: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
+    if names.len() < 2 {
+        bail!(
+            "early stopping holds out train scenes, but only {} train scene(s) were given",
+            names.len()
+        );
+    }
+    let (k, n) = (spec.holdout_scenes, names.len());
+    if k >= n {
+        bail!(
+            "holdout_scenes = {k} leaves no train scene to fit: {n} were given, \
+             so at most {} can be held out for early stopping",
+            n - 1
+        );
+    }
+    let (_, held) = holdout_split(&names, k, spec.seed);
+    Ok(logs.iter().cloned().partition(|l| !held.contains(&l.name)))
+}
+
+/// The (unaugmented, ego-only actor) windows of the held-out scenes.
+fn holdout_windows(spec: &TrainSpec, holdout_logs: &[DrivingLog]) -> Result<Vec<Window>> {
+    if holdout_logs.is_empty() {
+        return Ok(Vec::new());
+    }
+    build_windows(
+        holdout_logs,
+        &WindowOptions {
+            agent_vehicles: false,
+            ..spec.window_options()
+        },
+    )
+}
+
+/// The one training loop: fit a fresh network (seeded by the spec) on `windows` with
+/// `normalizer`, early-stopping on `holdout` when the spec asks for it. Every mode ends here.
+pub(crate) fn fit(
+    spec: &TrainSpec,
+    windows: &[Window],
+    normalizer: Normalizer,
+    holdout: &[Window],
+    data: DataSpec,
+    progress: Option<&ProgressBar>,
+) -> Result<TrainedModel> {
     let cfg = spec.model_config();
     let data_version = data.version.clone();
     let mut trainer = Trainer::new(
@@ -320,7 +549,7 @@ pub fn train(
     );
     let mut rng = StdRng::seed_from_u64(spec.seed.wrapping_add(0x5eed));
     let mut order: Vec<usize> = (0..windows.len()).collect();
-    let rows = normalised_rows(&windows, spec.inputs, &normalizer);
+    let rows = normalised_rows(windows, spec.inputs, &normalizer);
     let mut dropout = StateDropout::new(spec);
     let mut history = Vec::new();
     let mut best: Option<(f64, usize, InferenceMlp, Vec<u8>)> = None;
@@ -330,7 +559,7 @@ pub fn train(
         let mut sum = 0.0;
         let mut batches = 0;
         for chunk in order.chunks(spec.batch_size) {
-            let (mut x, y) = flatten(&windows, &rows, chunk);
+            let (mut x, y) = flatten(windows, &rows, chunk);
             if let Some(d) = dropout.as_mut() {
                 d.apply(&mut x, cfg.n_in);
             }
@@ -355,7 +584,7 @@ pub fn train(
                 normalizer.clone(),
                 inf.clone(),
             )?;
-            let m = aggregate(&evaluate(&planner, &holdout, &[]));
+            let m = aggregate(&evaluate(&planner, holdout, &[]));
             let hl = match spec.loss {
                 Loss::L1 => m.loss_l1,
                 Loss::L2 => m.loss_l2,

@@ -1,0 +1,475 @@
+//! On-policy training data (issue #15): the `perturb` and `dagger` modes of [`TrainSpec`].
+//!
+//! - **perturb** (ChauffeurNet-style synthesis): every ego window of the log gets K copies
+//!   whose current pose is offset by lateral ~ U(−σ_lat, σ_lat) and heading ~ U(−σ_ψ, σ_ψ);
+//!   the history is moved with the start exactly as a perturbed closed-loop start moves it
+//!   ([`moved_history`], as in [`LogReplay::new`]); the observation (ego group and scene
+//!   groups) is rebuilt at the moved pose by the one [`observe`]; the labels come from the
+//!   recovery expert ([`recovery_plan`]).
+//! - **dagger** (Ross et al. 2011): iteration 0 is behaviour cloning; iteration i = 1..N
+//!   rolls the current planner out in closed loop (kinematic [`LogReplay`]) from the fit
+//!   logs' starts, each start perturbed like `perturb` and with actuation noise, the expert
+//!   mixed in with β_i = β0 · 0.5^(i−1); every replan's observation is labelled with the
+//!   recovery expert, aggregated with all earlier data, and a fresh network (same seed) is
+//!   fitted on the aggregate.
+//!
+//! Every fit goes through [`super::train::fit`]. Determinism: every random draw is seeded from
+//! (spec seed, purpose, iteration, scene name, time), never from a shared stream, and the
+//! rollouts, which run on threads, are collected in job order (scene order, then start time).
+
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, anyhow, bail};
+use indicatif::ProgressBar;
+use rand::rngs::StdRng;
+use rand::{RngExt, SeedableRng};
+
+use super::train::{
+    DataSpec, TrainMode, TrainSpec, TrainedModel, augmented, fit, train_with_report,
+};
+use crate::data::types::{DrivingLog, LogSource};
+use crate::observation::history::{StartOffset, moved_history};
+use crate::observation::kinematics::LOOKBACK_US;
+use crate::observation::scene::LogPath;
+use crate::observation::{Actor, LogScene, N_FUT, Window, build_windows, observe};
+use crate::planner::{Planner, recovery_plan};
+use crate::sim::control::Controller;
+use crate::sim::dynamics::DynamicsKind;
+use crate::sim::log_replay::{LogReplay, LoopConfig, episode_starts};
+use crate::sim::rollout::{ExpertMix, NoProbe, NoiseConfig, RolloutOptions, rollout};
+use crate::sim::trace::{HISTORY_US, REPLAN_US, SIM_DT_US};
+use crate::util::hash::fnv;
+
+/// One fit of a training run: how much data it saw and where its time went.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FitReport {
+    /// 0 for the behaviour-cloned (or `perturb`) fit, 1..=N for DAgger's iterations.
+    pub iteration: usize,
+    /// The expert's share β of this iteration's rollouts (`None`: no rollouts).
+    pub beta: Option<f64>,
+    /// Closed-loop rollouts run for this fit.
+    pub episodes: usize,
+    /// Labelled replans the rollouts added (before mirroring).
+    pub new_samples: usize,
+    /// Training samples of the fit, mirrored copies included.
+    pub dataset_size: usize,
+    /// Wall time of the rollouts (with their labels), seconds. Not part of any checkpoint.
+    pub rollout_s: f64,
+    /// Wall time of the fit, seconds. Not part of any checkpoint.
+    pub fit_s: f64,
+}
+
+/// How the data of a training run was made: one [`FitReport`] per fit.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OnPolicyReport {
+    pub mode: TrainMode,
+    pub fits: Vec<FitReport>,
+}
+
+impl OnPolicyReport {
+    /// A run with a single fit on `dataset_size` samples and no rollouts.
+    pub fn single(mode: TrainMode, dataset_size: usize) -> Self {
+        OnPolicyReport {
+            mode,
+            fits: vec![FitReport {
+                iteration: 0,
+                beta: None,
+                episodes: 0,
+                new_samples: 0,
+                dataset_size,
+                rollout_s: 0.0,
+                fit_s: 0.0,
+            }],
+        }
+    }
+    /// Training samples of every fit, in order.
+    pub fn dataset_sizes(&self) -> Vec<usize> {
+        self.fits.iter().map(|f| f.dataset_size).collect()
+    }
+}
+
+/// A generator seeded from (seed, purpose, scene, time) only: the same draw whatever thread
+/// or order asks for it.
+fn keyed_rng(seed: u64, purpose: u64, scene: &str, t_us: i64) -> StdRng {
+    StdRng::seed_from_u64(
+        seed ^ purpose.wrapping_mul(0xd6e8_feb8_6659_fd93)
+            ^ fnv(scene)
+            ^ (t_us as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15),
+    )
+}
+
+const PERTURB_PURPOSE: u64 = 0x7065_7274_7572_62;
+const DAGGER_PURPOSE: u64 = 0x6461_6767_6572;
+
+/// A start offset with lateral ~ U(−σ_lat, σ_lat) m and heading ~ U(−σ_ψ, σ_ψ), speed kept.
+pub fn draw_offset(spec: &TrainSpec, rng: &mut StdRng) -> StartOffset {
+    let mut u = || 2.0 * rng.random::<f64>() - 1.0;
+    let lateral_m = spec.perturb_lateral_m * u();
+    let heading_rad = spec.perturb_heading_deg.to_radians() * u();
+    StartOffset {
+        lateral_m,
+        heading_rad,
+        speed_scale: 1.0,
+    }
+}
+
+/// The log path the recovery expert rejoins, or an error naming the scene.
+fn path_of<'a>(scene: &'a LogScene<'_>) -> Result<&'a LogPath> {
+    scene.path().ok_or_else(|| {
+        anyhow!(
+            "{}: the ego never moves, so the recovery expert has no path to label against",
+            scene.log.name
+        )
+    })
+}
+
+/// The copy of the ego window `base` (of the log of `scene`) started at `offset` from it:
+/// the current pose moved, the history moved with it like a perturbed closed-loop start's,
+/// the observation rebuilt there with the same command, labelled by the recovery expert.
+pub fn perturbed_window(
+    spec: &TrainSpec,
+    scene: &LogScene<'_>,
+    base: &Window,
+    offset: StartOffset,
+) -> Result<Window> {
+    let log = scene.log;
+    if base.mirrored || base.actor != Actor::Ego || base.scene != log.name {
+        bail!(
+            "perturbed copies are made of {}'s unmirrored ego windows, not of a window of {} ({:?}{})",
+            log.name,
+            base.scene,
+            base.actor,
+            if base.mirrored { ", mirrored" } else { "" }
+        );
+    }
+    let t0 = base.t0_us();
+    let origin = offset.apply(&base.obs.origin);
+    // Exactly the closed loop's start (`LogReplay::new`).
+    let mut history = moved_history(
+        log,
+        t0,
+        (!offset.is_none()).then_some((origin, offset.speed_scale)),
+        SIM_DT_US,
+        HISTORY_US + LOOKBACK_US,
+    );
+    history.push((t0, origin));
+    let obs = observe(
+        spec.obs_spec(),
+        t0,
+        origin,
+        &history,
+        base.obs.input.command,
+        scene,
+    )
+    .ok_or_else(|| {
+        anyhow!(
+            "{}: the perturbed observation at t = {t0} µs (offset {:.3} m, {:.2}°) cannot be built for inputs {}",
+            log.name,
+            offset.lateral_m,
+            offset.heading_rad.to_degrees(),
+            spec.inputs
+        )
+    })?;
+    let future = recovery_plan(
+        path_of(scene)?,
+        t0,
+        &origin,
+        spec.frame,
+        spec.recovery_tau_s,
+    );
+    if future.iter().flatten().any(|v| !v.is_finite()) {
+        bail!(
+            "{}: the recovery label at t = {t0} µs is not finite",
+            log.name
+        );
+    }
+    Ok(Window {
+        scene: log.name.clone(),
+        actor: Actor::Ego,
+        obs,
+        future,
+        mirrored: false,
+    })
+}
+
+/// K perturbed copies (in order) of every unmirrored ego window of `base`, each window's
+/// offsets drawn from its own generator (seed, scene, t0).
+pub fn perturbed_windows(
+    spec: &TrainSpec,
+    logs: &[DrivingLog],
+    base: &[Window],
+) -> Result<Vec<Window>> {
+    let mut out = Vec::new();
+    for log in logs {
+        let scene = LogScene::new(log);
+        for w in base
+            .iter()
+            .filter(|w| w.scene == log.name && w.actor == Actor::Ego && !w.mirrored)
+        {
+            let mut rng = keyed_rng(spec.seed, PERTURB_PURPOSE, &log.name, w.t0_us());
+            for _ in 0..spec.perturb_copies {
+                let offset = draw_offset(spec, &mut rng);
+                out.push(perturbed_window(spec, &scene, w, offset)?);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// `perturb`: the log windows plus their K perturbed copies, mirrored when the spec says so,
+/// one fit.
+pub(crate) fn train_perturb(
+    spec: &TrainSpec,
+    fit_logs: &[DrivingLog],
+    holdout: &[Window],
+    data: DataSpec,
+    progress: Option<&ProgressBar>,
+) -> Result<(TrainedModel, OnPolicyReport)> {
+    let mut raw = build_windows(fit_logs, &spec.window_options())?;
+    let copies = perturbed_windows(spec, fit_logs, &raw)?;
+    raw.extend(copies);
+    let (windows, normalizer) = augmented(spec, raw);
+    let t = Instant::now();
+    let model = fit(spec, &windows, normalizer, holdout, data, progress)?;
+    let mut report = OnPolicyReport::single(TrainMode::Perturb, windows.len());
+    report.fits[0].fit_s = t.elapsed().as_secs_f64();
+    Ok((model, report))
+}
+
+/// DAgger's rollouts replay logs with the recovery expert; a highway-env demonstration needs
+/// the highway-env world and its IDM expert instead, which this mode does not drive yet.
+fn refuse_highway(logs: &[DrivingLog]) -> Result<()> {
+    if let Some(l) = logs.iter().find(|l| l.source == LogSource::HighwayEnv) {
+        bail!(
+            "mode dagger on highway-env ({}) is not supported yet: its rollouts would need the highway-env world and its IDM expert; train highway-env planners with mode bc or perturb",
+            l.name
+        );
+    }
+    Ok(())
+}
+
+/// β of DAgger iteration `i` (1-based): β0 · 0.5^(i−1).
+pub fn dagger_beta(spec: &TrainSpec, i: usize) -> f64 {
+    spec.dagger_beta0 * 0.5f64.powi(i as i32 - 1)
+}
+
+/// One closed-loop rollout of DAgger iteration `iteration`.
+#[derive(Clone, Debug)]
+struct Episode {
+    log: usize,
+    t0: i64,
+}
+
+/// The closed-loop settings of one DAgger rollout from `t0` of `log`: kinematic, the spec's
+/// horizon, a start offset drawn like `perturb`'s, actuation noise.
+fn episode_config(spec: &TrainSpec, iteration: usize, log: &DrivingLog, t0: i64) -> LoopConfig {
+    let mut rng = keyed_rng(
+        spec.seed,
+        DAGGER_PURPOSE.wrapping_add(iteration as u64),
+        &log.name,
+        t0,
+    );
+    let offset = draw_offset(spec, &mut rng);
+    let mut cfg = LoopConfig::unperturbed(spec.dagger_horizon_s, DynamicsKind::Kinematic);
+    cfg.lateral_m = offset.lateral_m;
+    cfg.heading_rad = offset.heading_rad;
+    cfg.noise = NoiseConfig {
+        accel_std: spec.dagger_accel_noise_std,
+        steer_std: spec.dagger_steer_noise_std,
+        seed: spec.seed ^ DAGGER_PURPOSE.wrapping_mul(iteration as u64 + 1),
+    };
+    cfg.recovery_tau_s = spec.recovery_tau_s;
+    cfg
+}
+
+/// Every replan of one rollout of `planner` as a window: the observation it saw and the
+/// expert's label in that observation's frame.
+fn rollout_windows(
+    spec: &TrainSpec,
+    scene: &LogScene<'_>,
+    t0: i64,
+    planner: &dyn Planner,
+    iteration: usize,
+    beta: f64,
+) -> Result<Vec<Window>> {
+    let log = scene.log;
+    let cfg = episode_config(spec, iteration, log, t0);
+    let mut world = LogReplay::new(scene, t0, &cfg)?;
+    let opts = RolloutOptions {
+        replan_us: REPLAN_US,
+        noise: cfg.noise,
+        expert: ExpertMix {
+            label: true,
+            beta,
+            seed: spec.seed.wrapping_add(iteration as u64),
+        },
+    };
+    let trace = rollout(
+        &mut world,
+        planner,
+        &Controller::new(cfg.controller),
+        &opts,
+        &mut NoProbe,
+    )?;
+    trace
+        .replans
+        .into_iter()
+        .map(|r| {
+            let (Some(obs), Some(label)) = (r.obs, r.label) else {
+                bail!(
+                    "{}: the replan at t = {} µs has no observation or label",
+                    log.name,
+                    r.t_us
+                );
+            };
+            if label.len() != N_FUT || label.iter().flatten().any(|v| !v.is_finite()) {
+                bail!(
+                    "{}: the expert's label at t = {} µs is not {N_FUT} finite points",
+                    log.name,
+                    r.t_us
+                );
+            }
+            let future = std::array::from_fn(|k| obs.frame.to_frame(&obs.origin, label[k]));
+            Ok(Window {
+                scene: log.name.clone(),
+                actor: Actor::Ego,
+                obs,
+                future,
+                mirrored: false,
+            })
+        })
+        .collect()
+}
+
+/// The labelled replans of DAgger iteration `iteration` (1-based) of `planner` on `logs`, in
+/// job order (log order, then start time), and the number of rollouts. Rollouts run on up to
+/// `available_parallelism` threads; each writes only its own slot.
+pub fn dagger_samples(
+    spec: &TrainSpec,
+    logs: &[DrivingLog],
+    planner: &dyn Planner,
+    iteration: usize,
+) -> Result<(Vec<Window>, usize)> {
+    refuse_highway(logs)?;
+    let beta = dagger_beta(spec, iteration);
+    let scenes: Vec<LogScene<'_>> = logs.iter().map(LogScene::new).collect();
+    for s in &scenes {
+        path_of(s)?;
+    }
+    let jobs: Vec<Episode> = logs
+        .iter()
+        .enumerate()
+        .flat_map(|(i, l)| {
+            episode_starts(l, spec.dagger_horizon_s, spec.dagger_start_every_s, None)
+                .into_iter()
+                .map(move |t0| Episode { log: i, t0 })
+        })
+        .collect();
+    if jobs.is_empty() {
+        bail!(
+            "mode dagger: none of the {} train scene(s) has a start with 2 s of history and {} s of log after it",
+            logs.len(),
+            spec.dagger_horizon_s
+        );
+    }
+    let slots: Vec<Mutex<Option<Result<Vec<Window>>>>> =
+        jobs.iter().map(|_| Mutex::new(None)).collect();
+    let next = AtomicUsize::new(0);
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(jobs.len());
+    std::thread::scope(|scope| {
+        for _ in 0..threads {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(job) = jobs.get(i) else { break };
+                    let scene = &scenes[job.log];
+                    let r = rollout_windows(spec, scene, job.t0, planner, iteration, beta)
+                        .with_context(|| {
+                            format!(
+                                "DAgger iteration {iteration}: rollout of {} from t0 = {} µs",
+                                scene.log.name, job.t0
+                            )
+                        });
+                    *slots[i].lock().expect("no rollout panics holding its slot") = Some(r);
+                }
+            });
+        }
+    });
+    let mut out = Vec::new();
+    for slot in slots {
+        let r = slot
+            .into_inner()
+            .expect("no rollout panics holding its slot")
+            .expect("every job ran");
+        out.extend(r?);
+    }
+    Ok((out, jobs.len()))
+}
+
+/// `dagger`: a behaviour-cloned fit, then N iterations of rollouts, labels, aggregation and a
+/// fresh fit on everything so far. The returned model is the last fit's.
+pub(crate) fn train_dagger(
+    spec: &TrainSpec,
+    fit_logs: &[DrivingLog],
+    holdout: &[Window],
+    data: DataSpec,
+    progress: Option<&ProgressBar>,
+) -> Result<(TrainedModel, OnPolicyReport)> {
+    refuse_highway(fit_logs)?;
+    let mut raw = build_windows(fit_logs, &spec.window_options())?;
+    let (windows, normalizer) = augmented(spec, raw.clone());
+    let t = Instant::now();
+    let mut model = fit(spec, &windows, normalizer, holdout, data.clone(), progress)?;
+    let mut report = OnPolicyReport::single(TrainMode::Dagger, windows.len());
+    report.fits[0].fit_s = t.elapsed().as_secs_f64();
+    for i in 1..=spec.dagger_iterations {
+        let t = Instant::now();
+        let (new, episodes) = dagger_samples(spec, fit_logs, &model.planner, i)?;
+        let rollout_s = t.elapsed().as_secs_f64();
+        let new_samples = new.len();
+        raw.extend(new);
+        let (windows, normalizer) = augmented(spec, raw.clone());
+        let t = Instant::now();
+        model = fit(spec, &windows, normalizer, holdout, data.clone(), progress)?;
+        report.fits.push(FitReport {
+            iteration: i,
+            beta: Some(dagger_beta(spec, i)),
+            episodes,
+            new_samples,
+            dataset_size: windows.len(),
+            rollout_s,
+            fit_s: t.elapsed().as_secs_f64(),
+        });
+    }
+    Ok((model, report))
+}
+
+/// The benchmark of one DAgger iteration on `logs` (e.g. mini train): a run with N = 1 of
+/// `spec` (its mode set to `dagger`), whose iteration-1 report holds the rollout (with
+/// labels) and retraining times. For `sim-eval bench` to print; nothing asserts on it.
+pub fn bench_dagger_iteration(
+    spec: &TrainSpec,
+    logs: &[DrivingLog],
+    version: &str,
+) -> Result<FitReport> {
+    let spec = TrainSpec {
+        mode: TrainMode::Dagger,
+        dagger_iterations: 1,
+        ..spec.clone()
+    };
+    let data = DataSpec {
+        version: version.into(),
+        train_scenes: logs.iter().map(|l| l.name.clone()).collect(),
+        val_scenes: Vec::new(),
+    };
+    let (_, report) = train_with_report(&spec, logs, data, None)?;
+    report
+        .fits
+        .into_iter()
+        .find(|f| f.iteration == 1)
+        .context("a DAgger run with N = 1 reports its iteration 1")
+}
