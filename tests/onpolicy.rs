@@ -387,3 +387,41 @@ fn a_bc_spec_serialises_as_before_and_modes_parse_lower_case() {
         .to_string();
     assert!(e.contains("DAgger") && e.contains("perturb"), "{e}");
 }
+
+/// The time of one DAgger iteration (rollouts with labels, then retraining on the aggregate)
+/// on all of mini_train with the default network and epochs. Printed, not asserted:
+/// `cargo test --release --test onpolicy -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn bench_one_dagger_iteration_on_mini_train() {
+    let logs = load_nuscenes(
+        &common::dataroot(),
+        &LoadOptions {
+            version: "v1.0-mini".into(),
+            scenes: Some(split_scenes("v1.0-mini", "mini_train").unwrap()),
+            load_maps: false,
+        },
+    )
+    .unwrap();
+    for inputs in ["ego", "ego,route,agents"] {
+        let spec = TrainSpec {
+            inputs: InputSet::parse(inputs).unwrap(),
+            ..TrainSpec::default()
+        };
+        let f =
+            sim_eval::learn::onpolicy::bench_dagger_iteration(&spec, &logs, "v1.0-mini").unwrap();
+        eprintln!(
+            "dagger iteration 1 on mini_train ({} scenes), inputs {inputs}, {} epochs, hidden {:?}: \
+             {} rollouts, {} new samples, {} training samples; rollouts {:.2} s, fit {:.2} s, total {:.2} s",
+            logs.len(),
+            spec.epochs,
+            spec.hidden,
+            f.episodes,
+            f.new_samples,
+            f.dataset_size,
+            f.rollout_s,
+            f.fit_s,
+            f.rollout_s + f.fit_s
+        );
+    }
+}
