@@ -425,3 +425,20 @@ fn bench_one_dagger_iteration_on_mini_train() {
         );
     }
 }
+
+#[test]
+fn the_planner_cache_keys_and_reloads_an_on_policy_planner() {
+    use sim_eval::eval::planners::{cached_planner, training_key};
+    let cache = tempfile::tempdir().unwrap();
+    let ctx = common::ctx(cache.path());
+    let dagger = tiny(TrainMode::Dagger);
+    let bc = tiny(TrainMode::Bc);
+    let key = |s: &TrainSpec| training_key(s, "v1.0-mini", logs());
+    assert_ne!(key(&dagger), key(&bc));
+    assert_ne!(key(&dagger), key(&tiny(TrainMode::Perturb)));
+    let trained = cached_planner(&ctx, &dagger, "v1.0-mini", logs()).unwrap();
+    let direct = train(&dagger, logs(), data(), None).unwrap();
+    assert_eq!(trained.mlp, direct.planner.mlp);
+    let again = cached_planner(&ctx, &dagger, "v1.0-mini", logs()).unwrap();
+    assert_eq!(again.mlp, trained.mlp);
+}
