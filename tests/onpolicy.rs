@@ -442,3 +442,34 @@ fn the_planner_cache_keys_and_reloads_an_on_policy_planner() {
     let again = cached_planner(&ctx, &dagger, "v1.0-mini", logs()).unwrap();
     assert_eq!(again.mlp, trained.mlp);
 }
+
+#[test]
+fn train_mode_on_the_command_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |mode: &str, out: &str| {
+        std::process::Command::new(common::sim_eval_bin())
+            .args(["train", "--mode", mode, "--epochs", "2", "--hidden", "16"])
+            .args(["--out", dir.path().join(out).to_str().unwrap()])
+            .env(sim_eval::data::DATAROOT_ENV, common::dataroot())
+            .output()
+            .unwrap()
+    };
+    for (mode, a, b) in [("dagger", "d1", "d2"), ("perturb", "p1", "p2")] {
+        for out in [a, b] {
+            let o = run(mode, out);
+            assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        }
+        let read = |o: &str, f: &str| std::fs::read(dir.path().join(o).join(f)).unwrap();
+        assert!(read(a, "model.safetensors") == read(b, "model.safetensors"));
+        let cfg: serde_json::Value = serde_json::from_slice(&read(a, "config.json")).unwrap();
+        assert_eq!(cfg["train"]["mode"], mode);
+    }
+    let o = run("DAgger", "bad");
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("DAgger") && e.contains("dagger") && !e.contains("panicked"),
+        "{e}"
+    );
+    assert!(!dir.path().join("bad").exists());
+}
