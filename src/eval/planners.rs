@@ -393,9 +393,21 @@ fn inline_rows(
         });
     }
     if p.baselines {
-        rows.extend(baseline_rows(&base, &f.parts, &f.describe)?);
+        rows.extend(baseline_rows(&baseline_spec(&base), &f.parts, &f.describe)?);
     }
     Ok(rows)
+}
+
+/// The spec the baseline rows are fitted with: the inline spec's frame and windows, but the
+/// `ego` inputs and plain behaviour cloning, so that the two reference rows mean the same in
+/// every table.
+fn baseline_spec(base: &TrainSpec) -> TrainSpec {
+    TrainSpec {
+        inputs: crate::observation::InputSet::ego(),
+        mode: crate::learn::train::TrainMode::Bc,
+        state_dropout: 0.0,
+        ..base.clone()
+    }
 }
 
 /// Constant velocity and linear regression, fitted per part (fold) on its training logs.
@@ -431,7 +443,7 @@ fn baseline_rows(
         ),
         row(
             "linear-regression",
-            format!("least squares on the same features ({describe})"),
+            format!("least squares on the ego features ({describe})"),
             lr,
         ),
     ])
@@ -500,7 +512,7 @@ fn checkpoint_rows(
         let train_logs = load_logs(ctx, &cfg.data.version, &cfg.data.train_scenes, true)?;
         let parts = vec![(train_logs, scenes.to_vec())];
         rows.extend(baseline_rows(
-            &cfg.train,
+            &baseline_spec(&cfg.train),
             &parts,
             &format!(
                 "fitted on the checkpoint's {} training scenes",

@@ -8,6 +8,8 @@
 //! - `ol_plan_err_at_s[k]`: the open-loop error at T = k + 1 s (1, 2, 3) of the plan made from
 //!   the log state at t0 (the counterpart's first plan): ‖plan(T) − log(t0 + T)‖. Beside
 //!   d(T) from the same start it gives the matched-horizon compounding factor d(T) / e_OL(T).
+//! - `ol_ade`: the open-loop ADE of that same first plan, the mean of ‖plan(T) − log(t0 + T)‖
+//!   over its 6 waypoints (0.5 … 3 s): the planner's offline score on the episode's start.
 //! - `d_profile`: d at every 0.5 s (for the growth exponent α of d(t) ≈ c·t^α).
 //! - the drift split, from the trace's `lat_lon` (see [`StepRecord::lat_lon`]): d_lat(τ),
 //!   the signed cross-track offset from the log path (left positive), and d_lon(τ), the
@@ -43,6 +45,8 @@ pub struct Drift {
     pub ol_d_final: f64,
     pub gap_at_s: Vec<f64>,
     pub ol_plan_err_at_s: Vec<f64>,
+    #[serde(default)]
+    pub ol_ade: Option<f64>,
     pub d_profile: Vec<f64>,
     #[serde(default)]
     pub d_lat_mean: Option<f64>,
@@ -111,6 +115,17 @@ fn first_plan_errors(tr: &EpisodeTrace) -> Vec<f64> {
         .collect()
 }
 
+/// The open-loop ADE of the counterpart's first plan over its waypoints at 0.5 … 3 s;
+/// `None` without a counterpart or when the trace is shorter than the plan.
+fn first_plan_ade(tr: &EpisodeTrace) -> Option<f64> {
+    let plan = &tr.replans.first()?.open_loop;
+    let per_wp = (0.5 / SIM_DT).round() as usize;
+    let errs: Vec<f64> = (1..plan.len())
+        .map(|k| Some(dist(plan[k], tr.steps.get(k * per_wp)?.log.xy())))
+        .collect::<Option<_>>()?;
+    (!errs.is_empty()).then(|| errs.iter().sum::<f64>() / errs.len() as f64)
+}
+
 /// Drift of one trace (see the module docs).
 pub fn drift(tr: &EpisodeTrace) -> Drift {
     let steps = &tr.steps;
@@ -160,6 +175,7 @@ pub fn drift(tr: &EpisodeTrace) -> Drift {
         ol_d_mean: mean_after0(&d_ol),
         ol_d_final: d_ol[n],
         ol_plan_err_at_s: first_plan_errors(tr),
+        ol_ade: first_plan_ade(tr),
         d_profile: every(&d, 0.5),
         d_at_s,
         ol_d_at_s,
@@ -171,6 +187,30 @@ pub fn drift(tr: &EpisodeTrace) -> Drift {
 mod tests {
     use super::*;
     use crate::metrics::testing::{offset_drive, straight_drive};
+
+    #[test]
+    fn open_loop_ade_of_the_first_plan() {
+        use crate::observation::Command;
+        use crate::sim::trace::ReplanRecord;
+        // Log along x at 5 m/s; a first plan 1 m to the left at 0.5 … 1.5 s, then 2 m.
+        let mut tr = straight_drive(5.0, 8.0);
+        assert_eq!(drift(&tr).ol_ade, None, "no counterpart, no open-loop ADE");
+        let plan: Vec<[f64; 2]> = std::iter::once([0.0, 0.0])
+            .chain((1..=6).map(|k| [2.5 * k as f64, if k <= 3 { 1.0 } else { 2.0 }]))
+            .collect();
+        tr.replans.push(ReplanRecord {
+            t_us: 0,
+            command: Command::Forward,
+            closed_loop: plan.clone(),
+            open_loop: plan,
+            obs: None,
+            label: None,
+            expert_drove: false,
+        });
+        let d = drift(&tr);
+        assert!((d.ol_ade.unwrap() - 1.5).abs() < 1e-12, "{:?}", d.ol_ade);
+        assert_eq!(d.ol_plan_err_at_s, vec![1.0, 2.0, 2.0]);
+    }
 
     #[test]
     fn on_the_log_nothing_drifts() {

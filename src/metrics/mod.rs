@@ -280,6 +280,10 @@ pub struct Aggregate {
     pub time_to_divergence_s: Summary,
     pub ol_d_mean: Summary,
     pub ol_d_final: Summary,
+    /// Open-loop ADE of the plan from the log state at each start (`None` without the
+    /// open-loop counterpart).
+    #[serde(default)]
+    pub ol_ade: Option<Summary>,
     pub progress_ratio: Summary,
     pub route_progress: Summary,
     pub speed_err_mean: Summary,
@@ -359,6 +363,7 @@ pub fn aggregate(eps: &[EpisodeMetrics]) -> Aggregate {
         time_to_divergence_s: s(|e| e.drift.time_to_divergence_s),
         ol_d_mean: s(|e| e.drift.ol_d_mean),
         ol_d_final: s(|e| e.drift.ol_d_final),
+        ol_ade: some(|e| e.drift.ol_ade),
         progress_ratio: s(|e| e.progress.progress_ratio),
         route_progress: s(|e| e.progress.route_progress),
         speed_err_mean: s(|e| e.progress.speed_err_mean),

@@ -115,13 +115,14 @@ fn pct(v: f64) -> String {
 fn metrics_table(out: &mut String, r: &RunReport) {
     let _ = writeln!(
         out,
-        "{:<26} {:>5} {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}",
+        "{:<26} {:>5} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}",
         "planner",
         "seeds",
         "d mean",
         "d p90",
         "d fin",
         "OL d",
+        "OL ADE",
         "TTD s",
         "coll%",
         "offr%",
@@ -134,7 +135,7 @@ fn metrics_table(out: &mut String, r: &RunReport) {
         let a = &p.aggregate;
         let _ = writeln!(
             out,
-            "{:<26} {:>5} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.2} {:>6} {:>6} {:>6} {:>6.3} {:>6.3} {:>6}",
+            "{:<26} {:>5} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7} {:>7.2} {:>6} {:>6} {:>6} {:>6.3} {:>6.3} {:>6}",
             p.name,
             if p.seeds.is_empty() {
                 "-".into()
@@ -145,6 +146,9 @@ fn metrics_table(out: &mut String, r: &RunReport) {
             a.d_mean.p90,
             a.d_final.mean,
             a.ol_d_mean.mean,
+            a.ol_ade
+                .as_ref()
+                .map_or("-".to_string(), |s| format!("{:.3}", s.mean)),
             a.time_to_divergence_s.mean,
             pct(a.collision_rate),
             a.offroad_rate.map_or("-".to_string(), pct),
