@@ -32,7 +32,7 @@ pub enum Command {
     Train(TrainArgs),
     /// Print the open-loop metrics table of a checkpoint on its train and val splits.
     Eval(EvalArgs),
-    /// Train every encoding × loss over K seeds (val split and scene cross-validation) and
+    /// Train every input set × encoding × loss over K seeds (val split and scene cross-validation) and
     /// write reports/open-loop.md and reports/open-loop.json.
     Compare(CompareArgs),
     /// Run a named scenario closed loop (scenarios/NAME.toml, or a path to a .toml file):
