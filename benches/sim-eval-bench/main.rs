@@ -21,6 +21,12 @@
 //!    [`GOAL_OVER_HIGHWAY_ENV`] with the scene-aware inputs).
 //! 4. **`sim-eval run` wall time** of the scenario ([`run::run_scenario`]) with a warm planner
 //!    cache, split into its log loading, planner building and episodes.
+//! 5. **trainval loading** (with a trainval root): sim-eval's loader against the devkit.
+//! 6. **One DAgger iteration** on mini_train ([`dagger_bench`], issue #15), inputs ego+route
+//!    and ego: rollouts with labels, and the retraining fit, against 30 s.
+//! 7. **Verdict wall time** (`--verdicts`, [`verdict_bench`], issue #10): `sim-eval compare
+//!    --seeds 5` and `sim-eval run nuscenes-mini-cv` through the CLI's own functions, from an
+//!    empty planner cache, each and their sum against 300 s.
 //!
 //! Timings on a shared machine are noisy: the report carries the load average before and
 //! after, and every section's process CPU time against its wall time (a ratio below 1 means
@@ -75,6 +81,12 @@ pub const GOAL_SIM_STEPS_PER_S: f64 = 100_000.0;
 /// Goal for the kinematic closed loop with the scene-aware inputs, as a multiple of
 /// highway-env's frames per second through the bridge in the same run (issue #12).
 pub const GOAL_OVER_HIGHWAY_ENV: f64 = 1000.0;
+/// Goal for one DAgger iteration (rollouts, labels, retraining) on mini_train, seconds (#15).
+pub const GOAL_DAGGER_ITERATION_S: f64 = 30.0;
+/// Goal for `compare --seeds 5` plus `run nuscenes-mini-cv` from an empty cache, seconds (#10).
+pub const GOAL_VERDICTS_S: f64 = 300.0;
+/// Input sets of the DAgger section's rows.
+pub const DAGGER_INPUTS: [&str; 2] = ["ego+route", "ego"];
 /// Goal for `sim-eval run nuscenes-mini-val` with a warm planner cache, seconds.
 pub const GOAL_RUN_WALL_S: f64 = 2.0;
 /// The PyTorch side of the training benchmark.
@@ -89,6 +101,11 @@ pub struct Sections {
     pub flops: bool,
     pub closed_loop: bool,
     pub run: bool,
+    /// One DAgger iteration on mini_train (issue #15).
+    pub dagger: bool,
+    /// `compare --seeds 5` and `run nuscenes-mini-cv` from an empty planner cache (issue
+    /// #10): minutes, so off unless asked for (`--verdicts`).
+    pub verdicts: bool,
 }
 
 impl Default for Sections {
@@ -98,6 +115,8 @@ impl Default for Sections {
             flops: true,
             closed_loop: true,
             run: true,
+            dagger: true,
+            verdicts: false,
         }
     }
 }
@@ -391,6 +410,58 @@ pub struct RunBench {
     pub goal_s: f64,
 }
 
+/// One row of the DAgger section: iteration 1 of a DAgger run with one input set.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DaggerRow {
+    pub inputs: String,
+    pub epochs: usize,
+    pub hidden: Vec<usize>,
+    /// Closed-loop rollouts of the iteration.
+    pub episodes: usize,
+    /// Labelled replans they added (before mirroring).
+    pub new_samples: usize,
+    /// Training samples of the retraining fit (the aggregate, mirrored copies included).
+    pub dataset_size: usize,
+    /// Rollouts with their labels, seconds.
+    pub rollout_s: f64,
+    /// The fit on the aggregate, seconds.
+    pub fit_s: f64,
+    /// rollout_s + fit_s.
+    pub total_s: f64,
+}
+
+/// The DAgger section (issue #15).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DaggerBench {
+    pub version: String,
+    pub split: String,
+    pub scenes: Vec<String>,
+    /// Loading the split (with maps, as `train` loads it), seconds; not part of any row.
+    pub load_s: f64,
+    pub rows: Vec<DaggerRow>,
+    pub goal_s: f64,
+}
+
+/// One command of the verdict section, timed as the user runs it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TimedCommand {
+    /// The command line (its temporary output paths left out).
+    pub command: String,
+    pub wall_s: f64,
+    pub cpu_s: Option<f64>,
+}
+
+/// The verdict section (issue #10): `compare --seeds 5` and `run nuscenes-mini-cv`, each
+/// from an empty planner cache, one after the other.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VerdictBench {
+    pub threads: usize,
+    pub compare: TimedCommand,
+    pub run: TimedCommand,
+    pub total_s: f64,
+    pub goal_s: f64,
+}
+
 /// Everything `sim-eval bench` measured.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BenchReport {
@@ -400,6 +471,11 @@ pub struct BenchReport {
     pub flops: Outcome<FlopsBench>,
     pub closed_loop: Outcome<ClosedLoopBench>,
     pub run: Outcome<RunBench>,
+    /// Absent in reports written before the section existed.
+    #[serde(default = "off")]
+    pub dagger: Outcome<DaggerBench>,
+    #[serde(default = "off")]
+    pub verdicts: Outcome<VerdictBench>,
 }
 
 fn off<T>() -> Outcome<T> {
@@ -459,6 +535,16 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
         (None, true) => no_data(),
         (Some(root), true) => Outcome::Measured(run_bench_section(opts, root, prepared)?),
     };
+    let dagger = match (&opts.dataroot, opts.sections.dagger) {
+        (_, false) => off(),
+        (None, true) => no_data(),
+        (Some(root), true) => Outcome::Measured(dagger_bench(root, &TrainSpec::default())?),
+    };
+    let verdicts = match (&opts.dataroot, opts.sections.verdicts) {
+        (_, false) => Outcome::NotAvailable("not selected (--verdicts runs it)".into()),
+        (None, true) => no_data(),
+        (Some(root), true) => Outcome::Measured(verdict_bench(opts, root)?),
+    };
     Ok(BenchReport {
         format: BENCH_FORMAT.into(),
         machine: MachineInfo {
@@ -477,6 +563,8 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
         flops,
         closed_loop,
         run,
+        dagger,
+        verdicts,
     })
 }
 
@@ -1415,6 +1503,230 @@ fn run_bench_section(opts: &BenchOptions, root: &Path, cache_warmed: bool) -> Re
 }
 
 // ---------------------------------------------------------------------------------------
+// 6. One DAgger iteration (issue #15)
+
+/// Iteration 1 of a DAgger run on all of mini_train (loaded with maps, as `sim-eval train`
+/// loads it) with `base`'s network and epochs, once per [`DAGGER_INPUTS`] set, through
+/// [`sim_eval::learn::onpolicy::bench_dagger_iteration`]: the rollouts with their labels and
+/// the retraining on the aggregate, each timed by the library.
+pub fn dagger_bench(root: &Path, base: &TrainSpec) -> Result<DaggerBench> {
+    let (version, split) = ("v1.0-mini", "mini_train");
+    let t = Instant::now();
+    let logs = sim_eval::eval::train::load_split(root, version, split)
+        .with_context(|| format!("DAgger section: loading {split} of {}", root.display()))?;
+    let load_s = t.elapsed().as_secs_f64();
+    let mut rows = Vec::new();
+    for label in DAGGER_INPUTS {
+        let inputs = InputSet::parse(label).map_err(anyhow::Error::msg)?;
+        let spec = TrainSpec {
+            inputs,
+            ..base.clone()
+        };
+        let f = sim_eval::learn::onpolicy::bench_dagger_iteration(&spec, &logs, version)
+            .with_context(|| format!("DAgger section, inputs {label}"))?;
+        rows.push(DaggerRow {
+            inputs: inputs.label(),
+            epochs: spec.epochs,
+            hidden: spec.hidden.clone(),
+            episodes: f.episodes,
+            new_samples: f.new_samples,
+            dataset_size: f.dataset_size,
+            rollout_s: f.rollout_s,
+            fit_s: f.fit_s,
+            total_s: f.rollout_s + f.fit_s,
+        });
+    }
+    Ok(DaggerBench {
+        version: version.into(),
+        split: split.into(),
+        scenes: logs.iter().map(|l| l.name.clone()).collect(),
+        load_s,
+        rows,
+        goal_s: GOAL_DAGGER_ITERATION_S,
+    })
+}
+
+/// The DAgger section as plain text.
+pub fn render_dagger(r: &Outcome<DaggerBench>) -> String {
+    let mut o = String::new();
+    let _ = writeln!(
+        o,
+        "\n6. one DAgger iteration (rollouts with labels, then retraining on the aggregate)"
+    );
+    let d = match r {
+        Outcome::Measured(d) => d,
+        Outcome::NotAvailable(why) => {
+            let _ = writeln!(o, "   skipped ({why})");
+            return o;
+        }
+    };
+    let _ = writeln!(
+        o,
+        "   nuScenes {} {} ({} scenes, loaded with maps in {:.2} s, not counted)",
+        d.version,
+        d.split,
+        d.scenes.len(),
+        d.load_s
+    );
+    let _ = writeln!(
+        o,
+        "   {:<20} {:>8} {:>9} {:>9} {:>10} {:>7} {:>8}  goal",
+        "inputs", "rollouts", "new", "training", "rollouts s", "fit s", "total s"
+    );
+    for x in &d.rows {
+        let verdict = if x.total_s < d.goal_s {
+            "met"
+        } else {
+            "NOT met"
+        };
+        let _ = writeln!(
+            o,
+            "   {:<20} {:>8} {:>9} {:>9} {:>10.2} {:>7.2} {:>8.2}  < {} s: {verdict}",
+            x.inputs,
+            x.episodes,
+            x.new_samples,
+            x.dataset_size,
+            x.rollout_s,
+            x.fit_s,
+            x.total_s,
+            d.goal_s
+        );
+    }
+    if let Some(x) = d.rows.first() {
+        let _ = writeln!(
+            o,
+            "   (network hidden {:?}, {} epochs per fit)",
+            x.hidden, x.epochs
+        );
+    }
+    o
+}
+
+// ---------------------------------------------------------------------------------------
+// 7. Verdict wall time (issue #10)
+
+/// A fresh, empty folder under the system temp dir, removed on drop.
+struct ScratchDir(PathBuf);
+
+impl ScratchDir {
+    fn new(what: &str) -> Result<Self> {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        let p = std::env::temp_dir().join(format!(
+            "sim-eval-bench-{what}-{}-{nanos}",
+            std::process::id()
+        ));
+        std::fs::create_dir_all(&p).with_context(|| format!("creating {}", p.display()))?;
+        Ok(ScratchDir(p))
+    }
+}
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Parse `args` as the `sim-eval` command line and run it through the same function of
+/// [`sim_eval::cli::commands`] the binary calls, timed (wall and process CPU).
+fn time_cli(shown: &str, args: &[String]) -> Result<TimedCommand> {
+    use sim_eval::cli::{Cli, args::Command as CliCommand, commands};
+    let cli =
+        Cli::try_parse_from(std::iter::once("sim-eval".to_string()).chain(args.iter().cloned()))
+            .with_context(|| format!("verdict section: parsing `{shown}`"))?;
+    let cpu0 = process_cpu_s();
+    let t = Instant::now();
+    match cli.command {
+        CliCommand::Compare(a) => commands::compare(a),
+        CliCommand::Run(a) => commands::run(a, cli.python_env),
+        other => bail!("verdict section: unexpected command {other:?}"),
+    }
+    .with_context(|| format!("verdict section: `{shown}`"))?;
+    let wall_s = t.elapsed().as_secs_f64();
+    let cpu_s = match (cpu0, process_cpu_s()) {
+        (Some(a), Some(b)) => Some(b - a),
+        _ => None,
+    };
+    Ok(TimedCommand {
+        command: shown.into(),
+        wall_s,
+        cpu_s,
+    })
+}
+
+/// `sim-eval compare --seeds 5` then `sim-eval run nuscenes-mini-cv` (its 5 seeds), as the
+/// user runs them, with the planner cache and every report in a fresh temporary folder (so
+/// the run trains every planner it drives, and nothing in `reports/` or `cache/` changes).
+pub fn verdict_bench(opts: &BenchOptions, root: &Path) -> Result<VerdictBench> {
+    let scratch = ScratchDir::new("verdicts")?;
+    let s = |p: &str| scratch.0.join(p).display().to_string();
+    let threads = opts.threads.max(1);
+    let common = vec![
+        "--dataroot".to_string(),
+        root.display().to_string(),
+        "--threads".into(),
+        threads.to_string(),
+    ];
+    let mut compare_args: Vec<String> = ["compare", "--seeds", "5"].map(String::from).to_vec();
+    compare_args.extend(common.clone());
+    compare_args.extend(["--report".into(), s("open-loop.md")]);
+    let compare = time_cli("sim-eval compare --seeds 5", &compare_args)?;
+    let mut run_args: Vec<String> = ["run", "nuscenes-mini-cv"].map(String::from).to_vec();
+    run_args.extend(common);
+    run_args.extend([
+        "--cache-dir".into(),
+        s("cache"),
+        "--reports".into(),
+        s("reports"),
+    ]);
+    let run = time_cli(
+        "sim-eval run nuscenes-mini-cv (empty planner cache)",
+        &run_args,
+    )?;
+    Ok(VerdictBench {
+        threads,
+        total_s: compare.wall_s + run.wall_s,
+        compare,
+        run,
+        goal_s: GOAL_VERDICTS_S,
+    })
+}
+
+/// The verdict section as plain text.
+pub fn render_verdicts(r: &Outcome<VerdictBench>) -> String {
+    let mut o = String::new();
+    let _ = writeln!(
+        o,
+        "\n7. verdict wall time (as the user runs them, empty planner cache)"
+    );
+    let v = match r {
+        Outcome::Measured(v) => v,
+        Outcome::NotAvailable(why) => {
+            let _ = writeln!(o, "   skipped ({why})");
+            return o;
+        }
+    };
+    for c in [&v.compare, &v.run] {
+        let cpu = c
+            .cpu_s
+            .map_or_else(String::new, |x| format!(" (cpu/wall {:.2})", x / c.wall_s));
+        let _ = writeln!(o, "   {:<54} {:>8.1} s{cpu}", c.command, c.wall_s);
+    }
+    let verdict = if v.total_s < v.goal_s {
+        "met"
+    } else {
+        "NOT met"
+    };
+    let _ = writeln!(
+        o,
+        "   both, {} thread(s): {:.1} s — goal < {} s: {verdict}",
+        v.threads, v.total_s, v.goal_s
+    );
+    o
+}
+
+// ---------------------------------------------------------------------------------------
 // Trainval loading: sim-eval's loader against the nuScenes devkit, each in a process of its
 // own (so that each peak RSS is its own), one after the other in the same run.
 
@@ -2284,6 +2596,8 @@ mod tests {
                 flops: true,
                 closed_loop: false,
                 run: false,
+                dagger: false,
+                verdicts: false,
             },
             ..BenchOptions::default()
         }
@@ -2387,6 +2701,8 @@ mod tests {
                 flops: false,
                 closed_loop: true,
                 run: true,
+                dagger: true,
+                verdicts: true,
             },
             dataroot: None,
             ..quick()
@@ -2394,6 +2710,102 @@ mod tests {
         let r = run_bench(&opts).unwrap();
         assert!(matches!(&r.closed_loop, Outcome::NotAvailable(w) if w.contains("data root")));
         assert!(matches!(&r.run, Outcome::NotAvailable(w) if w.contains("data root")));
+        assert!(matches!(&r.dagger, Outcome::NotAvailable(w) if w.contains("data root")));
+        assert!(matches!(&r.verdicts, Outcome::NotAvailable(w) if w.contains("data root")));
+        assert!(render_dagger(&r.dagger).contains("6. one DAgger iteration"));
+        assert!(render_verdicts(&r.verdicts).contains("skipped (no nuScenes data root"));
+        // The verdicts are off by default, and the skip says how to turn them on.
+        let r = run_bench(&BenchOptions {
+            sections: Sections {
+                training: false,
+                flops: false,
+                closed_loop: false,
+                run: false,
+                ..Sections::default()
+            },
+            ..quick()
+        })
+        .unwrap();
+        assert!(matches!(&r.verdicts, Outcome::NotAvailable(w) if w.contains("--verdicts")));
+        // A report from before the two sections still reads, with them not selected.
+        let mut old = serde_json::to_value(&r).unwrap();
+        let o = old.as_object_mut().unwrap();
+        o.remove("dagger");
+        o.remove("verdicts");
+        let back: BenchReport = serde_json::from_value(old).unwrap();
+        assert!(matches!(back.dagger, Outcome::NotAvailable(_)));
+    }
+
+    #[test]
+    fn verdicts_render_each_command_and_the_sum_against_the_goal() {
+        let c = |command: &str, wall_s: f64| TimedCommand {
+            command: command.into(),
+            wall_s,
+            cpu_s: Some(2.0 * wall_s),
+        };
+        let mut v = VerdictBench {
+            threads: 2,
+            compare: c("sim-eval compare --seeds 5", 100.0),
+            run: c("sim-eval run nuscenes-mini-cv (empty planner cache)", 150.0),
+            total_s: 250.0,
+            goal_s: GOAL_VERDICTS_S,
+        };
+        let text = render_verdicts(&Outcome::Measured(v.clone()));
+        assert!(
+            text.contains("compare --seeds 5") && text.contains("100.0 s (cpu/wall 2.00)"),
+            "{text}"
+        );
+        assert!(text.contains("250.0 s — goal < 300 s: met"), "{text}");
+        v.total_s = 301.0;
+        let text = render_verdicts(&Outcome::Measured(v));
+        assert!(text.contains("NOT met"), "{text}");
+    }
+
+    #[test]
+    fn a_bad_verdict_command_line_is_an_error_naming_it() {
+        let e = time_cli(
+            "sim-eval compare --seeds x",
+            &["compare".into(), "--seeds".into(), "x".into()],
+        )
+        .unwrap_err();
+        assert!(format!("{e:#}").contains("--seeds x"), "{e:#}");
+    }
+
+    /// With the mini data: the DAgger section with a small network and few epochs gives one
+    /// row per input set whose figures add up (the default network's timing is printed by
+    /// `sim-eval bench`, not asserted).
+    #[test]
+    fn dagger_section_on_mini_train() {
+        let Some(root) = std::env::var_os("NUSCENES_DATAROOT")
+            .map(PathBuf::from)
+            .filter(|p| p.join("v1.0-mini").is_dir())
+        else {
+            eprintln!("skipped: NUSCENES_DATAROOT does not hold v1.0-mini");
+            return;
+        };
+        let base = TrainSpec {
+            epochs: 2,
+            hidden: vec![16],
+            ..TrainSpec::default()
+        };
+        let d = dagger_bench(&root, &base).unwrap();
+        assert_eq!(d.scenes.len(), 8);
+        let labels: Vec<&str> = d.rows.iter().map(|r| r.inputs.as_str()).collect();
+        assert_eq!(labels, DAGGER_INPUTS);
+        for r in &d.rows {
+            assert!(r.episodes > 0 && r.new_samples > 0, "{r:?}");
+            // The aggregate holds the iteration-0 data and the new samples (mirrored).
+            assert!(r.dataset_size > r.new_samples, "{r:?}");
+            assert_eq!(r.total_s, r.rollout_s + r.fit_s);
+            assert_eq!((r.epochs, r.hidden.as_slice()), (2, &[16][..]));
+        }
+        // Same seed, same data: the same rollouts whatever the inputs read.
+        assert_eq!(d.rows[0].episodes, d.rows[1].episodes);
+        let text = render_dagger(&Outcome::Measured(d));
+        assert!(
+            text.contains("ego+route") && text.contains("< 30 s: "),
+            "{text}"
+        );
     }
 
     /// The full default bench, printed: `cargo test --release --lib bench::tests::full -- --ignored
@@ -2431,12 +2843,36 @@ mod tests {
                     flops: true,
                     closed_loop: false,
                     run: false,
+                    dagger: false,
+                    verdicts: false,
                 },
                 ..BenchOptions::default()
             };
             let r = run_bench(&opts).unwrap();
             println!("{}", render(&r));
         }
+    }
+
+    /// The verdict section on the mini data, printed: `cargo test --release --bin
+    /// sim-eval-bench verdicts_section -- --ignored --nocapture` (minutes of training).
+    #[test]
+    #[ignore = "minutes of training; run by hand"]
+    fn verdicts_section_prints_its_figures() {
+        let root = sim_eval::data::resolve_dataroot(None).unwrap();
+        let v = verdict_bench(&BenchOptions::default(), &root).unwrap();
+        println!("{}", render_verdicts(&Outcome::Measured(v.clone())));
+        println!("{}", serde_json::to_string_pretty(&v).unwrap());
+    }
+
+    /// The DAgger section with the default network, printed: `cargo test --release --bin
+    /// sim-eval-bench dagger_section_prints -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "benchmark; run by hand"]
+    fn dagger_section_prints_its_figures() {
+        let root = sim_eval::data::resolve_dataroot(None).unwrap();
+        let d = dagger_bench(&root, &TrainSpec::default()).unwrap();
+        println!("{}", render_dagger(&Outcome::Measured(d.clone())));
+        println!("{}", serde_json::to_string_pretty(&d).unwrap());
     }
 
     /// With the mini data present: a tiny scenario (2 epochs, one encoding) through sections
@@ -2467,6 +2903,8 @@ mod tests {
                 flops: false,
                 closed_loop: true,
                 run: true,
+                dagger: false,
+                verdicts: false,
             },
             ..quick()
         };
@@ -2529,6 +2967,11 @@ struct BenchArgs {
     /// Run only the closed-loop section (3) and the highway-env comparison beside it.
     #[arg(long)]
     closed_loop_only: bool,
+    /// Also time `sim-eval compare --seeds 5` and `sim-eval run nuscenes-mini-cv` as the user
+    /// runs them, from an empty planner cache in a temporary folder (issue #10: the sum
+    /// against 300 s). Minutes of training.
+    #[arg(long)]
+    verdicts: bool,
     /// Internal (the trainval section's child): load DATAROOT/VERSION, print one JSON line.
     #[arg(long, num_args = 2, value_names = ["DATAROOT", "VERSION"], hide = true)]
     load_only: Option<Vec<String>>,
@@ -2607,12 +3050,15 @@ fn run_main(a: BenchArgs) -> Result<()> {
         torch_python: a.torch_python.clone(),
         ..Default::default()
     };
+    opts.sections.verdicts = a.verdicts;
     if a.closed_loop_only {
         opts.sections = Sections {
             training: false,
             flops: false,
             closed_loop: true,
             run: false,
+            dagger: false,
+            verdicts: false,
         };
     }
     let report = run_bench(&opts)?;
@@ -2627,6 +3073,8 @@ fn run_main(a: BenchArgs) -> Result<()> {
     let tv = trainval_loading_bench(a.trainval_root.as_deref(), a.devkit_python.as_deref())?;
     print!("{}", render_trainval_loading(&tv));
     json["trainval_loading"] = serde_json::to_value(&tv)?;
+    print!("{}", render_dagger(&report.dagger));
+    print!("{}", render_verdicts(&report.verdicts));
     sim_eval::util::io::write_json(&a.out, &json)?;
     eprintln!("wrote {}", a.out.display());
     Ok(())
