@@ -70,9 +70,23 @@ const KIND_FULL: u8 = 1;
 /// More than [`MASK_BITS`] polygons have edges in the cell: reference set in `overflow`.
 const KIND_OVERFLOW: u8 = 2;
 
+/// Source of [`DrivableArea::id`].
+static NEXT_AREA_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+thread_local! {
+    /// ((area id, origin bits), contains) of the last [`DrivableArea::ray_boundary`] origin.
+    static LAST_CONTAINS: std::cell::Cell<Option<((u64, [u64; 2]), bool)>> =
+        const { std::cell::Cell::new(None) };
+    /// Scratch list of ray hits, reused across calls.
+    static RAY_HITS: std::cell::RefCell<Vec<f64>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 /// The drivable area of one map (see the module docs for the exact semantics).
 #[derive(Debug, Clone)]
 pub struct DrivableArea {
+    /// Unique per built area (clones share it, and their contents): the key of the
+    /// per-thread origin cache of [`Self::ray_boundary`].
+    id: u64,
     name: String,
     polygons: Vec<Polygon>,
     /// All ring edges `[a, b]` (zero-length edges dropped), in input order.
@@ -185,6 +199,7 @@ impl DrivableArea {
             polygons.len(),
         );
         Ok(DrivableArea {
+            id: NEXT_AREA_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             name: name.to_string(),
             polygons,
             edges,
@@ -315,26 +330,53 @@ impl DrivableArea {
     /// it first leaves the drivable area (origin inside: positive) or enters it (origin
     /// outside: negative), searched up to `max` metres; `±max` when nothing changes within
     /// it. Only the grid cells the ray passes are tested.
+    ///
+    /// The observation casts 16 rays from one origin: whether the origin is inside is kept
+    /// per thread for the last (area, origin) asked, so it is computed once, not per ray. The
+    /// hits are tested nearest first by picking the minimum each time (the first one usually
+    /// answers), not by sorting them all; the answer is the same as testing them in sorted
+    /// order, since the test depends on `t` only.
     pub fn ray_boundary(&self, origin: [f64; 2], dir: [f64; 2], max: f64) -> f64 {
-        let inside = self.contains(origin);
+        let inside = self.contains_cached(origin);
         let end = [origin[0] + dir[0] * max, origin[1] + dir[1] * max];
-        let mut ts: Vec<f64> = Vec::new();
-        self.grid.cells_along(origin, end, |k| {
-            for s in self.cells.get(k) {
-                if let Some(t) = ray_segment(origin, dir, max, s.a, s.b) {
-                    ts.push(t);
+        RAY_HITS.with_borrow_mut(|ts| {
+            ts.clear();
+            self.grid.cells_along(origin, end, |k| {
+                for s in self.cells.get(k) {
+                    if let Some(t) = ray_segment(origin, dir, max, s.a, s.b) {
+                        ts.push(t);
+                    }
+                }
+            });
+            while !ts.is_empty() {
+                let mut m = 0;
+                for (i, &t) in ts.iter().enumerate().skip(1) {
+                    if t.total_cmp(&ts[m]).is_lt() {
+                        m = i;
+                    }
+                }
+                let t = ts.swap_remove(m);
+                let q = t + 1e-6;
+                let p = [origin[0] + dir[0] * q, origin[1] + dir[1] * q];
+                if self.contains(p) != inside {
+                    return if inside { t } else { -t };
                 }
             }
-        });
-        ts.sort_by(f64::total_cmp);
-        for t in ts {
-            let q = t + 1e-6;
-            let p = [origin[0] + dir[0] * q, origin[1] + dir[1] * q];
-            if self.contains(p) != inside {
-                return if inside { t } else { -t };
+            if inside { max } else { -max }
+        })
+    }
+
+    /// [`Self::contains`], remembered per thread for the last (area id, origin bits).
+    fn contains_cached(&self, p: [f64; 2]) -> bool {
+        let key = (self.id, [p[0].to_bits(), p[1].to_bits()]);
+        LAST_CONTAINS.with(|c| match c.get() {
+            Some((k, inside)) if k == key => inside,
+            _ => {
+                let inside = self.contains(p);
+                c.set(Some((key, inside)));
+                inside
             }
-        }
-        if inside { max } else { -max }
+        })
     }
 
     /// Ring edges `[a, b]` intersecting the closed box `[min, max]` (m), each once, in input
@@ -1216,6 +1258,70 @@ mod tests {
                 area.num_edges()
             );
         }
+    }
+
+    /// The ray cast before the grid walk's fast path, over every edge: all hits sorted, the
+    /// first after which containment differs from the origin's.
+    fn brute_ray(area: &DrivableArea, origin: [f64; 2], dir: [f64; 2], max: f64) -> f64 {
+        let inside = area.contains(origin);
+        let mut ts: Vec<f64> = area
+            .edges
+            .iter()
+            .filter_map(|&[a, b]| ray_segment(origin, dir, max, a, b))
+            .collect();
+        ts.sort_by(f64::total_cmp);
+        for t in ts {
+            let q = t + 1e-6;
+            if area.contains([origin[0] + dir[0] * q, origin[1] + dir[1] * q]) != inside {
+                return if inside { t } else { -t };
+            }
+        }
+        if inside { max } else { -max }
+    }
+
+    /// 16 rays per origin (as the drivable input casts them) on every mini map, origins
+    /// interleaved between two maps and repeated, against the brute-force reference, bit
+    /// for bit.
+    #[test]
+    fn real_map_rays_match_brute_force() {
+        let areas: Vec<DrivableArea> = CITIES.iter().map(|c| load_city(c)).collect();
+        let dirs: Vec<[f64; 2]> = (0..16)
+            .map(|k| {
+                let a = k as f64 * std::f64::consts::TAU / 16.0;
+                [a.cos(), a.sin()]
+            })
+            .collect();
+        let mut checked = 0;
+        for (ai, area) in areas.iter().enumerate() {
+            let other = &areas[(ai + 1) % areas.len()];
+            let pts = sample_points(area, 100, 11);
+            for (n, &p) in pts.iter().enumerate() {
+                for (d, &dir) in dirs.iter().enumerate() {
+                    let want = brute_ray(area, p, dir, 30.0);
+                    assert_eq!(
+                        area.ray_boundary(p, dir, 30.0).to_bits(),
+                        want.to_bits(),
+                        "{} at {p:?} dir {dir:?}",
+                        area.name()
+                    );
+                    if d % 5 == 0 {
+                        // Another map at the same origin, then another origin here: the
+                        // origin cache must not answer for either.
+                        let q = pts[(n + 1) % pts.len()];
+                        assert_eq!(
+                            other.ray_boundary(p, dir, 30.0).to_bits(),
+                            brute_ray(other, p, dir, 30.0).to_bits()
+                        );
+                        assert_eq!(
+                            area.ray_boundary(q, dir, 30.0).to_bits(),
+                            brute_ray(area, q, dir, 30.0).to_bits()
+                        );
+                    }
+                    checked += 1;
+                }
+            }
+        }
+        assert_eq!(checked, CITIES.len() * 100 * 16);
     }
 
     #[test]
