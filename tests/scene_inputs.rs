@@ -246,3 +246,64 @@ fn mirrored_scene_groups_flip_their_lateral_axis() {
     assert_eq!((ym[0], ym[4], ym[12], ym[1]), (y[0], y[12], y[4], y[15]));
     assert_eq!(m.mirrored(), obs, "mirroring twice is the identity");
 }
+
+/// A standing ego's pose jitter must not bend its route: an ego that drives 10 m along x and
+/// then stands for 15 s, its positions jittering by 3 cm (metres of arc length in all), sees
+/// its route continue straight ahead along x; a log that never moves gets the straight line
+/// along its heading.
+#[test]
+fn a_standing_egos_jitter_does_not_bend_its_log_path_route() {
+    let mut samples: Vec<(i64, Pose2)> = (0..=20)
+        .map(|k| (k * 100_000, Pose2::new(0.5 * k as f64, 0.0, 0.0)))
+        .collect();
+    for k in 21..=170 {
+        let j = if k % 2 == 0 { 0.03 } else { -0.03 };
+        let jy = if k % 3 == 0 { 0.03 } else { -0.03 };
+        samples.push((k * 100_000, Pose2::new(10.0 + j, jy, 0.0)));
+    }
+    let ego = derive_ego_states(&samples);
+    let standing = |ego| DrivingLog {
+        name: "standing".into(),
+        token: "t".into(),
+        location: "test".into(),
+        keyframes: (0..170).step_by(5).collect(),
+        ego,
+        agents: Vec::new(),
+        map: None,
+        lanes: None,
+        source: LogSource::Nuscenes,
+    };
+    let log = standing(ego);
+    let t = 12_000_000;
+    let obs = observe_at(&log, "route", t, Pose2::new(10.0, 0.0, 0.0));
+    let r = obs.scene.route.expect("route group");
+    for (k, p) in r.iter().enumerate() {
+        let want = ROUTE_SPACING_M * (k + 1) as f64;
+        assert!(
+            (p[0] - want).abs() < 0.1 && p[1].abs() < 0.1,
+            "route point {k}: {p:?}, want ({want}, 0)"
+        );
+    }
+    let never = standing(derive_ego_states(
+        &(0..=60)
+            .map(|k| {
+                (
+                    k * 100_000,
+                    Pose2::new(3.0, 4.0, std::f64::consts::FRAC_PI_2),
+                )
+            })
+            .collect::<Vec<_>>(),
+    ));
+    let obs = observe_at(
+        &never,
+        "route",
+        3_000_000,
+        Pose2::new(3.0, 4.0, std::f64::consts::FRAC_PI_2),
+    );
+    let r = obs.scene.route.expect("a route for a log that never moves");
+    assert!(
+        (r[0][0] - ROUTE_SPACING_M).abs() < 1e-9 && r[0][1].abs() < 1e-9,
+        "{:?}",
+        r[0]
+    );
+}

@@ -808,13 +808,41 @@ impl<'a> LogScene<'a> {
     }
 }
 
+/// Log positions closer than this to the last kept one are dropped from the log-path route:
+/// a standing ego's pose jitter (centimetres per pose, metres of arc length over a long stop)
+/// must not turn the route into a random zig-zag whose extension points anywhere.
+pub const ROUTE_PATH_SPACING_M: f64 = 0.5;
+
+/// The route along the log's own path: its positions at least [`ROUTE_PATH_SPACING_M`]
+/// apart (past its end the route continues straight along its last segment, i.e. along the
+/// direction the ego last moved). A log that never moves that far gets the straight line
+/// along its first heading.
+pub fn log_path_route(log: &DrivingLog) -> Option<Route> {
+    let mut pts: Vec<[f64; 2]> = Vec::new();
+    for e in &log.ego {
+        let p = e.pose.xy();
+        if pts
+            .last()
+            .is_none_or(|q: &[f64; 2]| (p[0] - q[0]).hypot(p[1] - q[1]) >= ROUTE_PATH_SPACING_M)
+        {
+            pts.push(p);
+        }
+    }
+    if pts.len() < 2 {
+        let e = log.ego.first()?;
+        let (sn, cs) = e.pose.yaw.sin_cos();
+        let p = e.pose.xy();
+        pts = vec![p, [p[0] + cs, p[1] + sn]];
+    }
+    Route::new(&pts)
+}
+
 /// The route definition of `log` (see the module docs).
 fn route_kind(log: &DrivingLog) -> RouteKind {
     {
-        let path: Vec<[f64; 2]> = log.ego.iter().map(|e| e.pose.xy()).collect();
         match (log.source, &log.lanes) {
             (LogSource::ScenarioNet, Some(l)) if !l.is_empty() => {
-                RouteKind::Static(chained_lanes(log, l).or_else(|| Route::new(&path)))
+                RouteKind::Static(chained_lanes(log, l).or_else(|| log_path_route(log)))
             }
             (LogSource::HighwayEnv, Some(l)) => RouteKind::TargetLane(
                 l.lanes()
@@ -822,7 +850,7 @@ fn route_kind(log: &DrivingLog) -> RouteKind {
                     .filter_map(|lane| Route::new(&lane.centreline))
                     .collect(),
             ),
-            _ => RouteKind::Static(Route::new(&path)),
+            _ => RouteKind::Static(log_path_route(log)),
         }
     }
 }
