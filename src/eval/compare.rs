@@ -343,12 +343,13 @@ fn split_report(
     let [cv, lr] = baseline_scores(o, parts)?;
     let mut rows = Vec::new();
     let mut pairs = Vec::new();
-    let mut push_pairs = |name: &str, against: &str, l: Loss, row: &SeedScores, rel: &SeedScores| {
-        for m in PAIRED_METRICS {
-            let m = m.unwrap_or(OlMetric::loss(l));
-            pairs.push(paired(o, name, against, l, m, row, rel));
-        }
-    };
+    let mut push_pairs =
+        |name: &str, against: &str, l: Loss, row: &SeedScores, rel: &SeedScores| {
+            for m in PAIRED_METRICS {
+                let m = m.unwrap_or(OlMetric::loss(l));
+                pairs.push(paired(o, name, against, l, m, row, rel));
+            }
+        };
     let baselines = [
         ("constant-velocity", vec![cv.clone()]),
         ("linear-regression", vec![lr.clone()]),
@@ -379,7 +380,13 @@ fn split_report(
         for &inputs in o.inputs.iter().skip(1) {
             for &e in &o.encodings {
                 let (v, r) = ((inputs, e, l), (o.inputs[0], e, l));
-                push_pairs(&o.row_name(v), &o.row_name(r), l, &learned[&v], &learned[&r]);
+                push_pairs(
+                    &o.row_name(v),
+                    &o.row_name(r),
+                    l,
+                    &learned[&v],
+                    &learned[&r],
+                );
             }
         }
     }

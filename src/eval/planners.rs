@@ -26,7 +26,8 @@ use crate::data::types::DrivingLog;
 use crate::learn::checkpoint::{
     TRAINING_KEY_FILE, load_planner, load_planner_files, write_checkpoint_files,
 };
-use crate::learn::train::{DataSpec, TrainSpec, train, training_windows};
+use crate::learn::onpolicy::{DaggerWorlds, HighwayWorlds};
+use crate::learn::train::{DataSpec, TrainMode, TrainSpec, train_with_worlds, training_windows};
 use crate::output::report::RowKind;
 use crate::planner::encoding::Encoding;
 use crate::planner::{ConstantVelocity, LinearRegression, Planner};
@@ -74,8 +75,24 @@ pub const TRAINING_CODE_VERSION: &str = "training-v3 (scene-aware inputs)";
 
 /// Content hash of a training spec plus the data it trains on.
 pub fn training_key(spec: &TrainSpec, version: &str, logs: &[DrivingLog]) -> String {
+    training_key_with(spec, version, logs, "")
+}
+
+/// [`training_key`] plus `rollouts`, what else decides DAgger's rollouts
+/// ([`DaggerWorlds::key`]: the highway-env settings); an empty one leaves the key as it was.
+pub fn training_key_with(
+    spec: &TrainSpec,
+    version: &str,
+    logs: &[DrivingLog],
+    rollouts: &str,
+) -> String {
     let mut h = Sha256::new();
     h.update(b"sim-eval planner cache v2\n");
+    if !rollouts.is_empty() {
+        h.update(b"dagger rollouts\n");
+        h.update((rollouts.len() as u64).to_le_bytes());
+        h.update(rollouts.as_bytes());
+    }
     h.update(TRAINING_CODE_VERSION.as_bytes());
     h.update(env!("CARGO_PKG_VERSION").as_bytes());
     h.update(serde_json::to_vec(spec).expect("spec serialises"));
@@ -134,7 +151,25 @@ pub fn cached_planner(
     version: &str,
     logs: &[DrivingLog],
 ) -> Result<crate::planner::LearnedPlanner> {
-    let key = training_key(spec, version, logs);
+    cached_planner_with(ctx, spec, version, logs, None)
+}
+
+/// [`cached_planner`] with DAgger's rollouts in `worlds` (used by mode `dagger` only; its
+/// [`DaggerWorlds::key`] joins the cache key).
+pub fn cached_planner_with(
+    ctx: &RunContext,
+    spec: &TrainSpec,
+    version: &str,
+    logs: &[DrivingLog],
+    worlds: Option<&dyn DaggerWorlds>,
+) -> Result<crate::planner::LearnedPlanner> {
+    let worlds = worlds.filter(|_| spec.mode == TrainMode::Dagger);
+    let key = training_key_with(
+        spec,
+        version,
+        logs,
+        &worlds.map_or(String::new(), |w| w.key()),
+    );
     let dir = ctx.cache_dir.join(&key[..16]);
     if dir.exists() {
         let names: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
@@ -167,7 +202,7 @@ pub fn cached_planner(
         train_scenes: logs.iter().map(|l| l.name.clone()).collect(),
         val_scenes: Vec::new(),
     };
-    let trained = train(spec, logs, data, None)?;
+    let trained = train_with_worlds(spec, logs, data, None, worlds)?.0;
     let key_line = format!("{key}\n");
     write_checkpoint_files(&dir, &trained, &[(TRAINING_KEY_FILE, key_line.as_bytes())])
         .with_context(|| format!("caching the trained planner in {}", dir.display()))?;
@@ -179,6 +214,8 @@ struct Job<'a> {
     spec: TrainSpec,
     version: &'a str,
     logs: &'a [DrivingLog],
+    /// DAgger's rollout worlds when they are not the logs' replay.
+    worlds: Option<&'a dyn DaggerWorlds>,
 }
 
 /// Train (or fetch) every job on the context's threads; results in job order.
@@ -196,7 +233,7 @@ fn train_all(ctx: &RunContext, jobs: &[Job<'_>]) -> Result<Vec<SharedPlanner>> {
                         break;
                     }
                     let job = &jobs[j];
-                    let r = cached_planner(ctx, &job.spec, job.version, job.logs)
+                    let r = cached_planner_with(ctx, &job.spec, job.version, job.logs, job.worlds)
                         .map(|p| Arc::new(p) as SharedPlanner);
                     results.lock().expect("no worker panics holding the lock")[j] = Some(r);
                     bar.inc(1);
@@ -232,6 +269,14 @@ struct Folds<'a> {
     version: String,
     describe: String,
     transfer: Option<&'a str>,
+    /// highway-env demonstrations: the settings DAgger's highway-env rollouts are made from.
+    highway: Option<HighwayRollouts>,
+}
+
+/// What eval knows of a highway-env training source, for [`HighwayWorlds`].
+struct HighwayRollouts {
+    py_env: crate::util::python::PythonEnv,
+    cfg: crate::sim::highway::HighwayConfig,
 }
 
 fn folds<'a>(
@@ -245,11 +290,20 @@ fn folds<'a>(
     if p.cv_folds == 0 {
         let (train_version, what, train_logs) = training_logs(ctx, sc)?;
         let transfer = (train_version != version).then_some(version);
+        let highway = if p.train_source == HIGHWAY_ENV {
+            Some(HighwayRollouts {
+                py_env: ctx.python()?,
+                cfg: sc.scenario.highway.clone().unwrap_or_default(),
+            })
+        } else {
+            None
+        };
         return Ok(Folds {
             parts: vec![(train_logs, scenes.to_vec())],
             version: train_version,
             describe: format!("trained on {what}"),
             transfer,
+            highway,
         });
     }
     if scenes.len() < p.cv_folds {
@@ -286,6 +340,7 @@ fn folds<'a>(
             folds.len()
         ),
         transfer: None,
+        highway: None,
     })
 }
 
@@ -344,6 +399,32 @@ fn inline_rows(
     let variants = variants(sc, &base)?;
     let seeds = p.seeds.clone().unwrap_or_else(|| vec![base.seed]);
     let f = folds(ctx, sc, scenes, logs, version)?;
+    // highway-env DAgger: one rollout world per dagger job (it carries the job's spec).
+    let mut worlds: Vec<Option<HighwayWorlds>> = Vec::new();
+    for (_, spec) in &variants {
+        for &seed in &seeds {
+            for _ in &f.parts {
+                let spec = TrainSpec {
+                    seed,
+                    ..spec.clone()
+                };
+                worlds.push(match &f.highway {
+                    Some(h) if spec.mode == TrainMode::Dagger => Some(
+                        HighwayWorlds::new(
+                            &spec,
+                            h.py_env.clone(),
+                            h.cfg.clone(),
+                            sc.scenario.controller,
+                            p.demo_seed,
+                            p.demo_episodes,
+                        )
+                        .with_context(|| sc.path.display().to_string())?,
+                    ),
+                    _ => None,
+                });
+            }
+        }
+    }
     let mut jobs = Vec::new();
     for (_, spec) in &variants {
         for &seed in &seeds {
@@ -355,6 +436,7 @@ fn inline_rows(
                     },
                     version: &f.version,
                     logs: train_logs,
+                    worlds: worlds[jobs.len()].as_ref().map(|w| w as &dyn DaggerWorlds),
                 });
             }
         }

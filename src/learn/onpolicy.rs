@@ -13,6 +13,13 @@
 //!   recovery expert, aggregated with all earlier data, and a fresh network (same seed) is
 //!   fitted on the aggregate.
 //!
+//!
+//!   On highway-env demonstrations the rollouts run in the highway-env world instead
+//!   ([`HighwayWorlds`], given by the caller through [`DaggerWorlds`]): the planner drives
+//!   episodes of seeds distinct from the demonstrations' and the evaluation's, with actuation
+//!   noise and the same β-mixture, and every replan is labelled by the IDM/MOBIL expert
+//!   queried on a copy of the environment.
+//!
 //! Every fit goes through [`super::train::fit`]. Determinism: every random draw is seeded from
 //! (spec seed, purpose, iteration, scene name, time), never from a shared stream, and the
 //! rollouts, which run on threads, are collected in job order (scene order, then start time).
@@ -36,11 +43,14 @@ use crate::observation::scene::LogPath;
 use crate::observation::{Actor, LogScene, N_FUT, Window, build_windows, observe};
 use crate::planner::{Planner, recovery_plan};
 use crate::sim::control::Controller;
+use crate::sim::control::ControllerParams;
 use crate::sim::dynamics::DynamicsKind;
+use crate::sim::highway::HighwayConfig;
 use crate::sim::log_replay::{LogReplay, LoopConfig, episode_starts};
 use crate::sim::rollout::{ExpertMix, NoProbe, NoiseConfig, RolloutOptions, rollout};
-use crate::sim::trace::{HISTORY_US, REPLAN_US, SIM_DT_US};
+use crate::sim::trace::{HISTORY_US, REPLAN_US, SIM_DT_US, Trace};
 use crate::util::hash::fnv;
+use crate::util::python::PythonEnv;
 
 /// One fit of a training run: how much data it saw and where its time went.
 #[derive(Clone, Debug, PartialEq)]
@@ -238,16 +248,235 @@ pub(crate) fn train_perturb(
     Ok((model, report))
 }
 
-/// DAgger's rollouts replay logs with the recovery expert; a highway-env demonstration needs
-/// the highway-env world and its IDM expert instead, which this mode does not drive yet.
+/// Without a [`DaggerWorlds`], DAgger's rollouts replay the logs with the recovery expert; a
+/// highway-env demonstration needs the highway-env world and its IDM expert
+/// ([`HighwayWorlds`]), which only its caller can build (it knows the environment).
 fn refuse_highway(logs: &[DrivingLog]) -> Result<()> {
     if let Some(l) = logs.iter().find(|l| l.source == LogSource::HighwayEnv) {
         bail!(
-            "mode dagger on highway-env ({}) is not supported yet: its rollouts would need the highway-env world and its IDM expert; train highway-env planners with mode bc or perturb",
+            "mode dagger on highway-env ({}) needs the highway-env world and its IDM expert for its rollouts, and none was given: train it through a scenario with train_source = \"highway-env\" (sim-eval run), or train highway-env planners here with mode bc or perturb",
             l.name
         );
     }
     Ok(())
+}
+
+/// Where DAgger rolls the current planner out: a fixed list of episodes, the same for every
+/// iteration, each run with the iteration's expert mix. `Sync`: log replay runs its
+/// episodes on threads.
+pub trait DaggerWorlds: Sync {
+    /// Rollouts per iteration.
+    fn episodes(&self) -> usize;
+    /// Rollout `k` (< [`Self::episodes`]) of iteration `iteration` (1-based) of `planner`,
+    /// the expert labelling every replan and driving with probability `expert.beta`: the
+    /// episode's name and its trace (replans with observation and world-frame label).
+    fn rollout(
+        &self,
+        k: usize,
+        iteration: usize,
+        planner: &dyn Planner,
+        expert: ExpertMix,
+    ) -> Result<(String, Trace)>;
+    /// Whether the rollouts may run on threads (log replay) or must run one after another
+    /// (highway-env: one interpreter).
+    fn parallel(&self) -> bool;
+    /// Everything besides the spec and the training logs that decides the rollouts, for the
+    /// planner cache key (empty when the spec and logs decide them).
+    fn key(&self) -> String;
+}
+
+/// DAgger's log-replay rollouts: kinematic [`LogReplay`] from every start of the fit logs,
+/// perturbed like `perturb`, with actuation noise, labelled by the recovery expert.
+pub struct LogReplayWorlds<'a> {
+    spec: &'a TrainSpec,
+    scenes: Vec<LogScene<'a>>,
+    jobs: Vec<Episode>,
+}
+
+impl<'a> LogReplayWorlds<'a> {
+    pub fn new(spec: &'a TrainSpec, logs: &'a [DrivingLog]) -> Result<Self> {
+        refuse_highway(logs)?;
+        let scenes: Vec<LogScene<'_>> = logs.iter().map(LogScene::new).collect();
+        for s in &scenes {
+            path_of(s)?;
+        }
+        let jobs: Vec<Episode> = logs
+            .iter()
+            .enumerate()
+            .flat_map(|(i, l)| {
+                episode_starts(l, spec.dagger_horizon_s, spec.dagger_start_every_s, None)
+                    .into_iter()
+                    .map(move |t0| Episode { log: i, t0 })
+            })
+            .collect();
+        if jobs.is_empty() {
+            bail!(
+                "mode dagger: none of the {} train scene(s) has a start with 2 s of history and {} s of log after it",
+                logs.len(),
+                spec.dagger_horizon_s
+            );
+        }
+        Ok(LogReplayWorlds { spec, scenes, jobs })
+    }
+}
+
+impl DaggerWorlds for LogReplayWorlds<'_> {
+    fn episodes(&self) -> usize {
+        self.jobs.len()
+    }
+    fn rollout(
+        &self,
+        k: usize,
+        iteration: usize,
+        planner: &dyn Planner,
+        expert: ExpertMix,
+    ) -> Result<(String, Trace)> {
+        let job = &self.jobs[k];
+        let scene = &self.scenes[job.log];
+        let log = scene.log;
+        let cfg = episode_config(self.spec, iteration, log, job.t0);
+        let trace = LogReplay::new(scene, job.t0, &cfg)
+            .and_then(|mut world| {
+                let opts = RolloutOptions {
+                    replan_us: REPLAN_US,
+                    noise: cfg.noise,
+                    expert,
+                };
+                rollout(
+                    &mut world,
+                    planner,
+                    &Controller::new(cfg.controller),
+                    &opts,
+                    &mut NoProbe,
+                )
+            })
+            .with_context(|| {
+                format!(
+                    "DAgger iteration {iteration}: rollout of {} from t0 = {} µs",
+                    log.name, job.t0
+                )
+            })?;
+        Ok((log.name.clone(), trace))
+    }
+    fn parallel(&self) -> bool {
+        true
+    }
+    fn key(&self) -> String {
+        String::new()
+    }
+}
+
+/// Offset of DAgger's highway-env rollout seeds from the demonstrations' first seed: episode
+/// k of every iteration is seed `demo_seed + 5000 + k`.
+pub const HIGHWAY_DAGGER_SEED_OFFSET: u64 = 5000;
+
+/// DAgger's highway-env rollouts: `episodes` episodes of seeds `demo_seed + 5000 + k`
+/// (checked distinct from the evaluation seeds `cfg.seeds` and from the demonstrations'
+/// seeds), each the IDM expert's run of the seed (command and route) and then the planner's
+/// closed loop with the spec's actuation noise, labelled by the IDM/MOBIL expert queried on a
+/// copy of the environment. highway-env starts every episode from its own reset, so the
+/// starts are not perturbed; the noise and the β-mixture move the states off the expert's.
+/// Run one after another, one at a time in the process.
+pub struct HighwayWorlds {
+    pub spec: TrainSpec,
+    pub py_env: PythonEnv,
+    pub cfg: HighwayConfig,
+    pub controller: ControllerParams,
+    pub demo_seed: u64,
+    pub episodes: usize,
+}
+
+/// One highway-env rollout at a time in the process (they share the embedded interpreter).
+static HIGHWAY_ROLLOUTS: Mutex<()> = Mutex::new(());
+
+impl HighwayWorlds {
+    /// The rollout worlds, or an error when a rollout seed is an evaluation or demonstration
+    /// seed, or there are no episodes.
+    pub fn new(
+        spec: &TrainSpec,
+        py_env: PythonEnv,
+        cfg: HighwayConfig,
+        controller: ControllerParams,
+        demo_seed: u64,
+        episodes: usize,
+    ) -> Result<Self> {
+        cfg.validate()?;
+        if episodes == 0 {
+            bail!("mode dagger on highway-env: demo_episodes = 0 gives no rollout episodes");
+        }
+        let w = HighwayWorlds {
+            spec: spec.clone(),
+            py_env,
+            cfg,
+            controller,
+            demo_seed,
+            episodes,
+        };
+        let demos = demo_seed..demo_seed.saturating_add(episodes as u64);
+        for k in 0..episodes {
+            let s = w.seed(k);
+            if w.cfg.seeds.contains(&s) || demos.contains(&s) {
+                bail!(
+                    "mode dagger on highway-env: rollout seed {s} (demo_seed {demo_seed} + {HIGHWAY_DAGGER_SEED_OFFSET} + {k}) is also an evaluation seed (highway.seeds) or a demonstration seed; choose another demo_seed"
+                );
+            }
+        }
+        Ok(w)
+    }
+    /// The seed of rollout `k`.
+    pub fn seed(&self, k: usize) -> u64 {
+        self.demo_seed
+            .wrapping_add(HIGHWAY_DAGGER_SEED_OFFSET)
+            .wrapping_add(k as u64)
+    }
+}
+
+impl DaggerWorlds for HighwayWorlds {
+    fn episodes(&self) -> usize {
+        self.episodes
+    }
+    fn rollout(
+        &self,
+        k: usize,
+        iteration: usize,
+        planner: &dyn Planner,
+        expert: ExpertMix,
+    ) -> Result<(String, Trace)> {
+        let seed = self.seed(k);
+        let noise = NoiseConfig {
+            accel_std: self.spec.dagger_accel_noise_std,
+            steer_std: self.spec.dagger_steer_noise_std,
+            seed: self.spec.seed ^ DAGGER_PURPOSE.wrapping_mul(iteration as u64 + 1),
+        };
+        let _one = HIGHWAY_ROLLOUTS
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let trace = crate::sim::highway::rollout_trace(
+            &self.py_env,
+            &self.cfg,
+            seed,
+            planner,
+            &self.controller,
+            noise,
+            expert,
+        )
+        .with_context(|| {
+            format!("DAgger iteration {iteration}: highway-env rollout of seed {seed}")
+        })?;
+        Ok((crate::sim::highway::episode_name(&self.cfg, seed), trace))
+    }
+    fn parallel(&self) -> bool {
+        false
+    }
+    fn key(&self) -> String {
+        format!(
+            "highway-env dagger rollouts: {}; controller {}; seeds {} + {HIGHWAY_DAGGER_SEED_OFFSET} + 0..{}",
+            serde_json::to_string(&self.cfg).expect("config serialises"),
+            serde_json::to_string(&self.controller).expect("controller serialises"),
+            self.demo_seed,
+            self.episodes
+        )
+    }
 }
 
 /// β of DAgger iteration `i` (1-based): β0 · 0.5^(i−1).
@@ -284,56 +513,28 @@ fn episode_config(spec: &TrainSpec, iteration: usize, log: &DrivingLog, t0: i64)
     cfg
 }
 
-/// Every replan of one rollout of `planner` as a window: the observation it saw and the
-/// expert's label in that observation's frame.
-fn rollout_windows(
-    spec: &TrainSpec,
-    scene: &LogScene<'_>,
-    t0: i64,
-    planner: &dyn Planner,
-    iteration: usize,
-    beta: f64,
-) -> Result<Vec<Window>> {
-    let log = scene.log;
-    let cfg = episode_config(spec, iteration, log, t0);
-    let mut world = LogReplay::new(scene, t0, &cfg)?;
-    let opts = RolloutOptions {
-        replan_us: REPLAN_US,
-        noise: cfg.noise,
-        expert: ExpertMix {
-            label: true,
-            beta,
-            seed: spec.seed.wrapping_add(iteration as u64),
-        },
-    };
-    let trace = rollout(
-        &mut world,
-        planner,
-        &Controller::new(cfg.controller),
-        &opts,
-        &mut NoProbe,
-    )?;
+/// Every replan of one rollout (of episode `name`) as a window: the observation it saw and
+/// the expert's label in that observation's frame.
+fn trace_windows(name: &str, trace: Trace) -> Result<Vec<Window>> {
     trace
         .replans
         .into_iter()
         .map(|r| {
             let (Some(obs), Some(label)) = (r.obs, r.label) else {
                 bail!(
-                    "{}: the replan at t = {} µs has no observation or label",
-                    log.name,
+                    "{name}: the replan at t = {} µs has no observation or label",
                     r.t_us
                 );
             };
             if label.len() != N_FUT || label.iter().flatten().any(|v| !v.is_finite()) {
                 bail!(
-                    "{}: the expert's label at t = {} µs is not {N_FUT} finite points",
-                    log.name,
+                    "{name}: the expert's label at t = {} µs is not {N_FUT} finite points",
                     r.t_us
                 );
             }
             let future = std::array::from_fn(|k| obs.frame.to_frame(&obs.origin, label[k]));
             Ok(Window {
-                scene: log.name.clone(),
+                scene: name.to_string(),
                 actor: Actor::Ego,
                 obs,
                 future,
@@ -343,63 +544,67 @@ fn rollout_windows(
         .collect()
 }
 
-/// The labelled replans of DAgger iteration `iteration` (1-based) of `planner` on `logs`, in
-/// job order (log order, then start time), and the number of rollouts. Rollouts run on up to
-/// `available_parallelism` threads; each writes only its own slot.
+/// The labelled replans of DAgger iteration `iteration` (1-based) of `planner` on `logs`
+/// (log replay), in job order (log order, then start time), and the number of rollouts.
 pub fn dagger_samples(
     spec: &TrainSpec,
     logs: &[DrivingLog],
     planner: &dyn Planner,
     iteration: usize,
 ) -> Result<(Vec<Window>, usize)> {
-    refuse_highway(logs)?;
-    let beta = dagger_beta(spec, iteration);
-    let scenes: Vec<LogScene<'_>> = logs.iter().map(LogScene::new).collect();
-    for s in &scenes {
-        path_of(s)?;
+    dagger_samples_in(spec, &LogReplayWorlds::new(spec, logs)?, planner, iteration)
+}
+
+/// The labelled replans of DAgger iteration `iteration` (1-based) of `planner` in `worlds`,
+/// in episode order, and the number of rollouts. With [`DaggerWorlds::parallel`], rollouts
+/// run on up to `available_parallelism` threads, each writing only its own slot; otherwise
+/// one after another.
+pub fn dagger_samples_in(
+    spec: &TrainSpec,
+    worlds: &dyn DaggerWorlds,
+    planner: &dyn Planner,
+    iteration: usize,
+) -> Result<(Vec<Window>, usize)> {
+    let n = worlds.episodes();
+    if n == 0 {
+        bail!("mode dagger: no rollout episodes");
     }
-    let jobs: Vec<Episode> = logs
-        .iter()
-        .enumerate()
-        .flat_map(|(i, l)| {
-            episode_starts(l, spec.dagger_horizon_s, spec.dagger_start_every_s, None)
-                .into_iter()
-                .map(move |t0| Episode { log: i, t0 })
-        })
-        .collect();
-    if jobs.is_empty() {
-        bail!(
-            "mode dagger: none of the {} train scene(s) has a start with 2 s of history and {} s of log after it",
-            logs.len(),
-            spec.dagger_horizon_s
-        );
+    let expert = ExpertMix {
+        label: true,
+        beta: dagger_beta(spec, iteration),
+        seed: spec.seed.wrapping_add(iteration as u64),
+    };
+    let job = |k: usize| -> Result<Vec<Window>> {
+        let (name, trace) = worlds.rollout(k, iteration, planner, expert)?;
+        trace_windows(&name, trace)
+            .with_context(|| format!("DAgger iteration {iteration}: rollout {k} ({name})"))
+    };
+    let mut out = Vec::new();
+    if !worlds.parallel() {
+        for k in 0..n {
+            out.extend(job(k)?);
+        }
+        return Ok((out, n));
     }
-    let slots: Vec<Mutex<Option<Result<Vec<Window>>>>> =
-        jobs.iter().map(|_| Mutex::new(None)).collect();
+    let slots: Vec<Mutex<Option<Result<Vec<Window>>>>> = (0..n).map(|_| Mutex::new(None)).collect();
     let next = AtomicUsize::new(0);
     let threads = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(jobs.len());
+        .map_or(1, |t| t.get())
+        .min(n);
     std::thread::scope(|scope| {
         for _ in 0..threads {
             scope.spawn(|| {
                 loop {
                     let i = next.fetch_add(1, Ordering::SeqCst);
-                    let Some(job) = jobs.get(i) else { break };
-                    let scene = &scenes[job.log];
-                    let r = rollout_windows(spec, scene, job.t0, planner, iteration, beta)
-                        .with_context(|| {
-                            format!(
-                                "DAgger iteration {iteration}: rollout of {} from t0 = {} µs",
-                                scene.log.name, job.t0
-                            )
-                        });
+                    if i >= n {
+                        break;
+                    }
+                    let r = job(i);
                     *slots[i].lock().expect("no rollout panics holding its slot") = Some(r);
                 }
             });
         }
     });
-    let mut out = Vec::new();
     for slot in slots {
         let r = slot
             .into_inner()
@@ -407,7 +612,7 @@ pub fn dagger_samples(
             .expect("every job ran");
         out.extend(r?);
     }
-    Ok((out, jobs.len()))
+    Ok((out, n))
 }
 
 /// `dagger`: a behaviour-cloned fit, then N iterations of rollouts, labels, aggregation and a
@@ -418,8 +623,16 @@ pub(crate) fn train_dagger(
     holdout: &[Window],
     data: DataSpec,
     progress: Option<&ProgressBar>,
+    worlds: Option<&dyn DaggerWorlds>,
 ) -> Result<(TrainedModel, OnPolicyReport)> {
-    refuse_highway(fit_logs)?;
+    let log_worlds;
+    let worlds: &dyn DaggerWorlds = match worlds {
+        Some(w) => w,
+        None => {
+            log_worlds = LogReplayWorlds::new(spec, fit_logs)?;
+            &log_worlds
+        }
+    };
     let mut raw = build_windows(fit_logs, &spec.window_options())?;
     let (windows, normalizer) = augmented(spec, raw.clone());
     let t = Instant::now();
@@ -428,7 +641,7 @@ pub(crate) fn train_dagger(
     report.fits[0].fit_s = t.elapsed().as_secs_f64();
     for i in 1..=spec.dagger_iterations {
         let t = Instant::now();
-        let (new, episodes) = dagger_samples(spec, fit_logs, &model.planner, i)?;
+        let (new, episodes) = dagger_samples_in(spec, worlds, &model.planner, i)?;
         let rollout_s = t.elapsed().as_secs_f64();
         let new_samples = new.len();
         raw.extend(new);

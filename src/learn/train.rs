@@ -465,6 +465,18 @@ pub fn train_with_report(
     data: DataSpec,
     progress: Option<&ProgressBar>,
 ) -> Result<(TrainedModel, super::onpolicy::OnPolicyReport)> {
+    train_with_worlds(spec, logs, data, progress, None)
+}
+
+/// [`train_with_report`] with DAgger's rollouts in `worlds` (mode `dagger` only; `None`:
+/// log replay of the fit logs, which refuses highway-env demonstrations).
+pub fn train_with_worlds(
+    spec: &TrainSpec,
+    logs: &[DrivingLog],
+    data: DataSpec,
+    progress: Option<&ProgressBar>,
+    worlds: Option<&dyn super::onpolicy::DaggerWorlds>,
+) -> Result<(TrainedModel, super::onpolicy::OnPolicyReport)> {
     spec.validate()?;
     let (fit_logs, holdout_logs) = split_holdout(spec, logs)?;
     let holdout = holdout_windows(spec, &holdout_logs)?;
@@ -479,7 +491,7 @@ pub fn train_with_report(
             super::onpolicy::train_perturb(spec, &fit_logs, &holdout, data, progress)
         }
         TrainMode::Dagger => {
-            super::onpolicy::train_dagger(spec, &fit_logs, &holdout, data, progress)
+            super::onpolicy::train_dagger(spec, &fit_logs, &holdout, data, progress, worlds)
         }
     }
 }

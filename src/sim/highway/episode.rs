@@ -23,7 +23,7 @@ use crate::planner::Planner;
 use crate::sim::control::{Controller, ControllerParams};
 use crate::sim::dynamics::{Actuation, DynamicsKind, Limits, VehicleState};
 use crate::sim::log_replay::OpenLoopReplay;
-use crate::sim::rollout::{NoProbe, Probe, RolloutOptions, rollout};
+use crate::sim::rollout::{ExpertMix, NoProbe, NoiseConfig, Probe, RolloutOptions, rollout};
 use crate::sim::trace::{EpisodeTrace, ReplanRecord, SIM_DT_US, StepRecord, Trace};
 use crate::sim::world::World;
 use crate::util::python::PythonEnv;
@@ -281,13 +281,16 @@ struct ClosedLoop {
     lanes: Vec<Vec<[f64; 2]>>,
 }
 
-/// The expert's run, then the planner's, on one environment of `seed`.
+/// The expert's run, then the planner's, on one environment of `seed`; the rollout replans at
+/// `policy_frequency` with `noise` on the actuation and the IDM expert mixed in as `mix` says.
 fn simulate(
     py_env: &PythonEnv,
     cfg: &HighwayConfig,
     seed: u64,
     planner: &dyn Planner,
     controller: &Controller,
+    noise: NoiseConfig,
+    mix: ExpertMix,
 ) -> Result<ClosedLoop> {
     let name = episode_name(cfg, seed);
     Python::attach(|py| -> Result<_> {
@@ -301,7 +304,8 @@ fn simulate(
         let mut world = HighwayEnv::new(&bridge, cfg, seed, &expert)?;
         let opts = RolloutOptions {
             replan_us: 1_000_000 / cfg.policy_frequency as i64,
-            ..RolloutOptions::default()
+            noise,
+            expert: mix,
         };
         let trace = rollout(&mut world, planner, controller, &opts, &mut NoProbe)
             .with_context(|| format!("{name}: closed-loop run"))?;
@@ -401,6 +405,25 @@ fn highway_lat_lon(cl: &ClosedLoop, t: i64, pose: Pose2) -> [f64; 2] {
     [lat, (pose.x - e.x) * cs + (pose.y - e.y) * sn]
 }
 
+/// The closed-loop rollout of `planner` on the episode of `seed` (the IDM expert's run of
+/// the seed first, for the command and the route), actuation `noise` added and the IDM/MOBIL
+/// expert mixed in as `expert` says: every replan's observation and (with `expert.label`)
+/// the expert's plan, world frame, queried on a copy of the environment. DAgger's highway-env
+/// rollouts.
+pub fn rollout_trace(
+    py_env: &PythonEnv,
+    cfg: &HighwayConfig,
+    seed: u64,
+    planner: &dyn Planner,
+    controller: &ControllerParams,
+    noise: NoiseConfig,
+    expert: ExpertMix,
+) -> Result<Trace> {
+    cfg.validate()?;
+    let c = highway_controller(*controller);
+    Ok(simulate(py_env, cfg, seed, planner, &c, noise, expert)?.trace)
+}
+
 /// Run one closed-loop highway-env episode (see the module docs of [`super`]): the IDM expert
 /// and the planner on the same seed, scored against each other.
 pub fn run_episode(
@@ -410,9 +433,31 @@ pub fn run_episode(
     planner: &dyn Planner,
     controller: &ControllerParams,
 ) -> Result<HighwayEpisode> {
+    run_episode_mixed(py_env, cfg, seed, planner, controller, ExpertMix::default())
+}
+
+/// [`run_episode`] with the IDM/MOBIL expert mixed in as `expert` says (`beta = 1`: the
+/// expert's plan, queried from every visited state, drives through the controller; the
+/// planner only names the inputs).
+pub fn run_episode_mixed(
+    py_env: &PythonEnv,
+    cfg: &HighwayConfig,
+    seed: u64,
+    planner: &dyn Planner,
+    controller: &ControllerParams,
+    expert: ExpertMix,
+) -> Result<HighwayEpisode> {
     cfg.validate()?;
     let name = episode_name(cfg, seed);
-    let cl = simulate(py_env, cfg, seed, planner, &highway_controller(*controller))?;
+    let cl = simulate(
+        py_env,
+        cfg,
+        seed,
+        planner,
+        &highway_controller(*controller),
+        NoiseConfig::default(),
+        expert,
+    )?;
     let times = ticks(&cl.frames);
     let n_steps = times.len() - 1;
     // highway-env cannot be reset to the expert's state: the counterpart runs in the Rust

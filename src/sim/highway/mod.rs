@@ -98,7 +98,7 @@ pub use bridge::{
     Bridge, BridgeBench, EXPERT_MAX_HORIZON_S, ExpertSample, Neighbour, SimFrame, bench_bridge,
 };
 pub use demos::collect_demos;
-pub use episode::{HighwayEnv, HighwayEpisode, run_episode};
+pub use episode::{HighwayEnv, HighwayEpisode, rollout_trace, run_episode, run_episode_mixed};
 
 /// The highway-env scenarios this backend accepts.
 pub const ENV_IDS: [&str; 4] = ["highway-fast-v0", "highway-v0", "merge-v0", "roundabout-v0"];
