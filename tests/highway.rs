@@ -758,3 +758,151 @@ fn highway_expert_query_cost() {
     );
     assert!(ms.iter().all(|m| m.is_finite() && *m > 0.0));
 }
+
+/// DAgger on highway-env: iteration 1 rolls the behaviour-cloned planner out in highway-env
+/// (2 episodes of 4 s after demonstrations of 7 s, seeds demo_seed + 5000 + k), labels every replan with the IDM expert,
+/// and the aggregate grows by exactly those replans (mirrored); the same seed repeats the
+/// weights bytes, another seed does not.
+#[test]
+fn highway_dagger_grows_by_the_recorded_replans_and_repeats_for_a_seed() {
+    use sim_eval::learn::onpolicy::{DaggerWorlds, HighwayWorlds, dagger_samples_in};
+    use sim_eval::learn::train::{DataSpec, TrainMode, TrainSpec, train, train_with_worlds};
+    use sim_eval::observation::scene::InputSet;
+    use sim_eval::sim::rollout::ExpertMix;
+    let (_lock, env) = venv();
+    let cfg = HighwayConfig {
+        duration_s: 4.0,
+        ..small()
+    };
+    // Demonstrations long enough for windows (2 s history + 3 s future); short rollouts.
+    let demo_cfg = HighwayConfig {
+        duration_s: 7.0,
+        ..small()
+    };
+    let demos = collect_demos(&env, &demo_cfg, 2, 10).unwrap();
+    let spec = TrainSpec {
+        mode: TrainMode::Dagger,
+        epochs: 2,
+        hidden: vec![16],
+        inputs: InputSet::parse("ego,route,agents,drivable").unwrap(),
+        dagger_iterations: 1,
+        ..TrainSpec::default()
+    };
+    let worlds = HighwayWorlds::new(
+        &spec,
+        env.clone(),
+        cfg.clone(),
+        ControllerParams::default(),
+        10,
+        2,
+    )
+    .unwrap();
+    assert_eq!((worlds.seed(0), worlds.seed(1)), (5010, 5011));
+    let data = DataSpec {
+        version: "highway-env".into(),
+        train_scenes: demos.iter().map(|l| l.name.clone()).collect(),
+        val_scenes: Vec::new(),
+    };
+    let (a, report) = train_with_worlds(&spec, &demos, data.clone(), None, Some(&worlds)).unwrap();
+    let sizes = report.dataset_sizes();
+    let f = &report.fits[1];
+    assert_eq!(
+        (f.iteration, f.episodes, f.beta),
+        (1, 2, Some(spec.dagger_beta0))
+    );
+    assert!(f.new_samples > 0);
+    assert_eq!(
+        sizes,
+        vec![sizes[0], sizes[0] + 2 * f.new_samples],
+        "mirrored"
+    );
+
+    // The rollouts of iteration 1 from the behaviour-cloned fit (the same fit as DAgger's
+    // iteration 0): one sample per recorded replan, each with the expert's label.
+    let bc = train(
+        &TrainSpec {
+            mode: TrainMode::Bc,
+            ..spec.clone()
+        },
+        &demos,
+        data.clone(),
+        None,
+    )
+    .unwrap();
+    let (samples, episodes) = dagger_samples_in(&spec, &worlds, &bc.planner, 1).unwrap();
+    let mix = ExpertMix {
+        label: true,
+        beta: spec.dagger_beta0,
+        seed: spec.seed + 1,
+    };
+    let mut replans = 0;
+    for k in 0..worlds.episodes() {
+        let (name, trace) = worlds.rollout(k, 1, &bc.planner, mix).unwrap();
+        assert_eq!(name, format!("highway-highway-fast-v0-seed{}", 5010 + k));
+        assert!(
+            trace
+                .replans
+                .iter()
+                .all(|r| r.obs.is_some() && r.label.is_some())
+        );
+        // 4 s at 2 Hz unless it crashed.
+        assert!(
+            (1..=8).contains(&trace.replans.len()),
+            "{}",
+            trace.replans.len()
+        );
+        replans += trace.replans.len();
+    }
+    assert_eq!((samples.len(), episodes), (replans, 2));
+    assert_eq!(f.new_samples, replans);
+
+    let (b, _) = train_with_worlds(&spec, &demos, data.clone(), None, Some(&worlds)).unwrap();
+    assert!(a.weights == b.weights, "same seed, other weights");
+    let other = TrainSpec {
+        seed: 1,
+        ..spec.clone()
+    };
+    let w1 = HighwayWorlds::new(
+        &other,
+        env.clone(),
+        cfg.clone(),
+        ControllerParams::default(),
+        10,
+        2,
+    )
+    .unwrap();
+    let (c, _) = train_with_worlds(&other, &demos, data, None, Some(&w1)).unwrap();
+    assert!(a.weights != c.weights);
+
+    // The settings that decide the rollouts are in the cache key.
+    let longer = HighwayWorlds::new(
+        &spec,
+        env.clone(),
+        HighwayConfig {
+            duration_s: 5.0,
+            ..cfg.clone()
+        },
+        ControllerParams::default(),
+        10,
+        2,
+    )
+    .unwrap();
+    assert_ne!(worlds.key(), longer.key());
+    // A rollout seed that is an evaluation seed is refused, naming it.
+    let clash = HighwayWorlds::new(
+        &spec,
+        env,
+        HighwayConfig {
+            seeds: vec![5011],
+            ..cfg
+        },
+        ControllerParams::default(),
+        10,
+        2,
+    );
+    let e = clash
+        .err()
+        .expect("seed 5011 is an evaluation seed")
+        .to_string();
+    assert!(e.contains("5011"), "{e}");
+}

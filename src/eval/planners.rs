@@ -604,7 +604,8 @@ pub fn build_planners(
     version: &str,
 ) -> Result<Vec<PlannerRow>> {
     let p = &sc.scenario.planner;
-    if p.expert {
+    // In highway-env `expert = true` adds the IDM expert's row beside the planners (run.rs).
+    if p.expert && version != HIGHWAY_ENV {
         return Ok(vec![PlannerRow {
             name: crate::planner::expert::EXPERT_NAME.into(),
             kind: RowKind::Expert,

@@ -12,7 +12,7 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::RunContext;
-use super::planners::{Driver, PlannerRow, build_planners};
+use super::planners::{Driver, PlannerRow, SeedDrivers, build_planners};
 use super::scenario::{HIGHWAY_ENV, LoadedScenario};
 use super::sources::{SCENARIONET_VERSION, source_logs};
 use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
@@ -21,7 +21,7 @@ use crate::metrics::{
 };
 use crate::observation::LogScene;
 use crate::output::report::{
-    PairedEpisodes, PlannerResult, REPORT_FORMAT, RunOutput, RunReport, SeedValues,
+    PairedEpisodes, PlannerResult, REPORT_FORMAT, RowKind, RunOutput, RunReport, SeedValues,
 };
 use crate::planner::{LogExpert, Planner};
 use crate::sim::dynamics::{DynamicsKind, Limits};
@@ -372,12 +372,6 @@ fn highway_config(sc: &LoadedScenario) -> Result<HighwayConfig> {
             sc.path.display()
         )
     })?;
-    if s.planner.expert {
-        bail!(
-            "{}: `expert = true` is the reference itself in highway-env; drive a planner instead",
-            sc.path.display()
-        );
-    }
     Ok(cfg)
 }
 
@@ -392,7 +386,19 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
         .iter()
         .map(|&seed| crate::sim::highway::episode_name(&cfg, seed))
         .collect();
-    let rows = build_planners(ctx, sc, &names, &[], HIGHWAY_ENV)?;
+    let mut rows = build_planners(ctx, sc, &names, &[], HIGHWAY_ENV)?;
+    if sc.scenario.planner.expert {
+        rows.push(PlannerRow {
+            name: crate::planner::expert::EXPERT_NAME.into(),
+            kind: RowKind::Expert,
+            encoding: None,
+            origin: "the IDM/MOBIL expert's plan, queried from every visited state (on a copy of the environment) at every replan, tracked by the same controller".into(),
+            seeds: vec![SeedDrivers {
+                seed: None,
+                by_scene: names.iter().map(|n| (n.clone(), Driver::LogExpert)).collect(),
+            }],
+        });
+    }
     let total: usize = rows.iter().map(|r| r.seeds.len() * names.len()).sum();
     let bar = progress::bar(total as u64, &sc.name, "highway-env episodes", ctx.progress);
     let (mut planners, mut traces, mut logs, mut episode_logs) =
@@ -402,16 +408,32 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
         let (mut row_traces, mut row_logs) = (Vec::new(), Vec::new());
         for (k, drivers) in row.seeds.iter().enumerate() {
             for (&seed, name) in cfg.seeds.iter().zip(&names) {
-                let Some(Driver::Planner(planner)) = drivers.by_scene.get(name) else {
-                    bail!("highway-env row {} has no planner for {name}", row.name);
+                let ep = match drivers.by_scene.get(name) {
+                    Some(Driver::Planner(planner)) => crate::sim::highway::run_episode(
+                        &env,
+                        &cfg,
+                        seed,
+                        planner.as_ref(),
+                        &sc.scenario.controller,
+                    )?,
+                    // The IDM expert drives every replan; the placeholder planner only names
+                    // the (ego) inputs and its plan is never tracked.
+                    Some(Driver::LogExpert) => crate::sim::highway::run_episode_mixed(
+                        &env,
+                        &cfg,
+                        seed,
+                        &crate::planner::ConstantVelocity {
+                            frame: crate::observation::Frame::Ego,
+                        },
+                        &sc.scenario.controller,
+                        crate::sim::rollout::ExpertMix {
+                            label: false,
+                            beta: 1.0,
+                            seed: 0,
+                        },
+                    )?,
+                    None => bail!("highway-env row {} has no planner for {name}", row.name),
                 };
-                let ep = crate::sim::highway::run_episode(
-                    &env,
-                    &cfg,
-                    seed,
-                    planner.as_ref(),
-                    &sc.scenario.controller,
-                )?;
                 let mut m = episode_metrics(&ep.trace);
                 m.lane_offset_mean = Some(ep.lane_offset_mean);
                 m.lane_heading_err_mean = Some(ep.lane_heading_err_mean);

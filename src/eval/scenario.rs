@@ -127,7 +127,9 @@ pub struct PlannerSpec {
     /// on the other folds' scenes (one planner per fold and encoding). 0: off.
     #[serde(default)]
     pub cv_folds: usize,
-    /// Drive the log itself (the expert as the planner): validates the loop.
+    /// Drive the log itself (the expert as the planner): validates the loop. In highway-env
+    /// (beside `train` or `checkpoint`): add the IDM/MOBIL expert's row, its plan queried
+    /// from every visited state and tracked by the same controller.
     #[serde(default)]
     pub expert: bool,
     /// Training seeds of every learned row (with an inline `train` spec): each episode's
@@ -429,8 +431,16 @@ fn validate(s: &Scenario) -> Result<()> {
         );
     }
     let p = &s.planner;
-    let kinds = p.checkpoint.is_some() as u8 + p.train.is_some() as u8 + p.expert as u8;
-    if kinds != 1 {
+    let highway = s.dynamics.model == HIGHWAY_ENV;
+    let planners = p.checkpoint.is_some() as u8 + p.train.is_some() as u8;
+    if highway {
+        // highway-env: the IDM expert is the reference; `expert = true` adds its row.
+        if planners != 1 {
+            bail!(
+                "planner needs exactly one of `checkpoint` or `train` (an inline spec) in highway-env; `expert = true` adds the IDM expert's row beside them"
+            );
+        }
+    } else if planners + p.expert as u8 != 1 {
         bail!(
             "planner needs exactly one of `checkpoint`, `train` (an inline spec) or `expert = true`"
         );
