@@ -461,19 +461,7 @@ fn validate(s: &Scenario) -> Result<()> {
         );
     }
     if let (Some(rows), Some(base)) = (&p.rows, &p.train) {
-        if rows.is_empty() {
-            bail!("planner.rows is empty: list at least one row, or leave it out");
-        }
-        let mut names = std::collections::BTreeSet::new();
-        for r in rows {
-            if r.name.trim().is_empty() {
-                bail!("planner.rows: a row has an empty name");
-            }
-            if !names.insert(r.name.as_str()) {
-                bail!("planner.rows: the name {:?} is used twice", r.name);
-            }
-            r.spec(base)?;
-        }
+        validate_rows(rows, base)?;
     }
     if p.encodings.as_ref().is_some_and(|e| e.is_empty()) {
         bail!("planner.encodings is empty: list at least one encoding, or leave it out");
@@ -524,6 +512,24 @@ fn validate(s: &Scenario) -> Result<()> {
         if v < 0.0 {
             bail!("perturbation.{name} must be ≥ 0, got {v}");
         }
+    }
+    Ok(())
+}
+
+/// `[[planner.rows]]`: at least one, named uniquely, each a valid spec over `base`.
+fn validate_rows(rows: &[RowSpec], base: &TrainSpec) -> Result<()> {
+    if rows.is_empty() {
+        bail!("planner.rows is empty: list at least one row, or leave it out");
+    }
+    let mut names = std::collections::BTreeSet::new();
+    for r in rows {
+        if r.name.trim().is_empty() {
+            bail!("planner.rows: a row has an empty name");
+        }
+        if !names.insert(r.name.as_str()) {
+            bail!("planner.rows: the name {:?} is used twice", r.name);
+        }
+        r.spec(base)?;
     }
     Ok(())
 }
