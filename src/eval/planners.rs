@@ -73,6 +73,17 @@ impl PlannerRow {
 /// its inputs change, so that old cache entries are never taken for new ones.
 pub const TRAINING_CODE_VERSION: &str = "training-v3 (scene-aware inputs)";
 
+/// Version of the features of a scene group, hashed into the keys of planners that read it
+/// (`None`: unchanged since the first version). Bump it whenever the group's features change.
+fn input_group_version(g: crate::observation::InputGroup) -> Option<&'static str> {
+    match g {
+        crate::observation::InputGroup::Route => {
+            Some("route-v2 (log-path routes without standstill jitter)")
+        }
+        _ => None,
+    }
+}
+
 /// Content hash of a training spec plus the data it trains on.
 pub fn training_key(spec: &TrainSpec, version: &str, logs: &[DrivingLog]) -> String {
     training_key_with(spec, version, logs, "")
@@ -96,6 +107,13 @@ pub fn training_key_with(
     h.update(TRAINING_CODE_VERSION.as_bytes());
     h.update(env!("CARGO_PKG_VERSION").as_bytes());
     h.update(serde_json::to_vec(spec).expect("spec serialises"));
+    // The observation code of each scene group the spec reads: a change to a group's
+    // features invalidates exactly the planners that read it.
+    for g in spec.inputs.groups() {
+        if let Some(v) = input_group_version(g) {
+            h.update(v.as_bytes());
+        }
+    }
     h.update(version.as_bytes());
     for log in logs {
         h.update(log.name.as_bytes());
