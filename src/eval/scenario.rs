@@ -480,6 +480,11 @@ fn validate(s: &Scenario) -> Result<()> {
     if let Some(t) = &p.train {
         t.validate()?;
     }
+    validate_perturbation_and_thresholds(s)
+}
+
+/// `[perturbation]` and `[thresholds]`: finite, in range.
+fn validate_perturbation_and_thresholds(s: &Scenario) -> Result<()> {
     let q = &s.perturbation;
     for (name, v) in [
         ("lateral_m", q.lateral_m),

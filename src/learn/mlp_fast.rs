@@ -280,6 +280,55 @@ unsafe fn gemm_scalar(g: &Gemm) {
     }
 }
 
+/// Rows `mb..mb+mlen`, columns `k0..k0+kc` of A into `apad`: with `all`, every MR-row tile
+/// as a micro-panel `[tile][q][MR]`; otherwise only a last, partial tile (the full ones are
+/// read in place). Padding rows are zero.
+unsafe fn pack_a<const MR: usize>(
+    g: &Gemm,
+    k0: usize,
+    kc: usize,
+    mb: usize,
+    mlen: usize,
+    all: bool,
+    apad: &mut Vec<f32>,
+) {
+    unsafe {
+        let m_full = mlen - mlen % MR;
+        if all {
+            let tiles = mlen.div_ceil(MR);
+            if apad.len() < tiles * MR * kc {
+                apad.resize(tiles * MR * kc, 0.0);
+            }
+            for t in 0..tiles {
+                let dst = &mut apad[t * MR * kc..(t + 1) * MR * kc];
+                let rows = MR.min(mlen - t * MR);
+                for r in 0..rows {
+                    let src = g.a.add((mb + t * MR + r) * g.rs_a + k0 * g.cs_a);
+                    for q in 0..kc {
+                        dst[q * MR + r] = *src.add(q * g.cs_a);
+                    }
+                }
+                if rows < MR {
+                    for q in 0..kc {
+                        dst[q * MR + rows..(q + 1) * MR].fill(0.0);
+                    }
+                }
+            }
+        } else if m_full < mlen {
+            if apad.len() < MR * kc {
+                apad.resize(MR * kc, 0.0);
+            }
+            let dst = &mut apad[..MR * kc];
+            dst.fill(0.0);
+            for r in 0..mlen - m_full {
+                for q in 0..kc {
+                    dst[q * MR + r] = *g.a.add((mb + m_full + r) * g.rs_a + (k0 + q) * g.cs_a);
+                }
+            }
+        }
+    }
+}
+
 /// Copy rows `k0..k0+kc` of B into panels of `nrf` columns, `[panel][p][nrf]`, zero-padded.
 /// Returns the number of panels.
 unsafe fn pack_b(g: &Gemm, k0: usize, kc: usize, nrf: usize, out: &mut Vec<f32>) -> usize {
@@ -552,40 +601,7 @@ macro_rules! simd_kernels {
                     let mut mb = 0;
                     while mb < g.m {
                         let mlen = mc.min(g.m - mb);
-                        let m_full = mlen - mlen % MR;
-                        if pack_a {
-                            let tiles = mlen.div_ceil(MR);
-                            if s.apad.len() < tiles * MR * kc {
-                                s.apad.resize(tiles * MR * kc, 0.0);
-                            }
-                            for t in 0..tiles {
-                                let dst = &mut s.apad[t * MR * kc..(t + 1) * MR * kc];
-                                let rows = MR.min(mlen - t * MR);
-                                for r in 0..rows {
-                                    let src = g.a.add((mb + t * MR + r) * g.rs_a + k0 * g.cs_a);
-                                    for q in 0..kc {
-                                        dst[q * MR + r] = *src.add(q * g.cs_a);
-                                    }
-                                }
-                                if rows < MR {
-                                    for q in 0..kc {
-                                        dst[q * MR + rows..(q + 1) * MR].fill(0.0);
-                                    }
-                                }
-                            }
-                        } else if m_full < mlen {
-                            if s.apad.len() < MR * kc {
-                                s.apad.resize(MR * kc, 0.0);
-                            }
-                            let dst = &mut s.apad[..MR * kc];
-                            dst.fill(0.0);
-                            for r in 0..mlen - m_full {
-                                for q in 0..kc {
-                                    dst[q * MR + r] =
-                                        *g.a.add((mb + m_full + r) * g.rs_a + (k0 + q) * g.cs_a);
-                                }
-                            }
-                        }
+                        super::pack_a::<MR>(g, k0, kc, mb, mlen, pack_a, &mut s.apad);
                         for p in 0..panels {
                             let n0 = p * nrf;
                             let nr = nrf.min(g.n - n0);

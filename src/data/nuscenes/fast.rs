@@ -584,11 +584,21 @@ fn read_ego_track(
         });
     }
 
+    tr.poses = read_ego_poses(tables, threads, &ego_slot)?;
+    Ok(tr)
+}
+
+/// The ego poses of `ego_slot`'s tokens from ego_pose.json, by slot.
+fn read_ego_poses(
+    tables: &Tables,
+    threads: usize,
+    ego_slot: &TokenMap<u32>,
+) -> Fast<Vec<Option<EgoPose>>> {
     let filter = TokenFilter::new(ego_slot.keys().copied());
     // The needed tokens by slot: the order of the LIDAR_TOP rows, which ego_pose.json tends to
     // follow, so the slot after the last one found is tried before the map.
     let mut by_slot = vec![0u128; ego_slot.len()];
-    for (&t, &slot) in &ego_slot {
+    for (&t, &slot) in ego_slot {
         by_slot[slot as usize] = t;
     }
     let parts = scan_parts::<EgoPoseTable, EgoPosePart>(
@@ -627,15 +637,15 @@ fn read_ego_track(
             Ok(())
         },
     )?;
-    tr.poses = vec![None; ego_slot.len()];
+    let mut poses = vec![None; ego_slot.len()];
     for (slot, pose) in parts.into_iter().flat_map(|p| p.poses) {
-        let p = &mut tr.poses[slot as usize];
+        let p = &mut poses[slot as usize];
         if p.is_some() {
             return decline("ego_pose.json: a token in two rows");
         }
         *p = Some(pose);
     }
-    Ok(tr)
+    Ok(poses)
 }
 
 impl EgoTrack {
@@ -783,20 +793,68 @@ struct AnnotationPart {
     last_sample: usize,
 }
 
-/// Per selected scene: its agent tracks, sorted by instance token.
-///
-/// The reference's link check (`next` leads to a later annotation of the same instance in the
-/// same scene whose `prev` points back, and so on) is checked here in a stricter form that
-/// needs no index of the tokens: sorted by time, each annotation of an instance links to its
-/// neighbours and the first and last have empty links (as the devkit's tables always are);
-/// tokens are unique over the kept rows.
-fn read_agents(
-    tables: &Tables,
-    scenes: &Scenes,
-    samples: &Samples,
-    threads: usize,
-) -> Fast<Vec<Vec<AgentTrack>>> {
-    let inst = read_instances(tables).map_err(declined)?;
+/// The scene of each instance over all parts ([`NO_SCENE`]: not annotated); an instance
+/// annotated in two scenes declines the fast path.
+fn merged_scene_of(parts: &[AnnotationPart], n_instances: usize) -> Fast<Vec<u32>> {
+    let mut scene_of = vec![NO_SCENE; n_instances];
+    let mut unknown: TokenMap<u32> = token_map(0);
+    for part in parts {
+        let pairs = part.scene_of.iter().zip(scene_of.iter_mut());
+        for (&s, merged) in pairs.filter(|(s, _)| **s != NO_SCENE) {
+            if *merged == NO_SCENE {
+                *merged = s;
+            } else if *merged != s {
+                return decline("an instance annotated in two scenes");
+            }
+        }
+        for (&t, &s) in &part.unknown {
+            if *unknown.entry(t).or_insert(s) != s {
+                return decline("an instance annotated in two scenes");
+            }
+        }
+    }
+    Ok(scene_of)
+}
+
+/// Every kept annotation token once.
+fn no_duplicate_tokens(parts: &[AnnotationPart]) -> Fast<()> {
+    let mut tokens: Vec<u128> = parts
+        .iter()
+        .flat_map(|p| p.kept.iter().map(|a| a.token))
+        .collect();
+    tokens.sort_unstable();
+    if tokens.windows(2).any(|w| w[0] == w[1]) {
+        return decline("sample_annotation.json: a token in two rows");
+    }
+    Ok(())
+}
+
+/// The kept rows' global indices grouped by instance: instance `i`'s are
+/// `order[start[i]..start[i + 1]]`, in file order.
+fn group_by_instance(
+    parts: &[AnnotationPart],
+    n_instances: usize,
+    total: usize,
+) -> (Vec<u32>, Vec<u32>) {
+    let mut start = vec![0u32; n_instances + 1];
+    for a in parts.iter().flat_map(|p| &p.kept) {
+        start[a.instance as usize + 1] += 1;
+    }
+    for i in 0..n_instances {
+        start[i + 1] += start[i];
+    }
+    let mut fill = start.clone();
+    let mut order = vec![0u32; total];
+    for (g, a) in parts.iter().flat_map(|p| &p.kept).enumerate() {
+        let f = &mut fill[a.instance as usize];
+        order[*f as usize] = g as u32;
+        *f += 1;
+    }
+    (start, order)
+}
+
+/// The instances in token order, and each token's index into them.
+fn instances_in_token_order(inst: &super::Instances) -> Fast<(TokenMap<u32>, Vec<Instance<'_>>)> {
     let mut by_token: Vec<(u128, &str, &String)> = Vec::with_capacity(inst.category_of.len());
     for (t, cat) in &inst.category_of {
         by_token.push((token(t, "instance token")?, t.as_str(), cat));
@@ -811,7 +869,52 @@ fn read_agents(
             category: inst.category_name.get(cat),
         });
     }
-    drop(by_token);
+    Ok((instance_index, instances))
+}
+
+/// One instance's `n` annotations in time order (`at(p)`): each links to its neighbours, and
+/// no two share a sample.
+fn check_links<'k>(n: usize, at: impl Fn(usize) -> &'k Kept) -> Fast<()> {
+    for p in 0..n {
+        let a = at(p);
+        let prev = if p > 0 { at(p - 1).token } else { NO_TOKEN };
+        let next = if p + 1 < n { at(p + 1).token } else { NO_TOKEN };
+        if a.prev != prev || a.next != next {
+            return decline("sample_annotation.json: links that are not the time order");
+        }
+        if p > 0 && at(p - 1).t_us == a.t_us {
+            return decline("two annotations of one instance at one sample");
+        }
+    }
+    Ok(())
+}
+
+/// The poses of kept rows `group` (global indices, time order).
+fn agent_poses<'k>(group: &[u32], kept_at: impl Fn(u32) -> &'k Kept) -> Vec<AgentPose> {
+    group
+        .iter()
+        .map(|&g| AgentPose {
+            t_us: kept_at(g).t_us,
+            pose: kept_at(g).pose,
+        })
+        .collect()
+}
+
+/// Per selected scene: its agent tracks, sorted by instance token.
+///
+/// The reference's link check (`next` leads to a later annotation of the same instance in the
+/// same scene whose `prev` points back, and so on) is checked here in a stricter form that
+/// needs no index of the tokens: sorted by time, each annotation of an instance links to its
+/// neighbours and the first and last have empty links (as the devkit's tables always are);
+/// tokens are unique over the kept rows.
+fn read_agents(
+    tables: &Tables,
+    scenes: &Scenes,
+    samples: &Samples,
+    threads: usize,
+) -> Fast<Vec<Vec<AgentTrack>>> {
+    let inst = read_instances(tables).map_err(declined)?;
+    let (instance_index, instances) = instances_in_token_order(&inst)?;
     let n_instances = instances.len();
 
     let parts = scan_parts::<AnnotationTable, AnnotationPart>(
@@ -873,24 +976,7 @@ fn read_agents(
     drop(instance_index);
 
     // An instance's annotations lie in one scene, over all parts.
-    let mut scene_of = vec![NO_SCENE; n_instances];
-    let mut unknown: TokenMap<u32> = token_map(0);
-    for part in &parts {
-        let pairs = part.scene_of.iter().zip(scene_of.iter_mut());
-        for (&s, merged) in pairs.filter(|(s, _)| **s != NO_SCENE) {
-            if *merged == NO_SCENE {
-                *merged = s;
-            } else if *merged != s {
-                return decline("an instance annotated in two scenes");
-            }
-        }
-        for (&t, &s) in &part.unknown {
-            if *unknown.entry(t).or_insert(s) != s {
-                return decline("an instance annotated in two scenes");
-            }
-        }
-    }
-    drop(unknown);
+    let scene_of = merged_scene_of(&parts, n_instances)?;
 
     // All kept rows, addressed by their place in the file order over the parts.
     let offsets: Vec<usize> = parts
@@ -908,32 +994,10 @@ fn read_agents(
         &parts[p].kept[g - offsets[p]]
     };
 
-    let mut tokens: Vec<u128> = parts
-        .iter()
-        .flat_map(|p| p.kept.iter().map(|a| a.token))
-        .collect();
-    tokens.sort_unstable();
-    if tokens.windows(2).any(|w| w[0] == w[1]) {
-        return decline("sample_annotation.json: a token in two rows");
-    }
-    drop(tokens);
+    no_duplicate_tokens(&parts)?;
 
     // The kept rows grouped by instance (a counting sort: instances are in token order).
-    let mut start = vec![0u32; n_instances + 1];
-    for a in parts.iter().flat_map(|p| &p.kept) {
-        start[a.instance as usize + 1] += 1;
-    }
-    for i in 0..n_instances {
-        start[i + 1] += start[i];
-    }
-    let mut fill = start.clone();
-    let mut order = vec![0u32; total];
-    for (g, a) in parts.iter().flat_map(|p| &p.kept).enumerate() {
-        let f = &mut fill[a.instance as usize];
-        order[*f as usize] = g as u32;
-        *f += 1;
-    }
-    drop(fill);
+    let (start, mut order) = group_by_instance(&parts, n_instances, total);
 
     let mut out: Vec<Vec<AgentTrack>> = (0..scenes.selected.len()).map(|_| Vec::new()).collect();
     for (i, instance) in instances.iter().enumerate() {
@@ -945,21 +1009,7 @@ fn read_agents(
             group.sort_unstable_by_key(|&g| kept_at(g).t_us);
         }
         let at = |p: usize| kept_at(group[p]);
-        for p in 0..group.len() {
-            let a = at(p);
-            let prev = if p > 0 { at(p - 1).token } else { NO_TOKEN };
-            let next = if p + 1 < group.len() {
-                at(p + 1).token
-            } else {
-                NO_TOKEN
-            };
-            if a.prev != prev || a.next != next {
-                return decline("sample_annotation.json: links that are not the time order");
-            }
-            if p > 0 && at(p - 1).t_us == a.t_us {
-                return decline("two annotations of one instance at one sample");
-            }
-        }
+        check_links(group.len(), at)?;
         let Some(category) = instance.category else {
             return decline("an instance whose category is not in category.json");
         };
@@ -971,13 +1021,7 @@ fn read_agents(
             category: category.clone(),
             class: AgentClass::from_nuscenes_category(category),
             size: at(0).size,
-            poses: group
-                .iter()
-                .map(|&g| AgentPose {
-                    t_us: kept_at(g).t_us,
-                    pose: kept_at(g).pose,
-                })
-                .collect(),
+            poses: agent_poses(group, kept_at),
         });
     }
     Ok(out)

@@ -380,6 +380,27 @@ impl RapierDynamics {
     }
 
     /// Record the agents whose collider intersects the ego collider in the narrow phase.
+    /// Set the ego body's force and torque for one substep of `h` seconds under `act`, from
+    /// its current body-frame velocities.
+    fn apply_ego_forces(&mut self, act: Actuation, h: f64) {
+        let ego = &mut self.world.bodies[self.ego_body];
+        let rot = *ego.rotation();
+        let (cr, sr) = (rot.cos() as f64, rot.sin() as f64);
+        let lv = ego.linvel();
+        let (vx, vy) = (lv.x as f64, lv.y as f64);
+        let u = cr * vx + sr * vy;
+        let v = -sr * vx + cr * vy;
+        let w = ego.angvel() as f64;
+        let [fx, fy, tau] = self.params.body_forces(u, v, w, act, h);
+        ego.reset_forces(false);
+        ego.reset_torques(false);
+        ego.add_force(
+            RVec::new((cr * fx - sr * fy) as f32, (sr * fx + cr * fy) as f32),
+            true,
+        );
+        ego.add_torque(tau as f32, true);
+    }
+
     fn collect_contacts(&mut self) {
         let ego = self.ego_collider;
         for (h1, h2, hit) in self.world.narrow_phase.intersection_pairs_with(ego) {
@@ -450,24 +471,7 @@ impl Dynamics for RapierDynamics {
 
         self.world.integration_parameters.dt = h as f32;
         for k in 1..=n {
-            {
-                let ego = &mut self.world.bodies[self.ego_body];
-                let rot = *ego.rotation();
-                let (cr, sr) = (rot.cos() as f64, rot.sin() as f64);
-                let lv = ego.linvel();
-                let (vx, vy) = (lv.x as f64, lv.y as f64);
-                let u = cr * vx + sr * vy;
-                let v = -sr * vx + cr * vy;
-                let w = ego.angvel() as f64;
-                let [fx, fy, tau] = self.params.body_forces(u, v, w, act, h);
-                ego.reset_forces(false);
-                ego.reset_torques(false);
-                ego.add_force(
-                    RVec::new((cr * fx - sr * fy) as f32, (sr * fx + cr * fy) as f32),
-                    true,
-                );
-                ego.add_torque(tau as f32, true);
-            }
+            self.apply_ego_forces(act, h);
             let s = k as f64 / n as f64;
             for slot in self.agents.values() {
                 let target = if k == n {
