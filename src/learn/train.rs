@@ -1,9 +1,10 @@
-//! Open-loop training (behaviour cloning) of the MLP planner, and its checkpoints.
+//! Training of the MLP planner: behaviour cloning, and the on-policy modes of
+//! [`super::onpolicy`], all ending in one fit.
 //!
 //! A checkpoint is a folder with `model.safetensors` (the weights), `config.json` (the
 //! training spec, the network shape and the train-split normalisation: everything needed to
-//! rebuild inputs) and `metrics.json` (train and val metrics side by side, with the two
-//! baselines). All three are written atomically.
+//! rebuild inputs), `metrics.json` (train and val metrics side by side, with the two
+//! baselines) and `manifest.json`, written as one unit ([`super::checkpoint`]).
 
 use anyhow::{Result, bail};
 use indicatif::ProgressBar;
