@@ -443,11 +443,7 @@ impl DaggerWorlds for HighwayWorlds {
         expert: ExpertMix,
     ) -> Result<(String, Trace)> {
         let seed = self.seed(k);
-        let noise = NoiseConfig {
-            accel_std: self.spec.dagger_accel_noise_std,
-            steer_std: self.spec.dagger_steer_noise_std,
-            seed: self.spec.seed ^ DAGGER_PURPOSE.wrapping_mul(iteration as u64 + 1),
-        };
+        let noise = dagger_noise(&self.spec, iteration);
         let _one = HIGHWAY_ROLLOUTS
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -491,6 +487,16 @@ struct Episode {
     t0: i64,
 }
 
+/// The actuation noise of DAgger iteration `iteration`'s rollouts (log replay and
+/// highway-env alike).
+fn dagger_noise(spec: &TrainSpec, iteration: usize) -> NoiseConfig {
+    NoiseConfig {
+        accel_std: spec.dagger_accel_noise_std,
+        steer_std: spec.dagger_steer_noise_std,
+        seed: spec.seed ^ DAGGER_PURPOSE.wrapping_mul(iteration as u64 + 1),
+    }
+}
+
 /// The closed-loop settings of one DAgger rollout from `t0` of `log`: kinematic, the spec's
 /// horizon, a start offset drawn like `perturb`'s, actuation noise.
 fn episode_config(spec: &TrainSpec, iteration: usize, log: &DrivingLog, t0: i64) -> LoopConfig {
@@ -504,11 +510,7 @@ fn episode_config(spec: &TrainSpec, iteration: usize, log: &DrivingLog, t0: i64)
     let mut cfg = LoopConfig::unperturbed(spec.dagger_horizon_s, DynamicsKind::Kinematic);
     cfg.lateral_m = offset.lateral_m;
     cfg.heading_rad = offset.heading_rad;
-    cfg.noise = NoiseConfig {
-        accel_std: spec.dagger_accel_noise_std,
-        steer_std: spec.dagger_steer_noise_std,
-        seed: spec.seed ^ DAGGER_PURPOSE.wrapping_mul(iteration as u64 + 1),
-    };
+    cfg.noise = dagger_noise(spec, iteration);
     cfg.recovery_tau_s = spec.recovery_tau_s;
     cfg
 }
