@@ -97,31 +97,31 @@ fn every(v: &[f64], every_s: f64) -> Vec<f64> {
 /// Horizons of the matched-horizon comparison, seconds.
 pub const MATCHED_HORIZONS_S: [usize; 3] = [1, 2, 3];
 
-/// The open-loop error at 1, 2, 3 s of the counterpart's first plan (made from the log state
-/// at t0); empty without a counterpart.
+/// ‖plan[k] − log(t0 + k · 0.5 s)‖ for waypoint `k` of the counterpart's first plan (made
+/// from the log state at t0; index 0 is its start); `None` without a counterpart or past the
+/// plan or the trace.
+fn first_plan_err(tr: &EpisodeTrace, k: usize) -> Option<f64> {
+    let p = tr.replans.first()?.open_loop.get(k)?;
+    let per_wp = (0.5 / SIM_DT).round() as usize;
+    Some(dist(*p, tr.steps.get(k * per_wp)?.log.xy()))
+}
+
+/// The open-loop error at 1, 2, 3 s of the counterpart's first plan; empty without a
+/// counterpart.
 fn first_plan_errors(tr: &EpisodeTrace) -> Vec<f64> {
-    let Some(plan) = tr.replans.first().map(|r| &r.open_loop) else {
-        return Vec::new();
-    };
-    let per_s = (1.0 / SIM_DT).round() as usize;
+    // The plan is [start, wp(0.5 s), wp(1.0 s), …]: T seconds is index 2T.
     MATCHED_HORIZONS_S
         .iter()
-        .map_while(|&t| {
-            // The plan is [start, wp(0.5 s), wp(1.0 s), …]: T seconds is index 2T.
-            let p = plan.get(2 * t)?;
-            let s = tr.steps.get(t * per_s)?;
-            Some(dist(*p, s.log.xy()))
-        })
+        .map_while(|&t| first_plan_err(tr, 2 * t))
         .collect()
 }
 
 /// The open-loop ADE of the counterpart's first plan over its waypoints at 0.5 … 3 s;
 /// `None` without a counterpart or when the trace is shorter than the plan.
 fn first_plan_ade(tr: &EpisodeTrace) -> Option<f64> {
-    let plan = &tr.replans.first()?.open_loop;
-    let per_wp = (0.5 / SIM_DT).round() as usize;
-    let errs: Vec<f64> = (1..plan.len())
-        .map(|k| Some(dist(plan[k], tr.steps.get(k * per_wp)?.log.xy())))
+    let n = tr.replans.first()?.open_loop.len();
+    let errs: Vec<f64> = (1..n)
+        .map(|k| first_plan_err(tr, k))
         .collect::<Option<_>>()?;
     (!errs.is_empty()).then(|| errs.iter().sum::<f64>() / errs.len() as f64)
 }
