@@ -1,15 +1,26 @@
 //! The closed loop's fast paths against their slow references, on every nuScenes mini scene
 //! (`NUSCENES_DATAROOT`): the culled agent boxes of a step against every box
 //! ([`agents_near_pose`] vs [`agents_at`]), and the indexed `agents_near` of the observation
-//! against a scan over every agent.
+//! against a scan over every agent, and the lockstep batched rollout (one batched MLP forward
+//! per replan across episodes) against one episode at a time.
 
 mod common;
 
 use sim_eval::data::nuscenes::{LoadOptions, load_nuscenes};
 use sim_eval::data::types::{DrivingLog, Pose2};
+use sim_eval::learn::mlp_fast::init_layers;
+use sim_eval::learn::model::ModelConfig;
 use sim_eval::observation::scene::{AGENT_RADIUS_M, agent_state};
+use sim_eval::observation::{Frame, InputSet, N_OUT, Normalizer, ObsSpec};
 use sim_eval::observation::{LogScene, SceneSource};
-use sim_eval::sim::log_replay::{agents_at, agents_near_pose, geometric_contacts};
+use sim_eval::planner::encoding::Encoding;
+use sim_eval::planner::learned::{InferenceMlp, LearnedPlanner};
+use sim_eval::sim::dynamics::DynamicsKind;
+use sim_eval::sim::log_replay::{
+    LoopConfig, agents_at, agents_near_pose, drive_log, drive_logs, episode_starts,
+    geometric_contacts,
+};
+use sim_eval::sim::rollout::NoiseConfig;
 
 fn mini() -> Vec<DrivingLog> {
     load_nuscenes(
@@ -97,4 +108,96 @@ fn indexed_agents_near_equals_a_scan_over_every_agent() {
         }
     }
     assert!(found > 1000, "only {found} agents found in all");
+}
+
+/// A planner of the shipped shape reading every input group (untrained weights: what is
+/// compared is the arithmetic, not the plans' quality), and a small ego-only one whose
+/// widths are not multiples of the kernel's column block.
+fn planners() -> Vec<LearnedPlanner> {
+    [
+        (InputSet::all(), vec![256, 256]),
+        (InputSet::ego(), vec![20, 7]),
+    ]
+    .into_iter()
+    .enumerate()
+    .map(|(k, (inputs, hidden))| {
+        let n_in = inputs.n_features();
+        let cfg = ModelConfig {
+            n_in,
+            hidden,
+            n_out: N_OUT,
+        };
+        LearnedPlanner::new(
+            format!("untrained {k}"),
+            Encoding::ResidualChain,
+            ObsSpec {
+                frame: Frame::Ego,
+                inputs,
+            },
+            Normalizer {
+                mean: vec![0.1; n_in],
+                std: vec![2.0; n_in],
+            },
+            InferenceMlp {
+                layers: init_layers(&cfg, 3 + k as u64),
+            },
+        )
+        .expect("planner")
+    })
+    .collect()
+}
+
+#[test]
+fn lockstep_batched_rollouts_equal_one_episode_at_a_time_bit_for_bit() {
+    let logs = load_nuscenes(
+        &common::dataroot(),
+        &LoadOptions {
+            version: "v1.0-mini".into(),
+            scenes: Some(vec![
+                "scene-0103".into(),
+                "scene-0916".into(),
+                "scene-0553".into(),
+            ]),
+            load_maps: true,
+        },
+    )
+    .expect("load mini scenes with maps");
+    let scenes: Vec<LogScene> = logs.iter().map(LogScene::new).collect();
+    let episodes: Vec<(&LogScene, i64)> = scenes
+        .iter()
+        .flat_map(|s| {
+            episode_starts(s.log, 8.0, 2.0, Some(4))
+                .into_iter()
+                .map(move |t0| (s, t0))
+        })
+        .collect();
+    assert!(episodes.len() >= 8, "{} episodes", episodes.len());
+    // Perturbed starts, actuation noise and the open-loop counterpart: every per-episode
+    // stream must stay the episode's own inside a batch.
+    let cfg = LoopConfig {
+        lateral_m: 1.0,
+        heading_rad: 0.1,
+        noise: NoiseConfig {
+            accel_std: 0.3,
+            steer_std: 0.02,
+            seed: 5,
+        },
+        open_loop: true,
+        ..LoopConfig::unperturbed(8.0, DynamicsKind::Kinematic)
+    };
+    for p in planners() {
+        let batched = drive_logs(&episodes, &p, &cfg).expect("batched");
+        assert_eq!(batched.len(), episodes.len());
+        for (&(scene, t0), b) in episodes.iter().zip(&batched) {
+            let one = drive_log(scene, t0, &p, &cfg).expect("one episode");
+            // Debug prints every float's shortest round-trip form (and -0.0 apart from 0.0).
+            assert_eq!(
+                format!("{one:?}"),
+                format!("{b:?}"),
+                "{} from {t0}, {}",
+                scene.log.name,
+                p.label
+            );
+        }
+    }
 }

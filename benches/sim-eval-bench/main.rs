@@ -64,9 +64,7 @@ use sim_eval::planner::encoding::{Encoding, Loss};
 use sim_eval::planner::learned::{InferenceMlp, LearnedPlanner};
 use sim_eval::planner::{LogExpert, Planner};
 use sim_eval::sim::dynamics::DynamicsKind;
-use sim_eval::sim::log_replay::{
-    LoopConfig, agents_at, drive_log, drive_log_probed, episode_starts,
-};
+use sim_eval::sim::log_replay::{LoopConfig, agents_at, drive_logs_probed, episode_starts};
 use sim_eval::sim::rollout::{Probe, Stage};
 use sim_eval::sim::trace::{SIM_DT, SIM_DT_US, STEPS_PER_REPLAN};
 
@@ -362,6 +360,10 @@ pub struct BackendBench {
     pub planner: String,
     #[serde(default)]
     pub inputs: String,
+    /// Whether every episode ran at once in lockstep (one batched planner call per replan
+    /// step across the episodes), or one episode after the other.
+    #[serde(default)]
+    pub lockstep: bool,
     /// Passes over all episodes.
     pub passes: usize,
     pub steps: usize,
@@ -1268,40 +1270,49 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
         .map_or_else(String::new, |p| p.inputs().label());
     let aware = scene_aware_planner(opts.seed)?;
     // Every backend with the scenario's planner, then the kinematic one with a planner that
-    // reads every scene group, on the same episodes.
-    let mut runs: Vec<(DynamicsKind, Option<&SharedPlanner>, String, String)> = DynamicsKind::ALL
-        .into_iter()
-        .map(|k| {
-            (
+    // reads every scene group, on the same episodes; each kinematic run one episode at a time
+    // and all episodes in lockstep.
+    let mut runs: Vec<(DynamicsKind, Option<&SharedPlanner>, String, String, bool)> = Vec::new();
+    for k in DynamicsKind::ALL {
+        for lockstep in [false, true] {
+            if lockstep && (k != DynamicsKind::Kinematic || planner.is_none()) {
+                continue;
+            }
+            runs.push((
                 k,
                 planner.as_ref(),
                 planner_name.clone(),
                 planner_inputs.clone(),
-            )
-        })
-        .collect();
-    runs.push((
-        DynamicsKind::Kinematic,
-        Some(&aware),
-        aware.name(),
-        aware.inputs().label(),
-    ));
+                lockstep,
+            ));
+        }
+    }
+    for lockstep in [false, true] {
+        runs.push((
+            DynamicsKind::Kinematic,
+            Some(&aware),
+            aware.name(),
+            aware.inputs().label(),
+            lockstep,
+        ));
+    }
     let mut backends = Vec::new();
-    for (kind, planner, planner_name, inputs) in runs {
+    for (kind, planner, planner_name, inputs, lockstep) in runs {
         let cfg = loop_config(s.horizon_s, kind);
         // One untimed pass warms the caches.
-        for &(i, t0) in &episodes {
-            black_box(drive(&log_scenes[i], t0, planner, &cfg, None)?);
-        }
+        black_box(drive_pass(
+            &log_scenes,
+            &episodes,
+            planner,
+            &cfg,
+            lockstep,
+            None,
+        )?);
         let mut passes = 0;
         let mut steps = 0;
         let sw = Stopwatch::start();
         while passes == 0 || sw.wall.elapsed().as_secs_f64() < opts.closed_loop_min_s {
-            for &(i, t0) in &episodes {
-                let tr = drive(&log_scenes[i], t0, planner, &cfg, None)?;
-                steps += tr.steps.len() - 1;
-                black_box(tr);
-            }
+            steps += drive_pass(&log_scenes, &episodes, planner, &cfg, lockstep, None)?;
             passes += 1;
         }
         let timing = sw.stop();
@@ -1312,6 +1323,7 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
                 &episodes,
                 planner,
                 &cfg,
+                lockstep,
                 opts.closed_loop_min_s,
             )?
         } else {
@@ -1321,6 +1333,7 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
             dynamics: kind.to_string(),
             planner: planner_name,
             inputs,
+            lockstep,
             passes,
             steps,
             steps_per_s: steps as f64 / timing.wall_s,
@@ -1376,23 +1389,42 @@ pub fn scene_aware_planner(seed: u64) -> Result<SharedPlanner> {
     Ok(std::sync::Arc::new(p))
 }
 
-/// One episode with the scenario's planner, or the log expert when it has none; with a
-/// probe when profiling.
-fn drive(
-    scene: &LogScene<'_>,
-    t0: i64,
+/// One pass over every episode with the scenario's planner (the log expert when it has
+/// none): one episode after the other, or all at once in lockstep ([`drive_logs_probed`],
+/// which batches the planner's replans across episodes; the log expert differs per scene, so
+/// it always runs per episode). Returns the simulated steps; with a probe when profiling.
+fn drive_pass(
+    scenes: &[LogScene<'_>],
+    episodes: &[(usize, i64)],
     planner: Option<&SharedPlanner>,
     cfg: &LoopConfig,
-    probe: Option<&mut StageTimes>,
-) -> Result<sim_eval::sim::trace::EpisodeTrace> {
-    let expert = LogExpert { log: scene.log };
-    let p: &dyn Planner = match planner {
-        Some(p) => p.as_ref(),
-        None => &expert,
+    lockstep: bool,
+    mut probe: Option<&mut StageTimes>,
+) -> Result<usize> {
+    let mut none = sim_eval::sim::rollout::NoProbe;
+    let mut run = |eps: &[(&LogScene, i64)], p: &dyn Planner| -> Result<usize> {
+        let probe: &mut dyn Probe = match probe.as_deref_mut() {
+            Some(p) => p,
+            None => &mut none,
+        };
+        let trs = drive_logs_probed(eps, p, cfg, probe)?;
+        Ok(trs.iter().map(|t| t.steps.len() - 1).sum::<usize>() + black_box(0))
     };
-    match probe {
-        Some(probe) => drive_log_probed(scene, t0, p, cfg, probe),
-        None => drive_log(scene, t0, p, cfg),
+    let eps: Vec<(&LogScene, i64)> = episodes.iter().map(|&(i, t0)| (&scenes[i], t0)).collect();
+    match planner {
+        Some(p) if lockstep => run(&eps, p.as_ref()),
+        _ => {
+            let mut steps = 0;
+            for e in &eps {
+                let expert = LogExpert { log: e.0.log };
+                let p: &dyn Planner = match planner {
+                    Some(p) => p.as_ref(),
+                    None => &expert,
+                };
+                steps += run(std::slice::from_ref(e), p)?;
+            }
+            Ok(steps)
+        }
     }
 }
 
@@ -1419,24 +1451,26 @@ fn profile_parts(
     episodes: &[(usize, i64)],
     planner: Option<&SharedPlanner>,
     cfg: &LoopConfig,
+    lockstep: bool,
     min_s: f64,
 ) -> Result<Vec<ProfilePart>> {
-    let mut steps;
     let mut whole = f64::INFINITY;
     let mut best: std::collections::BTreeMap<Stage, f64> = Default::default();
     let started = Instant::now();
     let mut rounds = 0;
     while rounds < 3 || started.elapsed().as_secs_f64() < min_s {
         let t = Instant::now();
-        steps = 0;
-        for &(i, t0) in episodes {
-            steps += drive(&logs[i], t0, planner, cfg, None)?.steps.len() - 1;
-        }
+        let steps = drive_pass(logs, episodes, planner, cfg, lockstep, None)?;
         whole = whole.min(1e9 * t.elapsed().as_secs_f64() / steps as f64);
         let mut probe = StageTimes::default();
-        for &(i, t0) in episodes {
-            black_box(drive(&logs[i], t0, planner, cfg, Some(&mut probe))?);
-        }
+        black_box(drive_pass(
+            logs,
+            episodes,
+            planner,
+            cfg,
+            lockstep,
+            Some(&mut probe),
+        )?);
         for (stage, ns) in probe.ns {
             let v = ns as f64 / steps as f64;
             let b = best.entry(stage).or_insert(f64::INFINITY);
@@ -2327,6 +2361,15 @@ mod trainval_loading_tests {
 // ---------------------------------------------------------------------------------------
 // Rendering
 
+/// How a closed-loop row ran its episodes.
+fn mode_label(lockstep: bool, episodes: usize) -> String {
+    if lockstep {
+        format!("lockstep ×{episodes}")
+    } else {
+        "one by one".into()
+    }
+}
+
 fn cpu_note(t: &Timing) -> String {
     t.cpu_ratio()
         .map_or_else(String::new, |r| format!(" (cpu/wall {r:.2})"))
@@ -2499,8 +2542,15 @@ pub fn render(r: &BenchReport) -> String {
             );
             let _ = writeln!(
                 o,
-                "   {:<12} {:<44} {:<26} {:>7} {:>9} {:>12} {:>8}  goal",
-                "dynamics", "planner", "inputs", "passes", "steps", "sim steps/s", "µs/step"
+                "   {:<12} {:<44} {:<26} {:<13} {:>7} {:>9} {:>12} {:>8}  goal",
+                "dynamics",
+                "planner",
+                "inputs",
+                "episodes",
+                "passes",
+                "steps",
+                "sim steps/s",
+                "µs/step"
             );
             for b in &c.backends {
                 let goal = if b.dynamics == "kinematic" {
@@ -2514,10 +2564,11 @@ pub fn render(r: &BenchReport) -> String {
                 };
                 let _ = writeln!(
                     o,
-                    "   {:<12} {:<44} {:<26} {:>7} {:>9} {:>12.0} {:>8.2}  {goal}{}",
+                    "   {:<12} {:<44} {:<26} {:<13} {:>7} {:>9} {:>12.0} {:>8.2}  {goal}{}",
                     b.dynamics,
                     b.planner,
                     b.inputs,
+                    mode_label(b.lockstep, c.episodes),
                     b.passes,
                     b.steps,
                     b.steps_per_s,
@@ -2528,10 +2579,11 @@ pub fn render(r: &BenchReport) -> String {
             for b in c.backends.iter().filter(|b| !b.profile.is_empty()) {
                 let _ = writeln!(
                     o,
-                    "   where a {} step's {:.2} µs go with inputs {} (parts timed alone on the recorded episodes):",
+                    "   where a {} step's {:.2} µs go with inputs {}, {} (parts timed alone on the recorded episodes):",
                     b.dynamics,
                     b.ns_per_step / 1e3,
-                    b.inputs
+                    b.inputs,
+                    mode_label(b.lockstep, c.episodes)
                 );
                 for p in &b.profile {
                     let _ = writeln!(
@@ -2911,11 +2963,24 @@ mod tests {
         let r = run_bench(&opts).unwrap();
         let c = r.closed_loop.measured().expect("closed loop measured");
         assert_eq!(c.episodes, 4);
-        // Both backends with the scenario's planner, and the kinematic one scene-aware.
-        assert_eq!(c.backends.len(), 3);
-        assert_eq!(c.backends[2].dynamics, "kinematic");
-        assert_eq!(c.backends[2].inputs, "ego+route+agents+drivable");
-        assert_eq!(c.backends[0].inputs, "ego");
+        // Both backends with the scenario's planner, and the kinematic one scene-aware; each
+        // kinematic row one episode at a time and in lockstep.
+        let rows: Vec<(&str, &str, bool)> = c
+            .backends
+            .iter()
+            .map(|b| (b.dynamics.as_str(), b.inputs.as_str(), b.lockstep))
+            .collect();
+        let all = "ego+route+agents+drivable";
+        assert_eq!(
+            rows,
+            [
+                ("kinematic", "ego", false),
+                ("kinematic", "ego", true),
+                ("rapier2d", "ego", false),
+                ("kinematic", all, false),
+                ("kinematic", all, true)
+            ]
+        );
         for b in &c.backends {
             assert_eq!(b.steps, b.passes * 4 * 80);
             assert!(b.steps_per_s > 0.0);
@@ -3015,12 +3080,14 @@ fn highway_section(a: &BenchArgs, report: &BenchReport) -> Result<serde_json::Va
         } else {
             "-".into()
         };
+        let mode = if k.lockstep { "lockstep" } else { "one by one" };
         println!(
-            "Rust kinematic closed loop, inputs {:<26} {:>9.0} sim steps/s = {x:>6.0}× highway-env's frames through the bridge  {goal}",
+            "Rust kinematic closed loop, inputs {:<26} {mode:<10} {:>9.0} sim steps/s = {x:>6.0}× highway-env's frames through the bridge  {goal}",
             k.inputs, k.steps_per_s
         );
         ratios.push(serde_json::json!({
             "inputs": k.inputs,
+            "lockstep": k.lockstep,
             "planner": k.planner,
             "sim_steps_per_s": k.steps_per_s,
             "over_highway_env_bridge": x,

@@ -26,7 +26,7 @@ use crate::output::report::{
 use crate::planner::{LogExpert, Planner};
 use crate::sim::dynamics::{DynamicsKind, Limits};
 use crate::sim::highway::HighwayConfig;
-use crate::sim::log_replay::{LoopConfig, drive_log, episode_starts};
+use crate::sim::log_replay::{LoopConfig, drive_logs, episode_starts};
 use crate::sim::rollout::NoiseConfig;
 use crate::sim::trace::EpisodeTrace;
 use crate::util::progress;
@@ -123,25 +123,79 @@ fn loop_config(sc: &LoadedScenario, dynamics: DynamicsKind) -> LoopConfig {
     }
 }
 
-/// One episode with the driver of its scene.
-fn drive(
-    row: &PlannerRow,
+/// Episodes of one (row, seed) that share a driver: the same planner (one fold's, or the
+/// same baseline) or one scene's log expert. They run together in lockstep.
+struct Batch {
+    row: usize,
     seed: usize,
-    scene: &LogScene<'_>,
-    t0: i64,
-    cfg: &LoopConfig,
-) -> Result<EpisodeTrace> {
-    let log = scene.log;
-    let expert = LogExpert { log };
-    let planner: &dyn Planner = match row.seeds[seed].by_scene.get(&log.name) {
-        Some(Driver::Planner(p)) => p.as_ref(),
-        Some(Driver::LogExpert) => &expert,
-        None => bail!("row {}: no planner for scene {}", row.name, log.name),
-    };
-    drive_log(scene, t0, planner, cfg)
+    /// Indices into the episode list.
+    episodes: Vec<usize>,
 }
 
-/// Drive every (row, seed, episode) on the context's threads.
+/// Split every (row, seed) into [`Batch`]es of episodes with the same driver (in episode
+/// order; a batch of a cross-validated row is one fold's held-out scenes).
+fn batches(
+    rows: &[PlannerRow],
+    logs: &[DrivingLog],
+    episodes: &[(usize, i64)],
+) -> Result<Vec<Batch>> {
+    let mut out = Vec::new();
+    for (r, row) in rows.iter().enumerate() {
+        for (s, drivers) in row.seeds.iter().enumerate() {
+            // Key: the planner's address, or the scene of a log expert.
+            let mut groups: Vec<((usize, usize), Vec<usize>)> = Vec::new();
+            for (e, &(li, _)) in episodes.iter().enumerate() {
+                let key = match drivers.by_scene.get(&logs[li].name) {
+                    Some(Driver::Planner(p)) => {
+                        (0, std::sync::Arc::as_ptr(p) as *const () as usize)
+                    }
+                    Some(Driver::LogExpert) => (1, li),
+                    None => bail!("row {}: no planner for scene {}", row.name, logs[li].name),
+                };
+                match groups.iter_mut().find(|(k, _)| *k == key) {
+                    Some((_, v)) => v.push(e),
+                    None => groups.push((key, vec![e])),
+                }
+            }
+            out.extend(groups.into_iter().map(|(_, episodes)| Batch {
+                row: r,
+                seed: s,
+                episodes,
+            }));
+        }
+    }
+    Ok(out)
+}
+
+/// The episodes of one batch with their shared driver, in lockstep ([`drive_logs`]).
+fn drive_batch(
+    rows: &[PlannerRow],
+    batch: &Batch,
+    scenes: &[LogScene<'_>],
+    episodes: &[(usize, i64)],
+    cfg: &LoopConfig,
+) -> Result<Vec<EpisodeTrace>> {
+    let eps: Vec<(&LogScene, i64)> = batch
+        .episodes
+        .iter()
+        .map(|&e| (&scenes[episodes[e].0], episodes[e].1))
+        .collect();
+    let log = eps[0].0.log;
+    let expert = LogExpert { log };
+    let planner: &dyn Planner = match rows[batch.row].seeds[batch.seed].by_scene.get(&log.name) {
+        Some(Driver::Planner(p)) => p.as_ref(),
+        Some(Driver::LogExpert) => &expert,
+        None => bail!(
+            "row {}: no planner for scene {}",
+            rows[batch.row].name,
+            log.name
+        ),
+    };
+    drive_logs(&eps, planner, cfg)
+}
+
+/// Drive every (row, seed, episode) on the context's threads, a batch of episodes with the
+/// same driver at a time.
 fn drive_all(
     ctx: &RunContext,
     sc: &LoadedScenario,
@@ -150,18 +204,13 @@ fn drive_all(
     episodes: &[(usize, i64)],
     cfg: &LoopConfig,
 ) -> Result<Vec<RowRun>> {
-    let jobs: Vec<(usize, usize, usize)> = rows
-        .iter()
-        .enumerate()
-        .flat_map(|(r, row)| {
-            (0..row.seeds.len()).flat_map(move |s| (0..episodes.len()).map(move |e| (r, s, e)))
-        })
-        .collect();
-    let bar = progress::bar(jobs.len() as u64, &sc.name, "episodes", ctx.progress);
+    let jobs = batches(rows, logs, episodes)?;
+    let n_episodes: usize = jobs.iter().map(|b| b.episodes.len()).sum();
+    let bar = progress::bar(n_episodes as u64, &sc.name, "episodes", ctx.progress);
     // One scene per log, shared by every job on it (its route and agent index are built once).
     let scenes: Vec<LogScene> = logs.iter().map(LogScene::new).collect();
     let next = AtomicUsize::new(0);
-    type Out = Result<(EpisodeMetrics, Option<EpisodeTrace>)>;
+    type Out = Result<Vec<(EpisodeMetrics, Option<EpisodeTrace>)>>;
     let results: Mutex<Vec<Option<Out>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
     std::thread::scope(|scope| {
         for _ in 0..ctx.threads.max(1) {
@@ -171,31 +220,55 @@ fn drive_all(
                     if j >= jobs.len() {
                         break;
                     }
-                    let (r, s, e) = jobs[j];
-                    let (li, t0) = episodes[e];
-                    let out = drive(&rows[r], s, &scenes[li], t0, cfg)
-                        .map(|tr| (episode_metrics(&tr), (s == 0).then_some(tr)));
+                    let keep = jobs[j].seed == 0;
+                    let out = drive_batch(rows, &jobs[j], &scenes, episodes, cfg).map(|trs| {
+                        trs.into_iter()
+                            .map(|tr| (episode_metrics(&tr), keep.then_some(tr)))
+                            .collect()
+                    });
                     results.lock().expect("no worker panics holding the lock")[j] = Some(out);
-                    bar.inc(1);
+                    bar.inc(jobs[j].episodes.len() as u64);
                 }
             });
         }
     });
     bar.finish_and_clear();
-    let mut runs: Vec<RowRun> = rows
+    // Back into (row, seed, episode) order.
+    type Done = (EpisodeMetrics, Option<EpisodeTrace>);
+    let mut per: Vec<Vec<Vec<Option<Done>>>> = rows
         .iter()
-        .map(|row| RowRun {
-            metrics: vec![Vec::new(); row.seeds.len()],
-            traces: Vec::new(),
+        .map(|row| {
+            (0..row.seeds.len())
+                .map(|_| (0..episodes.len()).map(|_| None).collect())
+                .collect()
         })
         .collect();
-    for ((r, s, _), out) in jobs
+    for (b, out) in jobs
         .iter()
         .zip(results.into_inner().expect("workers finished"))
     {
-        let (m, tr) = out.expect("every job ran")?;
-        runs[*r].metrics[*s].push(m);
-        runs[*r].traces.extend(tr);
+        for (&e, done) in b.episodes.iter().zip(out.expect("every job ran")?) {
+            per[b.row][b.seed][e] = Some(done);
+        }
+    }
+    let mut runs = Vec::with_capacity(rows.len());
+    for seeds in per {
+        let mut run = RowRun {
+            metrics: Vec::with_capacity(seeds.len()),
+            traces: Vec::new(),
+        };
+        for eps in seeds {
+            let mut metrics = Vec::with_capacity(eps.len());
+            for (m, tr) in eps
+                .into_iter()
+                .map(|d| d.expect("every episode of every seed ran"))
+            {
+                metrics.push(m);
+                run.traces.extend(tr);
+            }
+            run.metrics.push(metrics);
+        }
+        runs.push(run);
     }
     Ok(runs)
 }

@@ -43,4 +43,10 @@ pub trait Planner: Sync {
     fn plan_world(&self, obs: &Observation) -> Vec<[f64; 2]> {
         self.plan(obs).iter().map(|p| obs.to_world(*p)).collect()
     }
+    /// [`Planner::plan_world`] for several observations at once (the lockstep rollout's
+    /// replans across episodes). Entry i must equal `plan_world(obs[i])` bit for bit; the
+    /// default calls it per observation, the MLP shares one matrix product per layer.
+    fn plan_world_batch(&self, obs: &[&Observation]) -> Vec<Vec<[f64; 2]>> {
+        obs.iter().map(|o| self.plan_world(o)).collect()
+    }
 }

@@ -26,7 +26,9 @@ use crate::sim::control::{Controller, ControllerParams};
 use crate::sim::dynamics::{
     Actuation, AgentBox, Dynamics, DynamicsKind, Limits, VehicleState, make_dynamics,
 };
-use crate::sim::rollout::{NoProbe, NoiseConfig, Probe, RolloutOptions, Stage, rollout, timed};
+use crate::sim::rollout::{
+    NoProbe, NoiseConfig, Probe, RolloutOptions, Stage, rollout_batch, timed,
+};
 use crate::sim::trace::{EpisodeTrace, HISTORY_US, SIM_DT, SIM_DT_US, StepRecord};
 use crate::sim::world::World;
 use crate::util::geometry::Obb;
@@ -537,14 +539,46 @@ pub fn drive_log_probed(
     cfg: &LoopConfig,
     probe: &mut dyn Probe,
 ) -> Result<EpisodeTrace> {
-    let log = scene.log;
+    let mut v = drive_logs_probed(&[(scene, t0)], planner, cfg, probe)?;
+    Ok(v.pop().expect("one trace per episode"))
+}
+
+/// [`drive_log`] for several episodes (scene, start) with the same planner, in lockstep
+/// ([`rollout_batch`]): every replan step plans all the episodes that replan in one call.
+/// Each trace equals the one [`drive_log`] gives for its episode alone, bit for bit.
+pub fn drive_logs(
+    episodes: &[(&LogScene<'_>, i64)],
+    planner: &dyn Planner,
+    cfg: &LoopConfig,
+) -> Result<Vec<EpisodeTrace>> {
+    drive_logs_probed(episodes, planner, cfg, &mut NoProbe)
+}
+
+/// [`drive_logs`] with a timing probe on the closed loop.
+pub fn drive_logs_probed(
+    episodes: &[(&LogScene<'_>, i64)],
+    planner: &dyn Planner,
+    cfg: &LoopConfig,
+    probe: &mut dyn Probe,
+) -> Result<Vec<EpisodeTrace>> {
     let controller = Controller::new(cfg.controller);
     let n_steps = cfg.n_steps();
     let open = if cfg.open_loop {
-        check_start(log, t0, n_steps, cfg.horizon_s)?;
-        let mut world = OpenLoopReplay::new(scene, t0, n_steps, cfg.dynamics, cfg.limits)?;
-        Some(rollout(
-            &mut world,
+        let mut worlds = Vec::with_capacity(episodes.len());
+        for &(scene, t0) in episodes {
+            check_start(scene.log, t0, n_steps, cfg.horizon_s)?;
+            worlds.push(OpenLoopReplay::new(
+                scene,
+                t0,
+                n_steps,
+                cfg.dynamics,
+                cfg.limits,
+            )?);
+        }
+        let mut refs: Vec<&mut dyn World> =
+            worlds.iter_mut().map(|w| w as &mut dyn World).collect();
+        Some(rollout_batch(
+            &mut refs,
             planner,
             &controller,
             &RolloutOptions::default(),
@@ -553,11 +587,22 @@ pub fn drive_log_probed(
     } else {
         None
     };
-    let mut world = LogReplay::new(scene, t0, cfg)?;
+    let mut worlds = Vec::with_capacity(episodes.len());
+    for &(scene, t0) in episodes {
+        worlds.push(LogReplay::new(scene, t0, cfg)?);
+    }
     let opts = RolloutOptions {
         noise: cfg.noise,
         ..RolloutOptions::default()
     };
-    let closed = rollout(&mut world, planner, &controller, &opts, probe)?;
-    Ok(EpisodeTrace::merge(&log.name, t0, closed, open.as_ref()))
+    let mut refs: Vec<&mut dyn World> = worlds.iter_mut().map(|w| w as &mut dyn World).collect();
+    let closed = rollout_batch(&mut refs, planner, &controller, &opts, probe)?;
+    Ok(closed
+        .into_iter()
+        .enumerate()
+        .map(|(k, c)| {
+            let (scene, t0) = episodes[k];
+            EpisodeTrace::merge(&scene.log.name, t0, c, open.as_ref().map(|o| &o[k]))
+        })
+        .collect())
 }

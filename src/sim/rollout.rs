@@ -15,7 +15,7 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 
-use crate::observation::{DT_WP, observe};
+use crate::observation::{DT_WP, Observation, observe};
 use crate::planner::Planner;
 use crate::sim::control::Controller;
 use crate::sim::dynamics::Actuation;
@@ -223,12 +223,8 @@ struct ActivePlan {
     points: Vec<[f64; 2]>,
 }
 
-/// Drive `world` with `planner` through `controller` until the world is done.
-///
-/// Per step: at a replan, the observation is built by [`observe`] from the world's history
-/// and command, and the planner's plan (world frame) must be finite — a non-finite
-/// plan is an error naming the episode, time and planner, never a silent stop. Then the
-/// controller's command, plus actuation noise, advances the world by one step.
+/// Drive `world` with `planner` through `controller` until the world is done:
+/// [`rollout_batch`] with one world.
 pub fn rollout(
     world: &mut dyn World,
     planner: &dyn Planner,
@@ -236,90 +232,172 @@ pub fn rollout(
     opts: &RolloutOptions,
     probe: &mut dyn Probe,
 ) -> Result<Trace> {
+    let mut traces = rollout_batch(&mut [world], planner, controller, opts, probe)?;
+    Ok(traces.pop().expect("one trace per world"))
+}
+
+/// One world's place in a lockstep rollout.
+struct Episode {
+    noise: ActuationNoise,
+    clock: ReplanClock,
+    steps: Vec<crate::sim::trace::StepRecord>,
+    replans: Vec<ReplanRecord>,
+    active: Option<ActivePlan>,
+}
+
+/// Drive every world of `worlds` with `planner` in lockstep, each until it is done, and
+/// return their traces in order.
+///
+/// Per step of each world: at a replan, the observation is built by [`observe`] from the
+/// world's history and command; the planner plans every world that replans at this step in
+/// one call ([`Planner::plan_world_batch`]: one matrix product per layer for the MLP), and
+/// each plan (world frame) must be finite — a non-finite plan is an error naming the
+/// episode, time and planner, never a silent stop. Then the controller's command, plus the
+/// world's own actuation noise, advances the world by one step.
+///
+/// Worlds share nothing but the planner, whose batched plans equal its one-at-a-time plans
+/// bit for bit, so each trace is the one that world gives alone ([`rollout`]); tests check
+/// this on real episodes.
+pub fn rollout_batch(
+    worlds: &mut [&mut dyn World],
+    planner: &dyn Planner,
+    controller: &Controller,
+    opts: &RolloutOptions,
+    probe: &mut dyn Probe,
+) -> Result<Vec<Trace>> {
     let spec = planner.spec();
-    world
-        .scene()
-        .check(spec.inputs, world.now())
-        .map_err(|e| anyhow!("{}: planner {}: {e}", world.name(), planner.name()))?;
-    let mut noise = ActuationNoise::new(opts.noise, world.name(), world.t0())?;
-    let mut clock = ReplanClock::new(world.now(), opts.replan_us);
-    let mut steps = vec![world.record()];
-    let mut replans = Vec::new();
-    let mut active: Option<ActivePlan> = None;
-    while !world.done() {
-        let t = world.now();
-        if clock.due(t) {
-            world.begin_replan()?;
-            let origin = world.ego().pose;
-            let obs = timed(probe, Stage::Observe, || {
-                observe(
-                    spec,
-                    t,
-                    origin,
-                    world.history(),
-                    world.command(),
-                    world.scene(),
-                )
-            })
-            .ok_or_else(|| {
-                anyhow!(
-                    "{}: the observation at t = {} µs cannot be built: the ego history does not cover it, or the scene cannot provide inputs {}",
-                    world.name(),
-                    t,
-                    spec.inputs
-                )
-            })?;
-            let mut points = timed(probe, Stage::Plan, || planner.plan_world(&obs));
-            let label = if opts.expert.wants_expert() {
-                Some(world.expert_plan(&obs)?.ok_or_else(|| {
-                    anyhow!(
-                        "{}: this world has no expert to label or mix in",
-                        world.name()
-                    )
-                })?)
-            } else {
-                None
-            };
-            let expert_drove = opts.expert.expert_drives(world.name(), t);
-            if expert_drove {
-                points = label.clone().expect("the expert was asked for");
-            }
-            if points.iter().flatten().any(|v| !v.is_finite()) {
-                bail!(
-                    "{}: planner {} returned a non-finite plan at t = {:.1} s ({} µs)",
-                    world.name(),
-                    planner.name(),
-                    (t - world.t0()) as f64 * 1e-6,
-                    t
-                );
-            }
-            replans.push(ReplanRecord {
-                t_us: t,
-                command: obs.input.command,
-                closed_loop: std::iter::once(origin.xy())
-                    .chain(points.iter().copied())
-                    .collect(),
-                open_loop: Vec::new(),
-                obs: Some(obs),
-                label,
-                expert_drove,
-            });
-            active = Some(ActivePlan {
-                t_us: t,
-                start: origin,
-                points,
-            });
-        }
-        let plan = active.as_ref().expect("the first step replans");
-        let ego = world.ego();
-        let mut cmd = timed(probe, Stage::Control, || {
-            controller.actuation(&ego, t, plan.t_us, plan.start, &plan.points, DT_WP)
+    let mut eps = Vec::with_capacity(worlds.len());
+    for world in worlds.iter() {
+        world
+            .scene()
+            .check(spec.inputs, world.now())
+            .map_err(|e| anyhow!("{}: planner {}: {e}", world.name(), planner.name()))?;
+        eps.push(Episode {
+            noise: ActuationNoise::new(opts.noise, world.name(), world.t0())?,
+            clock: ReplanClock::new(world.now(), opts.replan_us),
+            steps: vec![world.record()],
+            replans: Vec::new(),
+            active: None,
         });
-        noise.apply(&mut cmd);
-        world.step(cmd, probe)?;
-        steps.push(world.record());
     }
-    Ok(Trace { steps, replans })
+    let mut due: Vec<(usize, Observation)> = Vec::new();
+    loop {
+        due.clear();
+        for (k, (world, ep)) in worlds.iter_mut().zip(&mut eps).enumerate() {
+            if !world.done() && ep.clock.due(world.now()) {
+                due.push((k, observe_now(&mut **world, spec, probe)?));
+            }
+        }
+        if !due.is_empty() {
+            let obs: Vec<&Observation> = due.iter().map(|(_, o)| o).collect();
+            let plans = timed(probe, Stage::Plan, || planner.plan_world_batch(&obs));
+            for ((k, obs), points) in due.drain(..).zip(plans) {
+                let (world, ep) = (&mut *worlds[k], &mut eps[k]);
+                accept_plan(world, ep, planner, opts, obs, points)?;
+            }
+        }
+        let mut stepped = false;
+        for (world, ep) in worlds.iter_mut().zip(&mut eps) {
+            if world.done() {
+                continue;
+            }
+            let t = world.now();
+            let plan = ep.active.as_ref().expect("the first step replans");
+            let ego = world.ego();
+            let mut cmd = timed(probe, Stage::Control, || {
+                controller.actuation(&ego, t, plan.t_us, plan.start, &plan.points, DT_WP)
+            });
+            ep.noise.apply(&mut cmd);
+            world.step(cmd, probe)?;
+            ep.steps.push(world.record());
+            stepped = true;
+        }
+        if !stepped {
+            break;
+        }
+    }
+    Ok(eps
+        .into_iter()
+        .map(|ep| Trace {
+            steps: ep.steps,
+            replans: ep.replans,
+        })
+        .collect())
+}
+
+/// The observation of a world that replans now (after its `begin_replan`).
+fn observe_now(
+    world: &mut dyn World,
+    spec: crate::observation::ObsSpec,
+    probe: &mut dyn Probe,
+) -> Result<Observation> {
+    let t = world.now();
+    world.begin_replan()?;
+    let origin = world.ego().pose;
+    timed(probe, Stage::Observe, || {
+        observe(spec, t, origin, world.history(), world.command(), world.scene())
+    })
+    .ok_or_else(|| {
+        anyhow!(
+            "{}: the observation at t = {} µs cannot be built: the ego history does not cover it, or the scene cannot provide inputs {}",
+            world.name(),
+            t,
+            spec.inputs
+        )
+    })
+}
+
+/// A replan's outcome: the expert's label and mixture, the finiteness check, the record, and
+/// the plan the controller tracks from now on.
+fn accept_plan(
+    world: &mut dyn World,
+    ep: &mut Episode,
+    planner: &dyn Planner,
+    opts: &RolloutOptions,
+    obs: Observation,
+    mut points: Vec<[f64; 2]>,
+) -> Result<()> {
+    let (t, origin) = (obs.t_us, obs.origin);
+    let label = if opts.expert.wants_expert() {
+        Some(world.expert_plan(&obs)?.ok_or_else(|| {
+            anyhow!(
+                "{}: this world has no expert to label or mix in",
+                world.name()
+            )
+        })?)
+    } else {
+        None
+    };
+    let expert_drove = opts.expert.expert_drives(world.name(), t);
+    if expert_drove {
+        points = label.clone().expect("the expert was asked for");
+    }
+    if points.iter().flatten().any(|v| !v.is_finite()) {
+        bail!(
+            "{}: planner {} returned a non-finite plan at t = {:.1} s ({} µs)",
+            world.name(),
+            planner.name(),
+            (t - world.t0()) as f64 * 1e-6,
+            t
+        );
+    }
+    ep.replans.push(ReplanRecord {
+        t_us: t,
+        command: obs.input.command,
+        closed_loop: std::iter::once(origin.xy())
+            .chain(points.iter().copied())
+            .collect(),
+        open_loop: Vec::new(),
+        obs: Some(obs),
+        label,
+        expert_drove,
+    });
+    ep.active = Some(ActivePlan {
+        t_us: t,
+        start: origin,
+        points,
+    });
+    Ok(())
 }
 
 #[cfg(test)]
