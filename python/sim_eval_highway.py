@@ -35,6 +35,8 @@ import numpy as np  # noqa: E402
 from highway_env.envs.merge_env import MergeEnv  # noqa: E402
 from highway_env.envs.roundabout_env import RoundaboutEnv  # noqa: E402
 from highway_env.road.lane import StraightLane  # noqa: E402
+from highway_env.vehicle.objects import Landmark  # noqa: E402
+from highway_env.road.road import Road  # noqa: E402
 from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 
 
@@ -261,27 +263,218 @@ def _wrap(a: float) -> float:
     return r
 
 
-def expert_plan(h: Handle, horizon_s: float = 3.0, every_s: float = 0.5) -> list:
-    """What the IDM/MOBIL expert would do from the current state, without changing ``h``.
+class _LaneCoordinateCache:
+    """Lane classes whose ``local_coordinates`` remembers its answers by the position's
+    bytes, for the lanes of an expert query's road copy. ``local_coordinates`` is a pure
+    function of the lane's constants and the position, so a remembered answer is the one
+    the lane would compute again, bit for bit; it pays because IDM/MOBIL asks
+    ``Road.neighbour_vehicles`` about every vehicle on every lane several times per frame
+    (in highway-env 1.12.1 about 90% of those projections repeat one already made in the
+    same frame). ``isinstance`` checks still see the lane's own class (a subclass)."""
 
-    On a deep copy of the environment (``_expert_copy``), the ego is replaced by a fresh
-    ``IDMVehicle`` in its state (with the expert run's target speed), and the copy is stepped with ``env.step`` (the IDM ignores
-    the action) exactly as the expert run of ``use_idm_expert`` + ``step`` is, for
-    ceil(horizon_s * simulation_frequency) frames. Returns one dict per sample at every_s,
-    2 every_s, ... horizon_s after the current frame: ``t`` (seconds after now), ``x``,
-    ``y`` (highway-env's world frame, the box centre, as ``state``), ``heading``, ``speed``,
-    ``crashed`` and ``lane_offset`` (from the closest lane's centre line, left positive). A
-    sample between two frames (at 15 Hz, every 0.5 s falls halfway) is their linear
-    interpolation, heading along the shorter arc, as sim-eval resamples frames.
+    _classes: dict = {}
 
-    ``h``, its environment and every random generator are left as they were: the copy has
-    its own generator (and highway-env 1.12.1's IDM draws nothing once made anyway).
-    """
-    n = _check_plan_args(horizon_s, every_s)
+    @classmethod
+    def lane(cls, lane):
+        sub = cls._classes.get(type(lane))
+        if sub is None:
+            sub = cls._subclass(type(lane))
+            cls._classes[type(lane)] = sub
+        c = object.__new__(sub)
+        # The lane's arrays are shared, never written (lanes are static in highway-env).
+        c.__dict__.update(lane.__dict__)
+        c._sim_eval_lc = {}
+        return c
+
+    @staticmethod
+    def _subclass(base):
+        compute = base.local_coordinates
+
+        def local_coordinates(self, position):
+            if (
+                type(position) is np.ndarray
+                and position.dtype == np.float64
+                and position.shape == (2,)
+            ):
+                key = position.tobytes()
+                r = self._sim_eval_lc.get(key)
+                if r is None:
+                    r = compute(self, position)
+                    self._sim_eval_lc[key] = r
+                return r
+            return compute(self, position)
+
+        return type(base.__name__, (base,), {"local_coordinates": local_coordinates})
+
+
+def _neighbour_lane_table(road, lane_index, lane):
+    """The vehicles and objects ``Road.neighbour_vehicles`` (highway-env 1.12.1) matches on
+    ``lane_index``, in its order, each with its longitudinal coordinate in that lane's
+    frame: for each entry of ``road.vehicles + road.objects`` but landmarks, the first of
+    the lane and (with ``neighbour_vehicles_connected_lanes``) its connected lanes that it
+    is on (margin 1 m), with that lane's offset. Its code, with the per-vehicle part taken
+    out of the loop: the table does not depend on which vehicle asks."""
+    lanes_offsets = [(lane, 0)]
+    if road.neighbour_vehicles_connected_lanes:
+        _from, _to, _id = lane_index
+        for next_lanes in road.network.graph.get(_to, {}).values():
+            if _id < len(next_lanes):
+                lanes_offsets.append((next_lanes[_id], lane.length))
+            elif next_lanes:
+                lanes_offsets.append((next_lanes[0], lane.length))
+        for to_dict in road.network.graph.values():
+            if _from in to_dict:
+                prev_lanes = to_dict[_from]
+                if _id < len(prev_lanes):
+                    prev_lane = prev_lanes[_id]
+                elif prev_lanes:
+                    prev_lane = prev_lanes[0]
+                else:
+                    continue
+                lanes_offsets.append((prev_lane, -prev_lane.length))
+    table = []
+    for v in road.vehicles + road.objects:
+        if isinstance(v, Landmark):
+            continue
+        for search_lane, offset in lanes_offsets:
+            s_v, lat_v = search_lane.local_coordinates(v.position)
+            if not search_lane.on_lane(v.position, s_v, lat_v, margin=1):
+                continue
+            s_v += offset
+            table.append((v, s_v))
+            break
+    return table
+
+
+class _ExpertRoad(Road):
+    """The road of an expert query's copy: ``neighbour_vehicles`` answers from a table per
+    lane (``_neighbour_lane_table``) built once per frame instead of projecting every
+    vehicle on the lane at every call. The table holds between two ``step``s, when no
+    position moves (``act`` only chooses actions), so every answer is the one
+    ``Road.neighbour_vehicles`` gives, the same vehicle object, ties included."""
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        if type(lane_index) is not tuple or len(lane_index) != 3:
+            return Road.neighbour_vehicles(self, vehicle, lane_index)
+        lane = self.network.get_lane(lane_index)
+        s = lane.local_coordinates(vehicle.position)[0]
+        table = self._sim_eval_tables.get(lane_index)
+        if table is None:
+            table = _neighbour_lane_table(self, lane_index, lane)
+            self._sim_eval_tables[lane_index] = table
+        s_front = s_rear = None
+        v_front = v_rear = None
+        for v, s_v in table:
+            if v is vehicle:
+                continue
+            if s <= s_v and (s_front is None or s_v <= s_front):
+                s_front = s_v
+                v_front = v
+            if s_v < s and (s_rear is None or s_v > s_rear):
+                s_rear = s_v
+                v_rear = v
+        return v_front, v_rear
+
+    def step(self, dt: float) -> None:
+        self._sim_eval_tables.clear()
+        Road.step(self, dt)
+        self._sim_eval_tables.clear()
+
+
+def _simulates_by_road_only(base) -> bool:
+    """Whether ``env.step`` of this environment's class is highway-env's ``AbstractEnv.step``
+    with its ``_simulate`` (true of every env_id sim-eval accepts): then a frame changes the
+    road only through ``action_type.act``, ``road.act`` and ``road.step``."""
+    from highway_env.envs.common.abstract import AbstractEnv
+
+    cls = type(base)
+    return cls.step is AbstractEnv.step and cls._simulate is AbstractEnv._simulate
+
+
+def _expert_road(h: Handle):
+    """The road of ``_expert_copy`` without the rest of the environment: a deep copy of the
+    road and its vehicles, objects and random generator, whose lanes are copies of the
+    (static) lanes with a coordinate cache (``_LaneCoordinateCache``), and whose ego is a
+    fresh IDM/MOBIL vehicle in the ego's state with the expert run's target speed. Returns
+    (road, idm)."""
+    base = h.base
+    memo = {}
+    for to_dict in base.road.network.graph.values():
+        for lane_list in to_dict.values():
+            for lane in lane_list:
+                memo[id(lane)] = _LaneCoordinateCache.lane(lane)
+    road = copy.deepcopy(base.road, memo)
+    ego = memo[id(base.vehicle)]
+    idm = IDMVehicle(
+        road,
+        ego.position,
+        heading=ego.heading,
+        speed=ego.speed,
+        target_speed=h.expert_target_speed,
+    )
+    road.vehicles[road.vehicles.index(ego)] = idm
+    if type(road) is Road:
+        road.__class__ = _ExpertRoad
+        road._sim_eval_tables = {}
+    return road, idm
+
+
+def _expert_frames(h: Handle, n_frames: int):
+    """The IDM expert's (x, y, heading, speed, crashed) now and after each of ``n_frames``
+    simulation frames, stepping only a copy of the road: per frame what
+    ``AbstractEnv._simulate`` does when policy_frequency = simulation_frequency (one frame
+    per ``env.step``, as ``make`` sets it): ``action_type.act`` (whose controlled vehicle
+    is the IDM, which ignores the action but decides again), ``road.act()``,
+    ``road.step(1 / simulation_frequency)``; the observation, reward and termination that
+    ``env.step`` also computes change nothing and are skipped. Equal bit for bit to
+    ``_expert_frames_reference`` (tests/highway.rs checks it)."""
+    base = h.base
+    if not _simulates_by_road_only(base):
+        return _expert_frames_reference(h, n_frames)
+    cfg = base.config
+    sim_f = cfg["simulation_frequency"]
+    if cfg["policy_frequency"] != sim_f or cfg["manual_control"]:
+        raise ValueError(
+            f"expert_plan: the environment steps {sim_f} // {cfg['policy_frequency']} "
+            f"frames per step (manual_control {cfg['manual_control']}); the bridge makes it "
+            "with policy_frequency = simulation_frequency"
+        )
+    speed_range = getattr(base.action_type, "speed_range", None)
+    road, idm = _expert_road(h)
+    dt = 1 / sim_f
+
+    def read():
+        return (
+            float(idm.position[0]),
+            float(idm.position[1]),
+            float(idm.heading),
+            float(idm.speed),
+            bool(idm.crashed),
+        )
+
+    frames = [read()]
+    for _ in range(n_frames):
+        # action_type.act(action): ContinuousAction.get_action sets the speed range on the
+        # controlled vehicle when it has one, and IDMVehicle.act ignores the action.
+        if speed_range:
+            idm.MIN_SPEED, idm.MAX_SPEED = speed_range
+        idm.act()
+        road.act()
+        road.step(dt)
+        frames.append(read())
+    return frames
+
+
+def _expert_frames_reference(h: Handle, n_frames: int):
+    """``_expert_frames`` the slow way, kept as the reference the fast one is tested
+    against: a deep copy of the whole environment (``_expert_copy``) stepped with
+    ``env.step`` (the IDM ignores the action), exactly as the expert run of
+    ``use_idm_expert`` + ``step`` is. Checks that every ``env.step`` advanced one frame."""
     c = _expert_copy(h)
     idm = c.vehicle
-    sim_f = int(c.config["simulation_frequency"])
-    n_frames = int(math.ceil(horizon_s * sim_f - 1e-9))
 
     def read():
         return (
@@ -294,10 +487,49 @@ def expert_plan(h: Handle, horizon_s: float = 3.0, every_s: float = 0.5) -> list
 
     frames = [read()]
     action = np.zeros(2)
+    steps0 = c.steps
     for _ in range(n_frames):
         c.step(action)
         frames.append(read())
-    net = c.road.network
+    if c.steps - steps0 != n_frames:
+        raise ValueError(
+            f"expert_plan: {n_frames} env.step calls advanced {c.steps - steps0} simulation "
+            "frames; the bridge needs one frame per step"
+        )
+    return frames
+
+
+def expert_plan(h: Handle, horizon_s: float = 3.0, every_s: float = 0.5) -> list:
+    """What the IDM/MOBIL expert would do from the current state, without changing ``h``.
+
+    On a copy of the road (``_expert_road``), the ego is replaced by a fresh
+    ``IDMVehicle`` in its state (with the expert run's target speed), and the copy is
+    stepped (``_expert_frames``) exactly as the expert run of ``use_idm_expert`` + ``step``
+    is, for ceil(horizon_s * simulation_frequency) frames. Returns one dict per sample at
+    every_s, 2 every_s, ... horizon_s after the current frame: ``t`` (seconds after now),
+    ``x``, ``y`` (highway-env's world frame, the box centre, as ``state``), ``heading``,
+    ``speed``, ``crashed`` and ``lane_offset`` (from the closest lane's centre line, left
+    positive). A sample between two frames (at 15 Hz, every 0.5 s falls halfway) is their
+    linear interpolation, heading along the shorter arc, as sim-eval resamples frames.
+
+    ``h``, its environment and every random generator are left as they were: the copy has
+    its own generator (and highway-env 1.12.1's IDM draws nothing once made anyway).
+    """
+    return _expert_samples(h, horizon_s, every_s, _expert_frames)
+
+
+def expert_plan_reference(h: Handle, horizon_s: float = 3.0, every_s: float = 0.5) -> list:
+    """``expert_plan`` through ``_expert_frames_reference`` (a whole-environment copy stepped
+    with ``env.step``): the reference the fast path is tested against, bit for bit."""
+    return _expert_samples(h, horizon_s, every_s, _expert_frames_reference)
+
+
+def _expert_samples(h: Handle, horizon_s, every_s, frames_of) -> list:
+    n = _check_plan_args(horizon_s, every_s)
+    sim_f = int(h.base.config["simulation_frequency"])
+    n_frames = int(math.ceil(horizon_s * sim_f - 1e-9))
+    frames = frames_of(h, n_frames)
+    net = h.base.road.network
     out = []
     for j in range(1, n + 1):
         t = j * every_s

@@ -543,6 +543,62 @@ fn highway_expert_query_does_not_disturb_the_environment() {
     }
 }
 
+/// (a') The fast query (a copy of the road only, stepped by `road.act` / `road.step`, with
+/// per-frame neighbour tables) equals the reference query (a deep copy of the whole
+/// environment stepped with `env.step`, `expert_plan_reference`) bit for bit: the two
+/// answers' Python `repr` (round-trip exact for floats, and it tells −0.0 from 0.0) agree
+/// at states along drives on every supported env_id, at 10 and 15 Hz, with a weaving ego
+/// and with the IDM expert driving, over 3 s at 0.5 s and 1 s at 0.1 s. The reference
+/// also checks that every `env.step` of its copy advanced exactly one simulation frame.
+#[test]
+fn highway_fast_expert_query_equals_the_full_env_step_query() {
+    use pyo3::types::PyAnyMethods;
+    let (_lock, env) = venv();
+    let cases: [(&str, u32, u64, bool); 6] = [
+        ("highway-fast-v0", 10, 0, false),
+        ("highway-fast-v0", 15, 1, false),
+        ("highway-fast-v0", 10, 4, true),
+        ("highway-v0", 10, 2, false),
+        ("merge-v0", 10, 0, false),
+        ("roundabout-v0", 10, 3, false),
+    ];
+    let mut compared = 0;
+    for (env_id, f, seed, idm) in cases {
+        let cfg = HighwayConfig {
+            env_id: env_id.into(),
+            simulation_frequency: f,
+            vehicles_count: 20,
+            ..HighwayConfig::default()
+        };
+        Python::attach(|py| {
+            let b = Bridge::make(py, &env, &cfg, seed).unwrap();
+            if idm {
+                b.use_idm_expert().unwrap();
+            }
+            let mut crashed = false;
+            for k in 0..=48 {
+                if k % 6 == 0 {
+                    for (h, e) in [(3.0, 0.5), (1.0, 0.1)] {
+                        let fast = b.call("expert_plan", (b.handle(), h, e)).unwrap();
+                        let full = b.call("expert_plan_reference", (b.handle(), h, e)).unwrap();
+                        let (fast, full) = (fast.repr().unwrap(), full.repr().unwrap());
+                        assert_eq!(
+                            fast.to_string(),
+                            full.to_string(),
+                            "{env_id} @ {f} Hz seed {seed} (idm {idm}), frame {k}, ({h}, {e})"
+                        );
+                        compared += 1;
+                    }
+                }
+                let (a, s) = (0.5 * (k as f64 * 0.3).sin(), 0.06 * (k as f64 * 0.2).sin());
+                crashed |= b.step(a, s, cfg.frame_time_us(k + 1)).unwrap().crashed;
+            }
+            println!("{env_id} @ {f} Hz seed {seed} (idm {idm}): equal; ego crashed: {crashed}");
+        });
+    }
+    assert_eq!(compared, 6 * 9 * 2);
+}
+
 /// (b) At the start of an episode, with the ego already the IDM expert, the query equals the
 /// expert run's own positions at 0.5 … 3.0 s bit for bit: the query steps a deep copy (the
 /// same floats) with `env.step` as the expert run does, and its fresh `IDMVehicle` has the
@@ -723,20 +779,26 @@ fn highway_expert_query_rejects_bad_arguments() {
 }
 
 /// The cost of one 3 s query (6 samples) on highway-fast-v0 at 10 Hz, 20 vehicles: the
-/// median over 50 queries from states along a drive (printed, not asserted).
+/// median over 50 queries from states along a drive, of the fast query (`expert_plan`) and
+/// of the reference one (`expert_plan_reference`, whole-environment copy and `env.step`)
+/// at the same states, alternating (printed, not asserted).
 #[test]
 fn highway_expert_query_cost() {
     let (_lock, env) = venv();
     let cfg = HighwayConfig::default();
-    let mut ms = Python::attach(|py| {
+    let (mut fast, mut full) = Python::attach(|py| {
         let b = Bridge::make(py, &env, &cfg, 0).unwrap();
-        let mut ms = Vec::new();
+        let (mut fast, mut full) = (Vec::new(), Vec::new());
         let mut k = 0;
-        while ms.len() < 50 {
+        while fast.len() < 50 {
             let start = std::time::Instant::now();
             let w = b.expert_waypoints().unwrap();
-            ms.push(start.elapsed().as_secs_f64() * 1e3);
+            fast.push(start.elapsed().as_secs_f64() * 1e3);
             assert!(w.iter().flatten().all(|v| v.is_finite()));
+            let start = std::time::Instant::now();
+            b.call("expert_plan_reference", (b.handle(), 3.0, 0.5))
+                .unwrap();
+            full.push(start.elapsed().as_secs_f64() * 1e3);
             for _ in 0..3 {
                 k += 1;
                 if b.step(0.1, 0.0, cfg.frame_time_us(k)).unwrap().crashed {
@@ -745,18 +807,20 @@ fn highway_expert_query_cost() {
                 }
             }
         }
-        ms
+        (fast, full)
     });
-    ms.sort_by(f64::total_cmp);
-    println!(
-        "expert query (3 s, 6 samples), highway-fast-v0 @ 10 Hz, 20 vehicles: median {:.1} ms over {} queries \
-         (min {:.1}, max {:.1})",
-        (ms[24] + ms[25]) / 2.0,
-        ms.len(),
-        ms[0],
-        ms[ms.len() - 1]
-    );
-    assert!(ms.iter().all(|m| m.is_finite() && *m > 0.0));
+    for (name, ms) in [("fast", &mut fast), ("reference", &mut full)] {
+        ms.sort_by(f64::total_cmp);
+        println!(
+            "expert query ({name}; 3 s, 6 samples), highway-fast-v0 @ 10 Hz, 20 vehicles: median {:.1} ms over {} queries \
+             (min {:.1}, max {:.1})",
+            (ms[24] + ms[25]) / 2.0,
+            ms.len(),
+            ms[0],
+            ms[ms.len() - 1]
+        );
+        assert!(ms.iter().all(|m| m.is_finite() && *m > 0.0));
+    }
 }
 
 /// DAgger on highway-env: iteration 1 rolls the behaviour-cloned planner out in highway-env

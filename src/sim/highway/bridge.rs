@@ -137,6 +137,12 @@ impl<'py> Bridge<'py> {
         Ok(Bridge { module, handle })
     }
 
+    /// The bridge's Python handle of this environment (for calling other bridge functions
+    /// through [`Bridge::call`]).
+    pub fn handle(&self) -> &Bound<'py, PyAny> {
+        &self.handle
+    }
+
     pub fn call(&self, name: &str, args: impl PyCallArgs<'py>) -> Result<Bound<'py, PyAny>> {
         self.module
             .call_method1(name, args)
@@ -164,9 +170,11 @@ impl<'py> Bridge<'py> {
     }
 
     /// What the IDM/MOBIL expert would do from the current frame, whoever drives the ego:
-    /// on a deep copy of the environment the ego is replaced by a fresh `IDMVehicle` in its
-    /// state (position, heading, speed) and the copy is stepped as the expert run is, for
-    /// `horizon_s`; the samples are at `every_s`, 2 `every_s`, … `horizon_s` after now
+    /// on a deep copy of the road (vehicles, objects, random generator) the ego is replaced
+    /// by a fresh `IDMVehicle` in its state (position, heading, speed) and the copy is
+    /// stepped frame by frame as the expert run's `env.step` steps it, for `horizon_s` (bit
+    /// for bit the answer of the whole-environment copy stepped with `env.step`,
+    /// `expert_plan_reference` in the Python bridge, at about half the cost); the samples are at `every_s`, 2 `every_s`, … `horizon_s` after now
     /// (between two frames, their linear interpolation). The environment, its random
     /// generators and the bridge's bookkeeping are left as they were, so querying does
     /// not change the episode. `horizon_s` must be in (0, [`EXPERT_MAX_HORIZON_S`]] and a
