@@ -119,8 +119,8 @@ pub struct RunArgs {
     #[arg(long, default_value = "reports")]
     pub reports: PathBuf,
     /// Also write a rerun recording (default path: artifacts/NAME.rrd).
-    #[arg(long, num_args = 0..=1, default_missing_value = "", value_name = "PATH")]
-    pub rrd: Option<PathBuf>,
+    #[arg(long, num_args = 0..=1, value_name = "PATH")]
+    pub rrd: Option<Option<PathBuf>>,
 }
 
 #[derive(Args, Debug)]
@@ -345,4 +345,31 @@ pub struct CompareArgs {
 
 pub fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run_args(argv: &[&str]) -> RunArgs {
+        match Cli::try_parse_from(argv).expect("parses").command {
+            Command::Run(a) => a,
+            other => panic!("not run: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn rrd_takes_an_optional_path_anywhere_on_the_line() {
+        assert_eq!(run_args(&["sim-eval", "run", "expert-replay"]).rrd, None);
+        // The README's form: the flag last, without a value.
+        assert_eq!(
+            run_args(&["sim-eval", "run", "expert-replay", "--rrd"]).rrd,
+            Some(None)
+        );
+        let a = run_args(&["sim-eval", "run", "--rrd", "x.rrd", "expert-replay"]);
+        assert_eq!(
+            (a.rrd, a.scenario.as_str()),
+            (Some(Some("x.rrd".into())), "expert-replay")
+        );
+    }
 }

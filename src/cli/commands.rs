@@ -164,11 +164,8 @@ pub fn run(a: RunArgs, python_env: Option<PathBuf>) -> Result<()> {
         }
     );
     if let Some(rrd) = a.rrd {
-        let path = if rrd.as_os_str().is_empty() {
-            PathBuf::from("artifacts").join(format!("{}.rrd", sc.name))
-        } else {
-            rrd
-        };
+        let path =
+            rrd.unwrap_or_else(|| PathBuf::from("artifacts").join(format!("{}.rrd", sc.name)));
         record(&sc, &out, &path)?;
     }
     Ok(())
