@@ -139,6 +139,10 @@ pub struct RapierParams {
     pub kinematic_below: f64,
     /// Above this longitudinal speed the model is purely dynamic, m/s (default 2.0).
     pub dynamic_above: f64,
+    /// Keep agents that cannot reach the ego within the step out of the rapier world
+    /// (default true; see "Agent culling" in the module docs). Off, every agent of the
+    /// step's list is a body: the reference the culled world is tested against.
+    pub cull_agents: bool,
 }
 
 impl Default for RapierParams {
@@ -156,6 +160,7 @@ impl Default for RapierParams {
             max_substep: 0.01,
             kinematic_below: 1.0,
             dynamic_above: 2.0,
+            cull_agents: true,
         }
     }
 }
@@ -209,8 +214,9 @@ impl RapierParams {
 }
 
 struct AgentSlot {
-    body: RigidBodyHandle,
-    collider: ColliderHandle,
+    /// The agent's body and collider while it is in the rapier world (within reach of the
+    /// ego, see "Agent culling" in the module docs); `None` while it is culled.
+    handles: Option<(RigidBodyHandle, ColliderHandle)>,
     /// Pose at the start of the current step (world frame).
     prev: Pose2,
     /// Pose at the end of the current step (world frame).
@@ -218,6 +224,36 @@ struct AgentSlot {
     size: [f64; 2],
     seen: u64,
 }
+
+impl AgentSlot {
+    /// Radius of the disk around the box centre that holds the box (half its diagonal), m.
+    fn radius(&self) -> f64 {
+        0.5 * self.size[0].hypot(self.size[1])
+    }
+
+    /// Distance from the point (ox, oy) to the segment the centre sweeps this step, m.
+    fn swept_distance(&self, ox: f64, oy: f64) -> f64 {
+        let (ax, ay) = (self.prev.x - ox, self.prev.y - oy);
+        let (dx, dy) = (self.cur.x - self.prev.x, self.cur.y - self.prev.y);
+        let len2 = dx * dx + dy * dy;
+        let s = if len2 > 0.0 {
+            super::clamp_f(-(ax * dx + ay * dy) / len2, 0.0, 1.0)
+        } else {
+            0.0
+        };
+        (ax + s * dx).hypot(ay + s * dy)
+    }
+
+    fn cuboid(&self) -> SharedShape {
+        SharedShape::cuboid((self.size[0] / 2.0) as f32, (self.size[1] / 2.0) as f32)
+    }
+}
+
+/// How far beyond the predicted reach an agent body may stay in the world before it is
+/// removed (hysteresis, so that an agent near the boundary is not re-inserted every step), m.
+const CULL_HYSTERESIS_M: f64 = 2.0;
+/// Rounding allowance of the culling test (the rapier frame is `f32`, a few metres across), m.
+const CULL_EPS_M: f64 = 1e-3;
 
 /// The rapier2d backend. See the module docs for the model, conventions and measurements.
 pub struct RapierDynamics {
@@ -232,6 +268,13 @@ pub struct RapierDynamics {
     lat_vel: f64,
     step_count: u64,
     contacts: Vec<usize>,
+    /// The ego pose (rapier frame) at each of the step's N + 1 contact configurations.
+    ego_configs: Vec<RPose>,
+    /// Steps whose ego excursion exceeded the predicted one, so that the culled agents were
+    /// tested geometrically (see "Agent culling").
+    fallback_steps: u64,
+    /// Scale of the predicted excursion (1 in use; 0 in a test forces the fallback).
+    excursion_scale: f64,
 }
 
 /// World pose `p` in the frame whose origin is `o` (x, y, yaw, cos yaw, sin yaw), as f32.
@@ -266,6 +309,9 @@ impl RapierDynamics {
             lat_vel: 0.0,
             step_count: 0,
             contacts: Vec::new(),
+            ego_configs: Vec::new(),
+            fallback_steps: 0,
+            excursion_scale: 1.0,
         };
         r.reset(VehicleState::default());
         r
@@ -286,9 +332,21 @@ impl RapierDynamics {
         self.lat_vel
     }
 
-    /// Number of agent bodies currently in the world.
+    /// Number of agents currently tracked (those of the last step's list), culled or not.
     pub fn num_agents(&self) -> usize {
         self.agents.len()
+    }
+
+    /// Number of agent bodies currently in the rapier world (the tracked agents within
+    /// reach of the ego; all of them with [`RapierParams::cull_agents`] off).
+    pub fn num_agent_bodies(&self) -> usize {
+        self.agents.values().filter(|s| s.handles.is_some()).count()
+    }
+
+    /// Steps so far (since `reset`) whose ego excursion exceeded the predicted one, so that
+    /// the culled agents were tested for contact geometrically.
+    pub fn fallback_steps(&self) -> u64 {
+        self.fallback_steps
     }
 
     fn build_world(p: &RapierParams) -> (PhysicsWorld, RigidBodyHandle, ColliderHandle) {
@@ -315,7 +373,8 @@ impl RapierDynamics {
         (world, b, c)
     }
 
-    /// Add, update or remove agent bodies to match `agents` (poses at the end of the step).
+    /// Track `agents` (poses at the end of the step): update the known ones, add new ones
+    /// (culled until [`Self::cull_agents`] puts them in the world), drop the absent ones.
     fn sync_agents(&mut self, agents: &[AgentBox]) {
         self.step_count += 1;
         let tick = self.step_count;
@@ -340,24 +399,17 @@ impl RapierDynamics {
                 slot.cur = a.pose;
                 if slot.size != size {
                     slot.size = size;
-                    if let Some(c) = self.world.colliders.get_mut(slot.collider) {
-                        c.set_shape(SharedShape::cuboid(
-                            (a.length / 2.0) as f32,
-                            (a.width / 2.0) as f32,
-                        ));
+                    if let Some((_, c)) = slot.handles
+                        && let Some(c) = self.world.colliders.get_mut(c)
+                    {
+                        c.set_shape(slot.cuboid());
                     }
                 }
             } else {
-                let body = RigidBodyBuilder::kinematic_position_based();
-                let collider =
-                    ColliderBuilder::cuboid((a.length / 2.0) as f32, (a.width / 2.0) as f32)
-                        .user_data(a.id as u128);
-                let (b, c) = self.world.insert(body, collider);
                 self.agents.insert(
                     a.id,
                     AgentSlot {
-                        body: b,
-                        collider: c,
+                        handles: None,
                         prev: a.pose,
                         cur: a.pose,
                         size,
@@ -366,15 +418,66 @@ impl RapierDynamics {
                 );
             }
         }
-        let gone: Vec<usize> = self
-            .agents
-            .iter()
-            .filter(|(_, s)| s.seen != tick)
-            .map(|(id, _)| *id)
-            .collect();
-        for id in gone {
-            if let Some(slot) = self.agents.remove(&id) {
-                self.world.remove_body(slot.body);
+        let world = &mut self.world;
+        self.agents.retain(|_, s| {
+            if s.seen == tick {
+                return true;
+            }
+            if let Some((b, _)) = s.handles {
+                world.remove_body(b);
+            }
+            false
+        });
+    }
+
+    /// Put in the world the agents whose swept box can come within `reach` of the step's
+    /// start pose (world `origin`), and take out those beyond `reach` + hysteresis.
+    fn cull_agents(&mut self, ox: f64, oy: f64, reach: f64) {
+        let cull = self.params.cull_agents;
+        for (&id, slot) in self.agents.iter_mut() {
+            let d = slot.swept_distance(ox, oy) - slot.radius();
+            match slot.handles {
+                None if !cull || d <= reach => {
+                    let body = RigidBodyBuilder::kinematic_position_based();
+                    let collider = ColliderBuilder::new(slot.cuboid()).user_data(id as u128);
+                    slot.handles = Some(self.world.insert(body, collider));
+                }
+                Some((b, _)) if cull && d > reach + CULL_HYSTERESIS_M => {
+                    self.world.remove_body(b);
+                    slot.handles = None;
+                }
+                _ => {}
+            }
+        }
+    }
+
+    /// Contacts of the culled agents when the ego went further than predicted: each one
+    /// that could reach the ego is tested against it at the step's N + 1 configurations.
+    fn culled_contacts(&mut self, origin: &(f64, f64, f64, f64, f64), reach: f64, n: usize) {
+        let ego_shape = rapier2d::parry::shape::Cuboid::new(RVec::new(
+            (self.params.length / 2.0) as f32,
+            (self.params.width / 2.0) as f32,
+        ));
+        for (&id, slot) in &self.agents {
+            if slot.handles.is_some() || slot.swept_distance(origin.0, origin.1) - slot.radius() > reach
+            {
+                continue;
+            }
+            let shape = rapier2d::parry::shape::Cuboid::new(RVec::new(
+                (slot.size[0] / 2.0) as f32,
+                (slot.size[1] / 2.0) as f32,
+            ));
+            let hit = self.ego_configs.iter().enumerate().any(|(k, ego)| {
+                let p = match k {
+                    0 => slot.prev,
+                    k if k == n => slot.cur,
+                    k => lerp_pose(&slot.prev, &slot.cur, k as f64 / n as f64),
+                };
+                rapier2d::parry::query::intersection_test(ego, &ego_shape, &to_local(origin, &p), &shape)
+                    .is_ok_and(|i| i.intersecting)
+            });
+            if hit {
+                self.contacts.push(id);
             }
         }
     }
@@ -399,6 +502,18 @@ impl RapierDynamics {
             true,
         );
         ego.add_torque(tau as f32, true);
+    }
+
+    /// Predicted largest distance of the ego centre from its start during a step of `dt`:
+    /// |v₀| dt + ½ a dt², with a = 2 × the accel limit + 20 m/s² of lateral acceleration,
+    /// plus 0.25 m. A bound in practice, not a proof: the step checks it (see "Agent
+    /// culling").
+    fn predicted_excursion(&self, dt: f64) -> f64 {
+        let v0 = self.state.speed.hypot(self.lat_vel);
+        let a = 2.0 * self.limits.max_accel.abs() + 20.0;
+        let d = v0 * dt + 0.5 * a * dt * dt + 0.25;
+        // A non-finite prediction keeps every agent in the world.
+        if d.is_finite() { d } else { f64::INFINITY }
     }
 
     fn collect_contacts(&mut self) {
@@ -456,6 +571,11 @@ impl Dynamics for RapierDynamics {
         let origin = (p0.x, p0.y, p0.yaw, c0, s0);
 
         self.sync_agents(agents);
+        // The ego box stays within `ego_radius + excursion` of its start centre, where
+        // `excursion` is the largest distance its centre moves from there during the step.
+        let ego_radius = 0.5 * self.params.length.hypot(self.params.width);
+        let predicted = self.excursion_scale * self.predicted_excursion(dt);
+        self.cull_agents(p0.x, p0.y, ego_radius + predicted + CULL_EPS_M);
         let v_start = RVec::new(self.state.speed as f32, self.lat_vel as f32);
         let w_start = self.state.yaw_rate as f32;
         {
@@ -465,25 +585,41 @@ impl Dynamics for RapierDynamics {
             ego.set_angvel(w_start, true);
         }
         for slot in self.agents.values() {
-            let body = &mut self.world.bodies[slot.body];
-            body.set_position(to_local(&origin, &slot.prev), true);
+            if let Some((b, _)) = slot.handles {
+                self.world.bodies[b].set_position(to_local(&origin, &slot.prev), true);
+            }
         }
+        self.ego_configs.clear();
+        self.ego_configs.push(RPose::IDENTITY);
 
         self.world.integration_parameters.dt = h as f32;
         for k in 1..=n {
             self.apply_ego_forces(act, h);
             let s = k as f64 / n as f64;
             for slot in self.agents.values() {
+                let Some((b, _)) = slot.handles else { continue };
                 let target = if k == n {
                     slot.cur
                 } else {
                     lerp_pose(&slot.prev, &slot.cur, s)
                 };
-                self.world.bodies[slot.body]
-                    .set_next_kinematic_position(to_local(&origin, &target));
+                self.world.bodies[b].set_next_kinematic_position(to_local(&origin, &target));
             }
             self.world.step();
             self.collect_contacts();
+            self.ego_configs
+                .push(*self.world.bodies[self.ego_body].position());
+        }
+        // Culling is exact when the ego stayed within the predicted excursion; otherwise the
+        // culled agents that the actual excursion could reach are tested geometrically.
+        let excursion = self
+            .ego_configs
+            .iter()
+            .map(|p| p.translation.length() as f64)
+            .fold(0.0, f64::max);
+        if self.params.cull_agents && excursion > predicted {
+            self.fallback_steps += 1;
+            self.culled_contacts(&origin, ego_radius + excursion + CULL_EPS_M, n);
         }
         // Zero-length step: refresh the narrow phase at the final configuration.
         self.world.integration_parameters.dt = 0.0;
@@ -848,6 +984,85 @@ mod tests {
             );
         }
         assert_eq!(first, r.state());
+    }
+
+    /// One rapier run through a field of 48 agents (a grid around the path, some moving, one
+    /// crossing at 30 m/s): per step the state bits and contacts, the agent bodies in the
+    /// world, and the fallback steps at the end.
+    fn field_run(cull: bool, excursion_scale: f64) -> (Vec<([u64; 7], Vec<usize>)>, Vec<usize>, u64) {
+        let params = RapierParams {
+            cull_agents: cull,
+            ..Default::default()
+        };
+        let mut r = RapierDynamics::with_params(Limits::default(), params);
+        r.excursion_scale = excursion_scale;
+        r.reset(VehicleState::new(Pose2::new(812.5, 1604.25, 0.4), 8.0));
+        let (mut out, mut bodies) = (Vec::new(), Vec::new());
+        for i in 0..200 {
+            let t = i as f64 * 0.1;
+            let cmd = Actuation {
+                accel: 1.5 * (0.4 * t).sin(),
+                steer: 0.25 * (0.3 * t).cos(),
+            };
+            let mut agents: Vec<AgentBox> = (0..48)
+                .filter(|j| (i + 3 * j) % 37 != 0) // agents leave and come back
+                .map(|j| {
+                    let (gx, gy) = ((j % 8) as f64 - 3.5, (j / 8) as f64 - 2.5);
+                    let v = if j % 3 == 0 { 2.0 + j as f64 * 0.1 } else { 0.0 };
+                    AgentBox {
+                        id: j,
+                        pose: Pose2::new(812.5 + 14.0 * gx + v * t, 1604.25 + 9.0 * gy, 0.05 * j as f64),
+                        length: 3.5 + 0.05 * j as f64,
+                        width: 1.7,
+                    }
+                })
+                .collect();
+            agents.push(AgentBox {
+                id: 99,
+                pose: Pose2::new(812.5 + 30.0 * (t - 6.0), 1604.25 + 20.0, 0.0),
+                length: 4.5,
+                width: 2.0,
+            });
+            let o = r.step(cmd, 0.1, &agents);
+            let s = o.state;
+            out.push((
+                [s.pose.x, s.pose.y, s.pose.yaw, s.speed, s.accel, s.steer, s.yaw_rate]
+                    .map(f64::to_bits),
+                o.contacts,
+            ));
+            bodies.push(r.num_agent_bodies());
+        }
+        (out, bodies, r.fallback_steps())
+    }
+
+    /// The culled world gives the full world's states and contacts bit for bit, and so does
+    /// the geometric fallback (forced by predicting no excursion at all).
+    #[test]
+    fn culled_world_equals_the_full_world() {
+        let (full, full_bodies, _) = field_run(false, 1.0);
+        let (culled, culled_bodies, fallbacks) = field_run(true, 1.0);
+        let (forced, forced_bodies, forced_fallbacks) = field_run(true, 0.0);
+        let hits: usize = full.iter().filter(|(_, c)| !c.is_empty()).count();
+        let ids: std::collections::BTreeSet<usize> =
+            full.iter().flat_map(|(_, c)| c.iter().copied()).collect();
+        println!(
+            "steps with contacts {hits}, agents touched {ids:?}, bodies full {} culled {} forced {} (sums), fallbacks {fallbacks} / forced {forced_fallbacks}",
+            full_bodies.iter().sum::<usize>(),
+            culled_bodies.iter().sum::<usize>(),
+            forced_bodies.iter().sum::<usize>()
+        );
+        assert!(hits >= 5 && ids.len() >= 3, "the run should touch agents: {ids:?}");
+        assert!(full_bodies.iter().all(|&b| b >= 40));
+        assert!(
+            culled_bodies.iter().sum::<usize>() * 4 < full_bodies.iter().sum::<usize>(),
+            "culling should keep most agents out of the world"
+        );
+        assert_eq!(fallbacks, 0, "the predicted excursion held");
+        assert!(forced_fallbacks >= 150, "{forced_fallbacks}");
+        for (i, ((f, c), g)) in full.iter().zip(&culled).zip(&forced).enumerate() {
+            assert_eq!(f, c, "culled differs at step {i}");
+            assert_eq!(f, g, "fallback differs at step {i}");
+        }
     }
 
     #[test]
