@@ -98,3 +98,74 @@ fn indexed_agents_near_equals_a_scan_over_every_agent() {
     }
     assert!(found > 1000, "only {found} agents found in all");
 }
+
+/// rapier2d with agent culling (only the agents that can reach the ego this step are rapier
+/// bodies) against the full world (every box a body), on every mini scene: from the log's
+/// ego state every 4 s, 8 s (80 steps) with every collision partner of the log, under the
+/// log's own accel and steer and under the log's plus 2 m/s² and a weave (so that the ego
+/// runs into traffic). The states must agree bit for bit and the contacts exactly.
+#[test]
+fn culled_rapier_world_equals_the_full_world_on_mini() {
+    use sim_eval::sim::dynamics::{Actuation, Dynamics, Limits, RapierDynamics, RapierParams};
+    use sim_eval::sim::log_replay::log_vehicle_state;
+
+    let logs = mini();
+    let limits = Limits::default();
+    let (mut steps, mut contact_steps, mut bodies_full, mut bodies_culled) = (0, 0, 0, 0);
+    let mut fallbacks = 0;
+    for log in &logs {
+        let (t0, t1) = log.time_span();
+        for start in (0..).map(|k| t0 + k * 4_000_000).take_while(|t| t + 8_000_000 <= t1) {
+            for push in [false, true] {
+                let run = |cull: bool| {
+                    let params = RapierParams {
+                        cull_agents: cull,
+                        ..Default::default()
+                    };
+                    let mut r = RapierDynamics::with_params(limits, params);
+                    r.reset(log_vehicle_state(log, start, &limits).unwrap());
+                    let mut out = Vec::new();
+                    let mut bodies = 0;
+                    for k in 1..=80i64 {
+                        let t = start + k * 100_000;
+                        let s = log_vehicle_state(log, t, &limits).unwrap();
+                        let mut cmd = Actuation {
+                            accel: s.accel,
+                            steer: s.steer,
+                        };
+                        if push {
+                            cmd.accel += 2.0;
+                            cmd.steer += 0.2 * (k as f64 * 0.15).sin();
+                        }
+                        let o = r.step(cmd, 0.1, &agents_at(log, t));
+                        bodies += r.num_agent_bodies();
+                        let s = o.state;
+                        out.push((
+                            [s.pose.x, s.pose.y, s.pose.yaw, s.speed, s.yaw_rate].map(f64::to_bits),
+                            o.contacts,
+                        ));
+                    }
+                    (out, bodies, r.fallback_steps())
+                };
+                let (full, bf, _) = run(false);
+                let (culled, bc, fb) = run(true);
+                for (k, (f, c)) in full.iter().zip(&culled).enumerate() {
+                    assert_eq!(f, c, "{} from {start} (push {push}), step {}", log.name, k + 1);
+                }
+                steps += full.len();
+                contact_steps += full.iter().filter(|(_, c)| !c.is_empty()).count();
+                bodies_full += bf;
+                bodies_culled += bc;
+                fallbacks += fb;
+            }
+        }
+    }
+    println!(
+        "{steps} steps, {contact_steps} with contacts; agent bodies per step: full {:.1}, culled {:.2}; fallback steps {fallbacks}",
+        bodies_full as f64 / steps as f64,
+        bodies_culled as f64 / steps as f64
+    );
+    assert!(steps >= 1000, "{steps}");
+    assert!(contact_steps >= 10, "the runs should touch agents: {contact_steps}");
+    assert!(bodies_culled * 5 < bodies_full, "culling keeps most agents out");
+}
