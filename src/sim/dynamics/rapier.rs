@@ -58,18 +58,39 @@
 //! The ego collider (4.084 × 1.730 m cuboid) is a **sensor** with zero density (the mass
 //! comes from the rigid body's own mass properties), so agents never push the ego: the ego
 //! state is only ever driven by the tyre forces. Agents are kinematic position-based bodies
-//! with solid cuboid colliders (length × width of the [`AgentBox`]), created when an id first
-//! appears, moved with `set_next_kinematic_position` on every substep (linear interpolation
-//! from the previous pose to the new one), and removed when absent. `StepOutcome.contacts`
-//! lists the agents whose collider intersects the ego's in rapier's narrow phase at any of
-//! the N + 1 configurations of the step (start, after every substep; a final zero-length
-//! rapier step refreshes the narrow phase at the end pose). Agent–agent pairs are not tested
+//! with solid cuboid colliders (length × width of the [`AgentBox`]), moved with
+//! `set_next_kinematic_position` on every substep (linear interpolation from the previous
+//! pose to the new one); an agent is tracked from the step its id first appears until the
+//! first step it is absent. `StepOutcome.contacts` lists the agents whose box intersects the
+//! ego's at any of the N + 1 configurations of the step (start, after every substep): the
+//! first N from rapier's narrow phase (a rapier step sees the configuration at its start),
+//! the end pose with the narrow phase's own parry query (`intersection_test`), which saves
+//! an eleventh, zero-length rapier step. Agent–agent pairs are not tested
 //! (kinematic–kinematic pairs are inactive in rapier).
+//!
+//! # Agent culling
+//!
+//! Only the agents that can touch the ego within the step are rapier bodies (a nuScenes
+//! mini step has ≈ 57 collision partners; ≈ 0.5 of them are bodies on average). The bound:
+//! the ego box stays inside the disk of radius r_e + E about its start centre, where r_e is
+//! half its diagonal and E the largest distance its centre moves from there during the step;
+//! an agent box stays inside the disk of radius r_a (half its diagonal) about a centre that
+//! moves on the segment from its previous to its new centre. If the segment is farther than
+//! r_e + E + r_a from the ego's start centre the boxes cannot touch at any configuration.
+//! Before the step E is predicted as |v₀| dt + ½ a dt² + 0.25 m, a = 2 × the accel limit +
+//! 20 m/s² (0.1 s at 10 m/s: 1.6 m against ≈ 1.0 m driven); agents within that reach are
+//! inserted, and removed once they are 2 m beyond it. After the step the actual E is
+//! measured from the substep poses; if it exceeds the prediction (never seen on mini), the
+//! culled agents within the actual reach are tested with the same parry query at the N + 1
+//! configurations. The ego never feels the agents (a sensor), so culling changes no state;
+//! contacts and states are bit-identical to the world with every agent a body
+//! ([`RapierParams::cull_agents`] = false), tested on a synthetic field (forcing the
+//! fallback too) and on every mini scene (`tests/fast_paths.rs`).
 //!
 //! # Determinism
 //!
 //! rapier2d is built with `enhanced-determinism`; agents are kept in a `BTreeMap` and
-//! inserted in input order; contacts are sorted. The same sequence of `reset`/`step` inputs
+//! inserted into the world in id order as they come within reach; contacts are sorted. The same sequence of `reset`/`step` inputs
 //! gives bit-identical states and contacts (tested).
 //!
 //! # Accuracy against the kinematic backend (measured, unit tests, dt = 0.1 s)
@@ -93,16 +114,19 @@
 //! that from the displacement it reads back (and h/2 · Δω from the heading). That makes the
 //! position update trapezoidal.
 //!
-//! # Cost (measured, release, 2-core build machine under a load average of ≈ 3)
+//! # Cost (measured, release, the 2-core Intel Xeon machine under a load average of ≈ 7.5)
 //!
-//! ≈ 3.4 × 10⁴ steps/s (29 µs per 0.1 s step = 10 substeps + 1 zero-length rapier step)
-//! with no agents; ≈ 1.3 × 10⁴ steps/s (79 µs) with 20 agent boxes near the ego
-//! (`rapier_throughput`, an ignored test: `cargo test --release --lib -- rapier_throughput
-//! --ignored --nocapture --test-threads=1`).
+//! The closed loop on nuscenes-mini-val (39 episodes × 80 steps, ≈ 57 collision partners
+//! per step, ≈ 0.5 of them bodies): 15,162–21,524 sim steps/s, of which the dynamics step is
+//! ≈ 30 µs (10 rapier substeps); before culling, with every agent a body and the
+//! zero-length step, 3,645–3,809 steps/s (≈ 245 µs) in the same runs
+//! (`sim-eval-bench --closed-loop-only`, rapier2d row; see docs/benchmarks.md).
 
 use std::collections::BTreeMap;
 
 use rapier2d::math::{Pose as RPose, Vector as RVec};
+use rapier2d::parry::query::intersection_test;
+use rapier2d::parry::shape::Cuboid;
 use rapier2d::prelude::{
     ActiveCollisionTypes, ColliderBuilder, ColliderHandle, MassProperties, PhysicsWorld,
     RigidBodyBuilder, RigidBodyHandle, SharedShape,
@@ -246,6 +270,10 @@ impl AgentSlot {
 
     fn cuboid(&self) -> SharedShape {
         SharedShape::cuboid((self.size[0] / 2.0) as f32, (self.size[1] / 2.0) as f32)
+    }
+
+    fn parry_cuboid(&self) -> Cuboid {
+        Cuboid::new(RVec::new((self.size[0] / 2.0) as f32, (self.size[1] / 2.0) as f32))
     }
 }
 
@@ -454,26 +482,20 @@ impl RapierDynamics {
     /// Contacts of the culled agents when the ego went further than predicted: each one
     /// that could reach the ego is tested against it at the step's N + 1 configurations.
     fn culled_contacts(&mut self, origin: &(f64, f64, f64, f64, f64), reach: f64, n: usize) {
-        let ego_shape = rapier2d::parry::shape::Cuboid::new(RVec::new(
-            (self.params.length / 2.0) as f32,
-            (self.params.width / 2.0) as f32,
-        ));
+        let ego_shape = self.ego_cuboid();
         for (&id, slot) in &self.agents {
             if slot.handles.is_some() || slot.swept_distance(origin.0, origin.1) - slot.radius() > reach
             {
                 continue;
             }
-            let shape = rapier2d::parry::shape::Cuboid::new(RVec::new(
-                (slot.size[0] / 2.0) as f32,
-                (slot.size[1] / 2.0) as f32,
-            ));
+            let shape = slot.parry_cuboid();
             let hit = self.ego_configs.iter().enumerate().any(|(k, ego)| {
                 let p = match k {
                     0 => slot.prev,
                     k if k == n => slot.cur,
                     k => lerp_pose(&slot.prev, &slot.cur, k as f64 / n as f64),
                 };
-                rapier2d::parry::query::intersection_test(ego, &ego_shape, &to_local(origin, &p), &shape)
+                intersection_test(ego, &ego_shape, &to_local(origin, &p), &shape)
                     .is_ok_and(|i| i.intersecting)
             });
             if hit {
@@ -502,6 +524,10 @@ impl RapierDynamics {
             true,
         );
         ego.add_torque(tau as f32, true);
+    }
+
+    fn ego_cuboid(&self) -> Cuboid {
+        Cuboid::new(RVec::new((self.params.length / 2.0) as f32, (self.params.width / 2.0) as f32))
     }
 
     /// Predicted largest distance of the ego centre from its start during a step of `dt`:
@@ -621,11 +647,19 @@ impl Dynamics for RapierDynamics {
             self.fallback_steps += 1;
             self.culled_contacts(&origin, ego_radius + excursion + CULL_EPS_M, n);
         }
-        // Zero-length step: refresh the narrow phase at the final configuration.
-        self.world.integration_parameters.dt = 0.0;
-        self.world.step();
-        self.collect_contacts();
-        self.world.integration_parameters.dt = h as f32;
+        // The narrow phase of a rapier step sees the configuration at its start, so the
+        // final configuration is tested here, with the same shape query the narrow phase
+        // uses (a zero-length rapier step did it before, at the cost of an eleventh step).
+        let ego_end = self.ego_configs[n];
+        let ego_shape = self.ego_cuboid();
+        for (&id, slot) in &self.agents {
+            if slot.handles.is_some()
+                && intersection_test(&ego_end, &ego_shape, &to_local(&origin, &slot.cur), &slot.parry_cuboid())
+                    .is_ok_and(|i| i.intersecting)
+            {
+                self.contacts.push(id);
+            }
+        }
 
         // Read back the displacement in the start frame and compose it in f64.
         let ego = &mut self.world.bodies[self.ego_body];
