@@ -115,7 +115,10 @@ fn culled_rapier_world_equals_the_full_world_on_mini() {
     let mut fallbacks = 0;
     for log in &logs {
         let (t0, t1) = log.time_span();
-        for start in (0..).map(|k| t0 + k * 4_000_000).take_while(|t| t + 8_000_000 <= t1) {
+        for start in (0..)
+            .map(|k| t0 + k * 4_000_000)
+            .take_while(|t| t + 8_000_000 <= t1)
+        {
             for push in [false, true] {
                 let run = |cull: bool| {
                     let params = RapierParams {
@@ -150,7 +153,13 @@ fn culled_rapier_world_equals_the_full_world_on_mini() {
                 let (full, bf, _) = run(false);
                 let (culled, bc, fb) = run(true);
                 for (k, (f, c)) in full.iter().zip(&culled).enumerate() {
-                    assert_eq!(f, c, "{} from {start} (push {push}), step {}", log.name, k + 1);
+                    assert_eq!(
+                        f,
+                        c,
+                        "{} from {start} (push {push}), step {}",
+                        log.name,
+                        k + 1
+                    );
                 }
                 steps += full.len();
                 contact_steps += full.iter().filter(|(_, c)| !c.is_empty()).count();
@@ -166,6 +175,12 @@ fn culled_rapier_world_equals_the_full_world_on_mini() {
         bodies_culled as f64 / steps as f64
     );
     assert!(steps >= 1000, "{steps}");
-    assert!(contact_steps >= 10, "the runs should touch agents: {contact_steps}");
-    assert!(bodies_culled * 5 < bodies_full, "culling keeps most agents out");
+    assert!(
+        contact_steps >= 10,
+        "the runs should touch agents: {contact_steps}"
+    );
+    assert!(
+        bodies_culled * 5 < bodies_full,
+        "culling keeps most agents out"
+    );
 }

@@ -273,7 +273,10 @@ impl AgentSlot {
     }
 
     fn parry_cuboid(&self) -> Cuboid {
-        Cuboid::new(RVec::new((self.size[0] / 2.0) as f32, (self.size[1] / 2.0) as f32))
+        Cuboid::new(RVec::new(
+            (self.size[0] / 2.0) as f32,
+            (self.size[1] / 2.0) as f32,
+        ))
     }
 }
 
@@ -484,7 +487,8 @@ impl RapierDynamics {
     fn culled_contacts(&mut self, origin: &(f64, f64, f64, f64, f64), reach: f64, n: usize) {
         let ego_shape = self.ego_cuboid();
         for (&id, slot) in &self.agents {
-            if slot.handles.is_some() || slot.swept_distance(origin.0, origin.1) - slot.radius() > reach
+            if slot.handles.is_some()
+                || slot.swept_distance(origin.0, origin.1) - slot.radius() > reach
             {
                 continue;
             }
@@ -527,7 +531,10 @@ impl RapierDynamics {
     }
 
     fn ego_cuboid(&self) -> Cuboid {
-        Cuboid::new(RVec::new((self.params.length / 2.0) as f32, (self.params.width / 2.0) as f32))
+        Cuboid::new(RVec::new(
+            (self.params.length / 2.0) as f32,
+            (self.params.width / 2.0) as f32,
+        ))
     }
 
     /// Predicted largest distance of the ego centre from its start during a step of `dt`:
@@ -654,8 +661,13 @@ impl Dynamics for RapierDynamics {
         let ego_shape = self.ego_cuboid();
         for (&id, slot) in &self.agents {
             if slot.handles.is_some()
-                && intersection_test(&ego_end, &ego_shape, &to_local(&origin, &slot.cur), &slot.parry_cuboid())
-                    .is_ok_and(|i| i.intersecting)
+                && intersection_test(
+                    &ego_end,
+                    &ego_shape,
+                    &to_local(&origin, &slot.cur),
+                    &slot.parry_cuboid(),
+                )
+                .is_ok_and(|i| i.intersecting)
             {
                 self.contacts.push(id);
             }
@@ -1023,7 +1035,10 @@ mod tests {
     /// One rapier run through a field of 48 agents (a grid around the path, some moving, one
     /// crossing at 30 m/s): per step the state bits and contacts, the agent bodies in the
     /// world, and the fallback steps at the end.
-    fn field_run(cull: bool, excursion_scale: f64) -> (Vec<([u64; 7], Vec<usize>)>, Vec<usize>, u64) {
+    fn field_run(
+        cull: bool,
+        excursion_scale: f64,
+    ) -> (Vec<([u64; 7], Vec<usize>)>, Vec<usize>, u64) {
         let params = RapierParams {
             cull_agents: cull,
             ..Default::default()
@@ -1042,10 +1057,18 @@ mod tests {
                 .filter(|j| (i + 3 * j) % 37 != 0) // agents leave and come back
                 .map(|j| {
                     let (gx, gy) = ((j % 8) as f64 - 3.5, (j / 8) as f64 - 2.5);
-                    let v = if j % 3 == 0 { 2.0 + j as f64 * 0.1 } else { 0.0 };
+                    let v = if j % 3 == 0 {
+                        2.0 + j as f64 * 0.1
+                    } else {
+                        0.0
+                    };
                     AgentBox {
                         id: j,
-                        pose: Pose2::new(812.5 + 14.0 * gx + v * t, 1604.25 + 9.0 * gy, 0.05 * j as f64),
+                        pose: Pose2::new(
+                            812.5 + 14.0 * gx + v * t,
+                            1604.25 + 9.0 * gy,
+                            0.05 * j as f64,
+                        ),
                         length: 3.5 + 0.05 * j as f64,
                         width: 1.7,
                     }
@@ -1060,8 +1083,10 @@ mod tests {
             let o = r.step(cmd, 0.1, &agents);
             let s = o.state;
             out.push((
-                [s.pose.x, s.pose.y, s.pose.yaw, s.speed, s.accel, s.steer, s.yaw_rate]
-                    .map(f64::to_bits),
+                [
+                    s.pose.x, s.pose.y, s.pose.yaw, s.speed, s.accel, s.steer, s.yaw_rate,
+                ]
+                .map(f64::to_bits),
                 o.contacts,
             ));
             bodies.push(r.num_agent_bodies());
@@ -1085,7 +1110,10 @@ mod tests {
             culled_bodies.iter().sum::<usize>(),
             forced_bodies.iter().sum::<usize>()
         );
-        assert!(hits >= 5 && ids.len() >= 3, "the run should touch agents: {ids:?}");
+        assert!(
+            hits >= 5 && ids.len() >= 3,
+            "the run should touch agents: {ids:?}"
+        );
         assert!(full_bodies.iter().all(|&b| b >= 40));
         assert!(
             culled_bodies.iter().sum::<usize>() * 4 < full_bodies.iter().sum::<usize>(),
