@@ -1,6 +1,6 @@
 //! The highway-env backend through the pyo3 bridge. These need the venv with the pinned
-//! requirements: CI sets `VIRTUAL_ENV`; without it they fail (never skip) with a message
-//! saying so.
+//! requirements (`$VIRTUAL_ENV`, else the repository's `.venv`, which `scripts/test` makes);
+//! without one they fail (never skip) with a message saying so.
 
 mod common;
 use common::venv;

@@ -2,8 +2,8 @@
 //! lane map it builds.
 //!
 //! Environment (the tests panic when it is missing; they never skip):
-//! * `VIRTUAL_ENV`: a venv with numpy (`python/requirements.txt`); its `bin/python` also writes
-//!   the malformed pickles of the bad-input tests.
+//! * `VIRTUAL_ENV`, else the repository's `.venv`: a venv with numpy (`python/requirements.txt`);
+//!   its `bin/python` also writes the malformed pickles of the bad-input tests.
 //! * `NUSCENES_DATAROOT`: the nuScenes tables (the folder that holds `v1.0-mini/`), the
 //!   reference the ScenarioNet scenes are compared with.
 //! * `SCENARIONET_PATH`: the folder of ScenarioNet scenario pickles of the same scenes;
@@ -41,13 +41,9 @@ fn scenarionet_dir() -> PathBuf {
 }
 
 fn venv() -> PythonEnv {
-    if std::env::var_os("VIRTUAL_ENV").is_none_or(|v| v.is_empty()) {
-        panic!(
-            "set VIRTUAL_ENV to a venv with numpy (python3.11 -m venv .venv && .venv/bin/pip \
-             install -r python/requirements.txt) to run the ScenarioNet tests"
-        );
-    }
-    resolve_python_env(None).expect("resolve VIRTUAL_ENV")
+    resolve_python_env(None).unwrap_or_else(|e| {
+        panic!("the ScenarioNet tests need a venv with numpy (scripts/test makes .venv): {e:#}")
+    })
 }
 
 fn venv_python() -> PathBuf {
@@ -830,7 +826,7 @@ fn fresh_process_checks() {
     if let Ok(mode) = std::env::var(CHILD_ENV) {
         return child(&mode);
     }
-    let _ = venv(); // the clear message when VIRTUAL_ENV is unset
+    let _ = venv(); // the clear message when there is no venv
 
     // A venv without numpy: the install command is named.
     let fake = tempfile::tempdir().unwrap();

@@ -2948,7 +2948,8 @@ struct BenchArgs {
     /// python/bench-requirements.txt); without it PyTorch is reported as not available.
     #[arg(long, env = "SIM_EVAL_TORCH_PYTHON")]
     torch_python: Option<PathBuf>,
-    /// Python venv with highway-env for the bridge section [default: $VIRTUAL_ENV].
+    /// Python venv with highway-env for the bridge section
+    /// [default: $VIRTUAL_ENV, else the repository's .venv].
     #[arg(long, env = "VIRTUAL_ENV")]
     python_env: Option<PathBuf>,
     /// Write the report as JSON here too.

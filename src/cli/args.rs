@@ -18,7 +18,7 @@ use crate::planner::encoding::{Encoding, Loss};
 )]
 pub struct Cli {
     /// Python venv for highway-env and ScenarioNet (holds lib/python3.X/site-packages)
-    /// [default: $VIRTUAL_ENV]
+    /// [default: $VIRTUAL_ENV, else the repository's .venv]
     #[arg(long, global = true)]
     pub python_env: Option<PathBuf>,
     #[command(subcommand)]

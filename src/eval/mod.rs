@@ -21,7 +21,8 @@ pub struct RunContext {
     pub cache_dir: PathBuf,
     pub threads: usize,
     pub progress: bool,
-    /// The Python venv for highway-env and ScenarioNet (`--python-env`); `None`: `$VIRTUAL_ENV`.
+    /// The Python venv for highway-env and ScenarioNet (`--python-env`); `None`: `$VIRTUAL_ENV`,
+    /// else the repository's `.venv`.
     pub python_env: Option<PathBuf>,
 }
 

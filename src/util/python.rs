@@ -4,6 +4,11 @@
 //!
 //! `VIRTUAL_ENV` alone does not make a venv visible to an embedded interpreter, so its
 //! `lib/python3.X/site-packages` is put on `sys.path` explicitly.
+//!
+//! The venv is `--python-env`, else `$VIRTUAL_ENV`, else the repository's `.venv` (the one
+//! `scripts/test` makes). The last default lets the test command run without exporting
+//! `VIRTUAL_ENV`: pyo3's build script reads that variable, so exporting it would make
+//! `cargo test` rebuild what `cargo run` built.
 
 use anyhow::{Result, bail};
 use pyo3::prelude::*;
@@ -11,7 +16,7 @@ use pyo3::types::PyModule;
 use std::path::{Path, PathBuf};
 
 /// The install command quoted in errors.
-pub const INSTALL_HINT: &str = "python3.11 -m venv .venv && .venv/bin/pip install -r python/requirements.txt, then set VIRTUAL_ENV=$PWD/.venv or pass --python-env .venv";
+pub const INSTALL_HINT: &str = "python3.11 -m venv .venv && .venv/bin/pip install -r python/requirements.txt in the repository (found as .venv there), or set VIRTUAL_ENV or pass --python-env to another venv";
 
 /// A resolved Python environment.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -34,16 +39,32 @@ pub fn python_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("python")
 }
 
-/// The venv from `flag` (the command line's `--python-env`), else `$VIRTUAL_ENV`.
+/// The repository's venv: the `.venv` beside [`python_dir`] (`./.venv` from the repository
+/// root, else the one beside the crate's manifest).
+pub fn default_venv() -> PathBuf {
+    python_dir().with_file_name(".venv")
+}
+
+/// The venv from `flag` (the command line's `--python-env`), else `$VIRTUAL_ENV`, else
+/// [`default_venv`] when it exists.
 pub fn resolve_python_env(flag: Option<&Path>) -> Result<PythonEnv> {
-    let venv = match flag {
-        Some(p) => p.to_path_buf(),
-        None => match std::env::var_os("VIRTUAL_ENV") {
-            Some(v) if !v.is_empty() => PathBuf::from(v),
-            _ => bail!(
-                "no Python environment: set VIRTUAL_ENV or pass --python-env. To create one: {INSTALL_HINT}"
-            ),
-        },
+    resolve_from(flag, std::env::var_os("VIRTUAL_ENV"), &default_venv())
+}
+
+/// [`resolve_python_env`] with its environment passed in.
+fn resolve_from(
+    flag: Option<&Path>,
+    virtual_env: Option<std::ffi::OsString>,
+    default: &Path,
+) -> Result<PythonEnv> {
+    let venv = match (flag, virtual_env) {
+        (Some(p), _) => p.to_path_buf(),
+        (None, Some(v)) if !v.is_empty() => PathBuf::from(v),
+        _ if default.is_dir() => default.to_path_buf(),
+        _ => bail!(
+            "no Python environment: {} does not exist, VIRTUAL_ENV is unset and no --python-env was given. To create one: {INSTALL_HINT}",
+            default.display()
+        ),
     };
     if venv.exists() && !venv.is_dir() {
         bail!(
@@ -120,6 +141,52 @@ pub fn py_err(context: &str) -> impl Fn(PyErr) -> anyhow::Error + '_ {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn venv_in(d: &Path) -> PathBuf {
+        let v = d.join(".venv");
+        std::fs::create_dir_all(v.join("lib/python3.11/site-packages")).unwrap();
+        v
+    }
+
+    #[test]
+    fn the_repository_venv_is_the_last_default() {
+        let d = tempfile::tempdir().unwrap();
+        let default = venv_in(d.path());
+        let other = tempfile::tempdir().unwrap();
+        let other = venv_in(other.path());
+        // Neither flag nor VIRTUAL_ENV: the repository's .venv.
+        assert_eq!(resolve_from(None, None, &default).unwrap().venv, default);
+        assert_eq!(
+            resolve_from(None, Some("".into()), &default).unwrap().venv,
+            default
+        );
+        // VIRTUAL_ENV before it, the flag before both.
+        assert_eq!(
+            resolve_from(None, Some(other.clone().into()), &default)
+                .unwrap()
+                .venv,
+            other
+        );
+        assert_eq!(
+            resolve_from(Some(&default), Some(other.clone().into()), &other)
+                .unwrap()
+                .venv,
+            default
+        );
+    }
+
+    #[test]
+    fn no_venv_anywhere_names_the_default_and_the_install_command() {
+        let d = tempfile::tempdir().unwrap();
+        let missing = d.path().join(".venv");
+        let e = resolve_from(None, None, &missing).unwrap_err().to_string();
+        assert!(
+            e.contains(&missing.display().to_string())
+                && e.contains("VIRTUAL_ENV")
+                && e.contains("pip install -r python/requirements.txt"),
+            "{e}"
+        );
+    }
 
     #[test]
     fn missing_venv_names_the_install_command() {

@@ -22,7 +22,7 @@ pub fn dataroot() -> PathBuf {
 }
 
 /// A run context on the mini data with the planner cache in `cache` (2 threads, no progress
-/// bars, the venv from `$VIRTUAL_ENV`).
+/// bars, the venv from `$VIRTUAL_ENV`, else the repository's `.venv`).
 pub fn ctx(cache: &Path) -> RunContext {
     RunContext {
         dataroot: dataroot(),
@@ -42,21 +42,14 @@ pub fn write_scenario(dir: &Path, name: &str, body: &str) -> String {
 
 static PYTHON: Mutex<()> = Mutex::new(());
 
-/// The venv from `$VIRTUAL_ENV` (highway-env, numpy), with a lock that serialises the tests
-/// of one binary that use the embedded interpreter.
+/// The venv from `$VIRTUAL_ENV`, else the repository's `.venv` (highway-env, numpy), with a
+/// lock that serialises the tests of one binary that use the embedded interpreter.
 pub fn venv() -> (MutexGuard<'static, ()>, PythonEnv) {
     let guard = PYTHON.lock().unwrap_or_else(|e| e.into_inner());
-    if std::env::var_os("VIRTUAL_ENV").is_none_or(|v| v.is_empty()) {
-        panic!(
-            "these tests need VIRTUAL_ENV set to a venv with python/requirements.txt installed \
-             (e.g. VIRTUAL_ENV=$PWD/.venv; create it with: python3.11 -m venv .venv && \
-             .venv/bin/pip install -r python/requirements.txt)"
-        );
-    }
-    (
-        guard,
-        resolve_python_env(None).expect("VIRTUAL_ENV is set but is not a usable venv"),
-    )
+    let env = resolve_python_env(None).unwrap_or_else(|e| {
+        panic!("these tests need a venv with python/requirements.txt installed (scripts/test makes .venv): {e:#}")
+    });
+    (guard, env)
 }
 
 /// Path of the built `sim-eval` binary.
