@@ -11,11 +11,16 @@ use crate::util::geometry::wrap_angle;
 /// Consecutive points closer than this are merged, metres.
 const MERGE_EPS: f64 = 1e-6;
 
+/// Segments per bounding box of the projection's index.
+const BLOCK: usize = 16;
+
 /// A route polyline with cumulative arc length (at least two distinct points).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Route {
     pts: Vec<[f64; 2]>,
     s: Vec<f64>,
+    /// Bounding box `[min x, min y, max x, max y]` of each run of [`BLOCK`] segments.
+    blocks: Vec<[f64; 4]>,
 }
 
 /// A point's position in the route's Frenet frame.
@@ -54,7 +59,30 @@ impl Route {
                 }
             }
         }
-        (pts.len() >= 2).then_some(Route { pts, s })
+        if pts.len() < 2 {
+            return None;
+        }
+        let blocks = (0..pts.len() - 1)
+            .step_by(BLOCK)
+            .map(|i0| {
+                let mut b = [
+                    f64::INFINITY,
+                    f64::INFINITY,
+                    f64::NEG_INFINITY,
+                    f64::NEG_INFINITY,
+                ];
+                for p in &pts[i0..(i0 + BLOCK + 1).min(pts.len())] {
+                    b = [
+                        b[0].min(p[0]),
+                        b[1].min(p[1]),
+                        b[2].max(p[0]),
+                        b[3].max(p[1]),
+                    ];
+                }
+                b
+            })
+            .collect();
+        Some(Route { pts, s, blocks })
     }
 
     pub fn points(&self) -> &[[f64; 2]] {
@@ -65,9 +93,81 @@ impl Route {
         self.s[self.s.len() - 1]
     }
 
-    /// The projection of `p` (see the module docs for the ends).
+    /// The projection of `p` (see the module docs for the ends): the nearest segment, the
+    /// first one on a tie — exactly what a scan over every segment ([`Route::frenet_within`]
+    /// over all arc lengths) gives, found faster. The segments come in blocks with bounding
+    /// boxes; one block's nearest segment bounds the answer from above, and every block whose
+    /// box is farther than that bound (with a margin far above rounding) cannot hold the
+    /// answer, so only the other blocks are scanned, in order, as the full scan would. The
+    /// end blocks are always scanned (their end segments extend past the box).
     pub fn frenet(&self, p: [f64; 2]) -> Frenet {
-        self.frenet_within(p, f64::NEG_INFINITY, f64::INFINITY)
+        let nseg = self.pts.len() - 1;
+        let nb = self.blocks.len();
+        if nb <= 2 {
+            return self.frenet_within(p, f64::NEG_INFINITY, f64::INFINITY);
+        }
+        let lb2 = |b: &[f64; 4]| {
+            let dx = (b[0] - p[0]).max(0.0).max(p[0] - b[2]);
+            let dy = (b[1] - p[1]).max(0.0).max(p[1] - b[3]);
+            dx * dx + dy * dy
+        };
+        let segs = |k: usize| k * BLOCK..((k + 1) * BLOCK).min(nseg);
+        let nearest = (1..nb - 1)
+            .min_by(|&a, &b| lb2(&self.blocks[a]).total_cmp(&lb2(&self.blocks[b])))
+            .expect("three or more blocks");
+        let bound = segs(nearest)
+            .map(|i| self.segment_projection(p, i).0)
+            .fold(f64::INFINITY, f64::min);
+        let cutoff = bound + 1e-6 * (1.0 + bound);
+        let mut best = (
+            f64::INFINITY,
+            Frenet {
+                s: 0.0,
+                lateral: 0.0,
+                segment: 0,
+            },
+        );
+        for k in 0..nb {
+            if k != 0 && k != nb - 1 && lb2(&self.blocks[k]) > cutoff {
+                continue;
+            }
+            for i in segs(k) {
+                let c = self.segment_projection(p, i);
+                if c.0 < best.0 {
+                    best = c;
+                }
+            }
+        }
+        best.1
+    }
+
+    /// The squared distance from `p` to segment `i` (the end segments extended past the
+    /// route's ends) and the projection onto it.
+    #[inline]
+    fn segment_projection(&self, p: [f64; 2], i: usize) -> (f64, Frenet) {
+        let nseg = self.pts.len() - 1;
+        let (a, b) = (self.pts[i], self.pts[i + 1]);
+        let l = self.s[i + 1] - self.s[i];
+        let (ux, uy) = ((b[0] - a[0]) / l, (b[1] - a[1]) / l);
+        let (px, py) = (p[0] - a[0], p[1] - a[1]);
+        let mut t = px * ux + py * uy;
+        if i > 0 {
+            t = t.max(0.0);
+        }
+        if i + 1 < nseg {
+            t = t.min(l);
+        }
+        let (qx, qy) = (a[0] + ux * t, a[1] + uy * t);
+        let d2 = (p[0] - qx).powi(2) + (p[1] - qy).powi(2);
+        let lateral = ux * py - uy * px; // cross: left positive
+        (
+            d2,
+            Frenet {
+                s: self.s[i] + t,
+                lateral,
+                segment: i,
+            },
+        )
     }
 
     /// The projection of `p` onto the segments that overlap arc lengths `[s_lo, s_hi]` (the
@@ -89,29 +189,9 @@ impl Route {
             },
         );
         for i in first..last {
-            let (a, b) = (self.pts[i], self.pts[i + 1]);
-            let l = self.s[i + 1] - self.s[i];
-            let (ux, uy) = ((b[0] - a[0]) / l, (b[1] - a[1]) / l);
-            let (px, py) = (p[0] - a[0], p[1] - a[1]);
-            let mut t = px * ux + py * uy;
-            if i > 0 {
-                t = t.max(0.0);
-            }
-            if i + 1 < nseg {
-                t = t.min(l);
-            }
-            let (qx, qy) = (a[0] + ux * t, a[1] + uy * t);
-            let d2 = (p[0] - qx).powi(2) + (p[1] - qy).powi(2);
-            if d2 < best.0 {
-                let lateral = ux * py - uy * px; // cross: left positive
-                best = (
-                    d2,
-                    Frenet {
-                        s: self.s[i] + t,
-                        lateral,
-                        segment: i,
-                    },
-                );
+            let c = self.segment_projection(p, i);
+            if c.0 < best.0 {
+                best = c;
             }
         }
         best.1
@@ -163,6 +243,61 @@ impl Route {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn indexed_projection_equals_the_scan_over_every_segment() {
+        use rand::rngs::StdRng;
+        use rand::{RngExt, SeedableRng};
+        let mut rng = StdRng::seed_from_u64(3);
+        let mut compared = 0;
+        for case in 0..40 {
+            // Random walks (they cross themselves), a circle driven twice (exact ties between
+            // laps), and short routes of one to three blocks.
+            let n = [2, 17, 33, 50, 400][case % 5];
+            let pts: Vec<[f64; 2]> = if case % 7 == 3 {
+                (0..n)
+                    .map(|k| {
+                        let a = 4.0 * std::f64::consts::PI * k as f64 / n as f64;
+                        [600.0 + 30.0 * a.cos(), 1200.0 + 30.0 * a.sin()]
+                    })
+                    .collect()
+            } else {
+                let (mut x, mut y, mut h) = (800.0, 1500.0, 0.0f64);
+                (0..n)
+                    .map(|_| {
+                        h += rng.random_range(-0.6..0.6);
+                        x += 2.0 * h.cos();
+                        y += 2.0 * h.sin();
+                        [x, y]
+                    })
+                    .collect()
+            };
+            let Some(r) = Route::new(&pts) else { continue };
+            for _ in 0..200 {
+                let k = rng.random_range(0..pts.len());
+                let p = [
+                    pts[k][0] + rng.random_range(-40.0..40.0),
+                    pts[k][1] + rng.random_range(-40.0..40.0),
+                ];
+                let fast = r.frenet(p);
+                let scan = r.frenet_within(p, f64::NEG_INFINITY, f64::INFINITY);
+                assert_eq!(fast.segment, scan.segment, "case {case}, {p:?}");
+                assert_eq!(fast.s.to_bits(), scan.s.to_bits());
+                assert_eq!(fast.lateral.to_bits(), scan.lateral.to_bits());
+                compared += 1;
+            }
+            // On the points themselves (ties between the two segments that meet there).
+            for q in &pts {
+                let fast = r.frenet(*q);
+                let scan = r.frenet_within(*q, f64::NEG_INFINITY, f64::INFINITY);
+                assert_eq!(
+                    (fast.segment, fast.s.to_bits()),
+                    (scan.segment, scan.s.to_bits())
+                );
+            }
+        }
+        assert!(compared > 5000);
+    }
 
     #[test]
     fn frenet_of_a_straight_route_and_its_extensions() {
