@@ -309,6 +309,21 @@ pub struct TrainingBench {
     pub ratio_fast_over_torch: Option<f64>,
     /// burn samples/s ÷ PyTorch samples/s.
     pub ratio_burn_over_torch: Option<f64>,
+    /// The same three trainers on the scene-aware network (inputs ego, route, agents and
+    /// drivable: 124 features), where the first layer is 7.75× wider.
+    #[serde(default)]
+    pub scene_aware: Option<ModelVsTorch>,
+}
+
+/// The trainers on one more network shape, side by side with PyTorch in the same run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelVsTorch {
+    pub model: String,
+    pub fast: Throughput,
+    pub burn: Throughput,
+    pub torch: Outcome<TorchThroughput>,
+    pub ratio_fast_over_torch: Option<f64>,
+    pub ratio_burn_over_torch: Option<f64>,
 }
 
 /// Section 2.
@@ -670,13 +685,16 @@ fn model_name(cfg: &ModelConfig) -> String {
 
 /// Seeded random batches: x ~ N(0, 1), y ~ N(0, 5²).
 fn random_batches(batch: usize, n: usize, seed: u64) -> Vec<(Vec<f32>, Vec<f32>)> {
+    random_batches_of(batch, N_FEATURES, n, seed)
+}
+
+/// [`random_batches`] with `n_in` inputs per sample.
+fn random_batches_of(batch: usize, n_in: usize, n: usize, seed: u64) -> Vec<(Vec<f32>, Vec<f32>)> {
     let mut rng = StdRng::seed_from_u64(seed ^ 0xbe_4c_4d);
     let unit = Normal::new(0.0f32, 1.0).expect("valid normal");
     (0..n)
         .map(|_| {
-            let x = (0..batch * N_FEATURES)
-                .map(|_| unit.sample(&mut rng))
-                .collect();
+            let x = (0..batch * n_in).map(|_| unit.sample(&mut rng)).collect();
             let y = (0..batch * N_OUT)
                 .map(|_| 5.0 * unit.sample(&mut rng))
                 .collect();
@@ -692,7 +710,7 @@ fn trainer_throughputs(
     cfg: &ModelConfig,
     opt: &OptimConfig,
 ) -> [Throughput; 2] {
-    let pool = random_batches(opts.batch, 8, opts.seed);
+    let pool = random_batches_of(opts.batch, cfg.n_in, 8, opts.seed);
     let mut trainers = [TrainBackend::Fast, TrainBackend::Burn].map(|b| {
         let mut t = match b {
             TrainBackend::Fast => Trainer::from_fast(FastTrainer::with_isa(
@@ -1048,6 +1066,24 @@ fn training_bench(opts: &BenchOptions) -> Result<TrainingBench> {
         }
     }
     let torch = torch_throughput(opts, &cfg, &opt);
+    let aware_cfg = ModelConfig {
+        n_in: InputSet::all().n_features(),
+        ..cfg.clone()
+    };
+    let [aware_fast, aware_burn] = trainer_throughputs(opts, &aware_cfg, &opt);
+    let aware_torch = torch_throughput(opts, &aware_cfg, &opt);
+    let ratio = |t: &Throughput, p: &Outcome<TorchThroughput>| {
+        p.measured()
+            .map(|p| t.best_samples_per_s / p.throughput.best_samples_per_s)
+    };
+    let scene_aware = Some(ModelVsTorch {
+        model: model_name(&aware_cfg),
+        ratio_fast_over_torch: ratio(&aware_fast, &aware_torch),
+        ratio_burn_over_torch: ratio(&aware_burn, &aware_torch),
+        fast: aware_fast,
+        burn: aware_burn,
+        torch: aware_torch,
+    });
     let fast_breakdown = fast_breakdown(opts, &cfg, &opt);
     let burn_breakdown = burn_breakdown(opts, &cfg, &opt);
     let over_torch = |t: &Throughput| {
@@ -1071,6 +1107,7 @@ fn training_bench(opts: &BenchOptions) -> Result<TrainingBench> {
         burn,
         burn_breakdown,
         torch,
+        scene_aware,
     })
 }
 
@@ -2455,6 +2492,35 @@ pub fn render(r: &BenchReport) -> String {
                 "   fast / burn = {:.2} (best chunks)",
                 t.fast.best_samples_per_s / t.burn.best_samples_per_s
             );
+            if let Some(a) = &t.scene_aware {
+                let _ = writeln!(
+                    o,
+                    "   scene-aware network {} (same batch, optimiser, loss):",
+                    a.model
+                );
+                row(
+                    &mut o,
+                    format!("sim-eval fast ({})", t.fast_kernel),
+                    &a.fast,
+                );
+                row(&mut o, "burn flex (reference)".into(), &a.burn);
+                match &a.torch {
+                    Outcome::Measured(p) => row(
+                        &mut o,
+                        format!("PyTorch {} (CPU, {} thread)", p.torch_version, p.threads),
+                        &p.throughput,
+                    ),
+                    Outcome::NotAvailable(why) => {
+                        let _ = writeln!(o, "   PyTorch: not available ({why})");
+                    }
+                }
+                if let (Some(f), Some(b)) = (a.ratio_fast_over_torch, a.ratio_burn_over_torch) {
+                    let _ = writeln!(
+                        o,
+                        "   fast / PyTorch = {f:.2} (goal ≥ {GOAL_TRAIN_OVER_TORCH}), burn / PyTorch = {b:.2} (best chunks)"
+                    );
+                }
+            }
             let f = &t.fast_breakdown;
             let _ = writeln!(
                 o,
