@@ -1306,33 +1306,7 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
         .as_ref()
         .map_or_else(String::new, |p| p.inputs().label());
     let aware = scene_aware_planner(opts.seed)?;
-    // Every backend with the scenario's planner, then the kinematic one with a planner that
-    // reads every scene group, on the same episodes; each kinematic run one episode at a time
-    // and all episodes in lockstep.
-    let mut runs: Vec<(DynamicsKind, Option<&SharedPlanner>, String, String, bool)> = Vec::new();
-    for k in DynamicsKind::ALL {
-        for lockstep in [false, true] {
-            if lockstep && (k != DynamicsKind::Kinematic || planner.is_none()) {
-                continue;
-            }
-            runs.push((
-                k,
-                planner.as_ref(),
-                planner_name.clone(),
-                planner_inputs.clone(),
-                lockstep,
-            ));
-        }
-    }
-    for lockstep in [false, true] {
-        runs.push((
-            DynamicsKind::Kinematic,
-            Some(&aware),
-            aware.name(),
-            aware.inputs().label(),
-            lockstep,
-        ));
-    }
+    let runs = closed_loop_runs(planner.as_ref(), &planner_name, &planner_inputs, &aware);
     let mut backends = Vec::new();
     for (kind, planner, planner_name, inputs, lockstep) in runs {
         let cfg = loop_config(s.horizon_s, kind);
@@ -1392,6 +1366,51 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
         backends,
         goal_steps_per_s: GOAL_SIM_STEPS_PER_S,
     })
+}
+
+/// The closed-loop section's runs (dynamics, planner, its name, its inputs, lockstep): every
+/// backend with the scenario's planner, then the kinematic one with a planner that reads
+/// every scene group, on the same episodes; each kinematic run one episode at a time and all
+/// episodes in lockstep.
+type ClosedLoopRun<'a> = (
+    DynamicsKind,
+    Option<&'a SharedPlanner>,
+    String,
+    String,
+    bool,
+);
+
+fn closed_loop_runs<'a>(
+    planner: Option<&'a SharedPlanner>,
+    planner_name: &str,
+    planner_inputs: &str,
+    aware: &'a SharedPlanner,
+) -> Vec<ClosedLoopRun<'a>> {
+    let mut runs = Vec::new();
+    for k in DynamicsKind::ALL {
+        for lockstep in [false, true] {
+            if lockstep && (k != DynamicsKind::Kinematic || planner.is_none()) {
+                continue;
+            }
+            runs.push((
+                k,
+                planner,
+                planner_name.to_string(),
+                planner_inputs.to_string(),
+                lockstep,
+            ));
+        }
+    }
+    for lockstep in [false, true] {
+        runs.push((
+            DynamicsKind::Kinematic,
+            Some(aware),
+            aware.name(),
+            aware.inputs().label(),
+            lockstep,
+        ));
+    }
+    runs
 }
 
 /// The scene-aware planner of the closed-loop section: an untrained MLP of the default shape
@@ -1705,15 +1724,15 @@ fn time_cli(shown: &str, args: &[String]) -> Result<TimedCommand> {
     use sim_eval::cli::{Cli, args::Command as CliCommand, commands};
     let cli =
         Cli::try_parse_from(std::iter::once("sim-eval".to_string()).chain(args.iter().cloned()))
-            .with_context(|| format!("verdict section: parsing `{shown}`"))?;
+            .with_context(|| format!("bench: parsing `{shown}`"))?;
     let cpu0 = process_cpu_s();
     let t = Instant::now();
     match cli.command {
         CliCommand::Compare(a) => commands::compare(a),
         CliCommand::Run(a) => commands::run(a, cli.python_env),
-        other => bail!("verdict section: unexpected command {other:?}"),
+        other => bail!("bench: unexpected command {other:?}"),
     }
-    .with_context(|| format!("verdict section: `{shown}`"))?;
+    .with_context(|| format!("bench: `{shown}`"))?;
     let wall_s = t.elapsed().as_secs_f64();
     let cpu_s = match (cpu0, process_cpu_s()) {
         (Some(a), Some(b)) => Some(b - a),
@@ -1809,6 +1828,8 @@ pub const GOAL_TRAINVAL_MEMORY_RATIO: f64 = 0.25;
 pub const DEVKIT_SCRIPT: &str = include_str!("../../python/bench_devkit_load.py");
 /// How long either child may take before it is killed.
 pub const TRAINVAL_LOAD_TIMEOUT: Duration = Duration::from_secs(900);
+/// Longest a trainval `compare` or `run` child may take.
+pub const TRAINVAL_COMMAND_TIMEOUT: Duration = Duration::from_secs(1800);
 /// The table folder the section loads.
 pub const TRAINVAL_VERSION: &str = "v1.0-trainval";
 
@@ -1874,6 +1895,132 @@ pub struct TrainvalLoadBench {
     /// 1-minute load average before the first child and after the last.
     pub load_avg_start: Option<f64>,
     pub load_avg_end: Option<f64>,
+    /// `sim-eval compare` and one closed-loop `sim-eval run` on the same root, each in a
+    /// process of its own ([`TRAINVAL_COMMANDS`]), with wall time and peak RSS.
+    #[serde(default)]
+    pub commands: Vec<Outcome<ChildCommand>>,
+}
+
+/// A `sim-eval` command run in a child process (`sim-eval-bench --cli-child …`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ChildCommand {
+    pub command: String,
+    pub wall_s: f64,
+    pub cpu_s: Option<f64>,
+    /// The child's VmHWM.
+    pub peak_rss_bytes: u64,
+}
+
+/// The closed-loop scenario of the trainval section: the official val split, one start per
+/// scene, the relative planner trained on the 700 train scenes (5 epochs: what is timed is
+/// the loop at this scale, not the planner's quality), the two baselines.
+const TRAINVAL_SCENARIO: &str = r#"description = "bench: one start per val scene of v1.0-trainval"
+horizon_s = 8.0
+
+[source]
+version = "v1.0-trainval"
+split = "val"
+max_starts_per_scene = 1
+
+[planner]
+seeds = [0]
+encodings = ["relative"]
+
+[planner.train]
+loss = "l1"
+epochs = 5
+seed = 0
+
+[dynamics]
+model = "kinematic"
+"#;
+
+/// `--cli-child ARGS…`: run `sim-eval ARGS…` in this process, then print one
+/// [`ChildCommand`] JSON line with this process's peak RSS.
+fn cli_child_main(args: &[String]) -> Result<()> {
+    let shown = args.join(" ");
+    let t = time_cli(&shown, args)?;
+    let peak = proc_status_kib("VmHWM").map_or(0, |k| k * 1024);
+    println!(
+        "{}",
+        serde_json::to_string(&ChildCommand {
+            command: t.command,
+            wall_s: t.wall_s,
+            cpu_s: t.cpu_s,
+            peak_rss_bytes: peak,
+        })?
+    );
+    Ok(())
+}
+
+/// `sim-eval compare` (1 seed, relative vs residual-chain, L1, 5 epochs, no CV) and
+/// `sim-eval run` of [`TRAINVAL_SCENARIO`] on `root`, each in its own process, its reports
+/// and planner cache in a scratch folder.
+fn trainval_commands(root: &Path) -> Vec<Outcome<ChildCommand>> {
+    let scratch = match ScratchDir::new("trainval") {
+        Ok(s) => s,
+        Err(e) => return vec![Outcome::NotAvailable(format!("{e:#}"))],
+    };
+    let scenario = scratch.0.join("trainval-val.toml");
+    if let Err(e) = std::fs::write(&scenario, TRAINVAL_SCENARIO) {
+        return vec![Outcome::NotAvailable(format!(
+            "writing {}: {e}",
+            scenario.display()
+        ))];
+    }
+    let root_s = root.display().to_string();
+    let at = |p: &str| scratch.0.join(p).display().to_string();
+    let commands: [(String, Vec<String>); 2] = [
+        (
+            "sim-eval compare --version v1.0-trainval --seeds 1 --cv 0 --encodings relative,residual-chain --losses l1 --epochs 5".into(),
+            [
+                "compare", "--dataroot", &root_s, "--version", TRAINVAL_VERSION, "--seeds", "1",
+                "--cv", "0", "--encodings", "relative,residual-chain", "--losses", "l1",
+                "--epochs", "5", "--report", &at("open-loop.md"),
+            ]
+            .map(String::from)
+            .to_vec(),
+        ),
+        (
+            "sim-eval run <val, 1 start per scene, relative 5 epochs + baselines>".into(),
+            [
+                "run", &scenario.display().to_string(), "--dataroot", &root_s, "--reports",
+                &at("reports"), "--cache-dir", &at("cache"),
+            ]
+            .map(String::from)
+            .to_vec(),
+        ),
+    ];
+    let exe = match std::env::current_exe() {
+        Ok(e) => e,
+        Err(e) => {
+            return vec![Outcome::NotAvailable(format!(
+                "cannot find the bench binary: {e}"
+            ))];
+        }
+    };
+    commands
+        .into_iter()
+        .map(|(shown, args)| {
+            let mut cmd = Command::new(&exe);
+            cmd.arg("--cli-child").args(&args);
+            match run_child(cmd, None, TRAINVAL_COMMAND_TIMEOUT) {
+                Ok((status, stdout, _)) if status.success() => {
+                    match last_json_line::<ChildCommand>(&stdout) {
+                        Ok(mut c) => {
+                            c.command = shown;
+                            Outcome::Measured(c)
+                        }
+                        Err(why) => Outcome::NotAvailable(format!("{shown}: {why}")),
+                    }
+                }
+                Ok((status, _, stderr)) => {
+                    Outcome::NotAvailable(format!("{shown} failed, {status}: {}", tail(&stderr, 3)))
+                }
+                Err(why) => Outcome::NotAvailable(format!("{shown}: {why}")),
+            }
+        })
+        .collect()
 }
 
 /// `--load-only`: load every scene with maps, print one [`LoadOnly`] JSON line.
@@ -2137,6 +2284,7 @@ pub fn trainval_loading_bench(
         goal_memory_ratio: GOAL_TRAINVAL_MEMORY_RATIO,
         load_avg_start,
         load_avg_end: load_avg(),
+        commands: trainval_commands(root),
     }))
 }
 
@@ -2234,6 +2382,26 @@ pub fn render_trainval_loading(r: &Outcome<TrainvalLoadBench>) -> String {
             );
         }
         None => {}
+    }
+    for c in &t.commands {
+        match c {
+            Outcome::Measured(c) => {
+                let _ = writeln!(
+                    o,
+                    "   {:<90} {:>7.1} s {:>6.2} GiB peak RSS{}",
+                    c.command,
+                    c.wall_s,
+                    gib(c.peak_rss_bytes),
+                    c.cpu_s.map_or(String::new(), |cpu| format!(
+                        " (cpu/wall {:.2})",
+                        cpu / c.wall_s
+                    ))
+                );
+            }
+            Outcome::NotAvailable(why) => {
+                let _ = writeln!(o, "   not measured: {why}");
+            }
+        }
     }
     o
 }
@@ -2373,8 +2541,23 @@ mod trainval_loading_tests {
             goal_memory_ratio: GOAL_TRAINVAL_MEMORY_RATIO,
             load_avg_start: Some(1.0),
             load_avg_end: Some(2.0),
+            commands: vec![
+                Outcome::Measured(ChildCommand {
+                    command: "sim-eval compare x".into(),
+                    wall_s: 12.5,
+                    cpu_s: Some(25.0),
+                    peak_rss_bytes: 1 << 31,
+                }),
+                Outcome::NotAvailable("run y failed".into()),
+            ],
         };
         let text = render_trainval_loading(&Outcome::Measured(b.clone()));
+        assert!(
+            text.contains("sim-eval compare x")
+                && text.contains("12.5 s   2.00 GiB peak RSS (cpu/wall 2.00)"),
+            "{text}"
+        );
+        assert!(text.contains("not measured: run y failed"), "{text}");
         assert!(
             text.contains("time 0.120× (goal ≤ 0.1×: NOT met)"),
             "{text}"
@@ -2412,29 +2595,10 @@ fn cpu_note(t: &Timing) -> String {
         .map_or_else(String::new, |r| format!(" (cpu/wall {r:.2})"))
 }
 
-/// The report as a plain-text table.
-pub fn render(r: &BenchReport) -> String {
-    let mut o = String::new();
-    let m = &r.machine;
-    let la = |v: Option<f64>| v.map_or("?".to_string(), |v| format!("{v:.2}"));
-    let _ = writeln!(
-        o,
-        "sim-eval bench — {} build, {} ({} logical CPUs), load average {} → {}",
-        m.build,
-        m.cpu_model.as_deref().unwrap_or("unknown CPU"),
-        m.logical_cpus,
-        la(m.load_avg_start),
-        la(m.load_avg_end)
-    );
-    if m.build != "release" {
-        let _ = writeln!(
-            o,
-            "warning: a debug build; these numbers are not meaningful"
-        );
-    }
-
+/// Section 1 of [`render`].
+fn render_training(o: &mut String, training: &Outcome<TrainingBench>) {
     let _ = writeln!(o, "\n1. training throughput (samples/s, one thread)");
-    match &r.training {
+    match training {
         Outcome::Measured(t) => {
             let _ = writeln!(
                 o,
@@ -2465,15 +2629,11 @@ pub fn render(r: &BenchReport) -> String {
                     cpu_note(&t.timing)
                 );
             };
-            row(
-                &mut o,
-                format!("sim-eval fast ({})", t.fast_kernel),
-                &t.fast,
-            );
-            row(&mut o, "burn flex (reference)".into(), &t.burn);
+            row(o, format!("sim-eval fast ({})", t.fast_kernel), &t.fast);
+            row(o, "burn flex (reference)".into(), &t.burn);
             match &t.torch {
                 Outcome::Measured(p) => row(
-                    &mut o,
+                    o,
                     format!("PyTorch {} (CPU, {} thread)", p.torch_version, p.threads),
                     &p.throughput,
                 ),
@@ -2498,15 +2658,11 @@ pub fn render(r: &BenchReport) -> String {
                     "   scene-aware network {} (same batch, optimiser, loss):",
                     a.model
                 );
-                row(
-                    &mut o,
-                    format!("sim-eval fast ({})", t.fast_kernel),
-                    &a.fast,
-                );
-                row(&mut o, "burn flex (reference)".into(), &a.burn);
+                row(o, format!("sim-eval fast ({})", t.fast_kernel), &a.fast);
+                row(o, "burn flex (reference)".into(), &a.burn);
                 match &a.torch {
                     Outcome::Measured(p) => row(
-                        &mut o,
+                        o,
                         format!("PyTorch {} (CPU, {} thread)", p.torch_version, p.threads),
                         &p.throughput,
                     ),
@@ -2538,6 +2694,30 @@ pub fn render(r: &BenchReport) -> String {
             let _ = writeln!(o, "   skipped ({why})");
         }
     }
+}
+
+/// The report as a plain-text table.
+pub fn render(r: &BenchReport) -> String {
+    let mut o = String::new();
+    let m = &r.machine;
+    let la = |v: Option<f64>| v.map_or("?".to_string(), |v| format!("{v:.2}"));
+    let _ = writeln!(
+        o,
+        "sim-eval bench — {} build, {} ({} logical CPUs), load average {} → {}",
+        m.build,
+        m.cpu_model.as_deref().unwrap_or("unknown CPU"),
+        m.logical_cpus,
+        la(m.load_avg_start),
+        la(m.load_avg_end)
+    );
+    if m.build != "release" {
+        let _ = writeln!(
+            o,
+            "warning: a debug build; these numbers are not meaningful"
+        );
+    }
+
+    render_training(&mut o, &r.training);
 
     let _ = writeln!(o, "\n2. achieved FLOP/s (6·batch·Σ in·out per step)");
     match &r.flops {
@@ -3107,6 +3287,10 @@ struct BenchArgs {
     /// Internal (the trainval section's child): load DATAROOT/VERSION, print one JSON line.
     #[arg(long, num_args = 2, value_names = ["DATAROOT", "VERSION"], hide = true)]
     load_only: Option<Vec<String>>,
+    /// Internal (the trainval section's children): run `sim-eval ARGS…` in this process and
+    /// print its wall time and peak RSS as one JSON line.
+    #[arg(long, num_args = 1.., allow_hyphen_values = true, hide = true, value_name = "ARGS")]
+    cli_child: Option<Vec<String>>,
 }
 
 /// highway-env through the bridge next to the Rust kinematic backend, in the same run.
@@ -3169,6 +3353,9 @@ fn highway_section(a: &BenchArgs, report: &BenchReport) -> Result<serde_json::Va
 fn run_main(a: BenchArgs) -> Result<()> {
     if let Some(v) = &a.load_only {
         return load_only_main(Path::new(&v[0]), &v[1]);
+    }
+    if let Some(v) = &a.cli_child {
+        return cli_child_main(v);
     }
     if a.trainval_loading_only {
         let tv = trainval_loading_bench(a.trainval_root.as_deref(), a.devkit_python.as_deref())?;

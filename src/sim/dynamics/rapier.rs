@@ -565,6 +565,83 @@ impl RapierDynamics {
     }
 }
 
+impl RapierDynamics {
+    /// The contacts at the step's end pose. The narrow phase of a rapier step sees the
+    /// configuration at its start, so the final configuration is tested here, with the same
+    /// shape query the narrow phase uses (a zero-length rapier step did it before, at the
+    /// cost of an eleventh step).
+    fn end_pose_contacts(&mut self, origin: &(f64, f64, f64, f64, f64), n: usize) {
+        let ego_end = self.ego_configs[n];
+        let ego_shape = self.ego_cuboid();
+        for (&id, slot) in &self.agents {
+            if slot.handles.is_some()
+                && intersection_test(
+                    &ego_end,
+                    &ego_shape,
+                    &to_local(origin, &slot.cur),
+                    &slot.parry_cuboid(),
+                )
+                .is_ok_and(|i| i.intersecting)
+            {
+                self.contacts.push(id);
+            }
+        }
+    }
+
+    /// Read back the ego's displacement over the step (in the start frame `origin`) and
+    /// compose it into the f64 state.
+    fn read_back(
+        &mut self,
+        origin: &(f64, f64, f64, f64, f64),
+        v_start: RVec,
+        w_start: f32,
+        h: f64,
+        act: Actuation,
+    ) {
+        let (p0, c0, s0) = (self.state.pose, origin.3, origin.4);
+        let ego = &mut self.world.bodies[self.ego_body];
+        ego.reset_forces(false);
+        ego.reset_torques(false);
+        let pos = *ego.position();
+        let lv = ego.linvel();
+        let (vx, vy) = (lv.x as f64, lv.y as f64);
+        let w = ego.angvel() as f64;
+        // rapier's symplectic Euler moves each substep with the *new* velocity; the sum of
+        // its excess over the trapezoidal rule telescopes to h/2·(V_N − V_0), removed here.
+        let half_h = 0.5 * h;
+        let dx = pos.translation.x as f64 - half_h * (vx - v_start.x as f64);
+        let dy = pos.translation.y as f64 - half_h * (vy - v_start.y as f64);
+        let dth = pos.rotation.angle() as f64 - half_h * (w - w_start as f64);
+        // Body-frame velocities relative to the body's actual (rapier) heading.
+        let (sr, cr) = (pos.rotation.sin() as f64, pos.rotation.cos() as f64);
+        let u = cr * vx + sr * vy;
+        let v = -sr * vx + cr * vy;
+        let finite = dx.is_finite()
+            && dy.is_finite()
+            && dth.is_finite()
+            && u.is_finite()
+            && v.is_finite()
+            && w.is_finite();
+        if finite {
+            self.state.pose = Pose2 {
+                x: p0.x + c0 * dx - s0 * dy,
+                y: p0.y + s0 * dx + c0 * dy,
+                yaw: wrap_angle(p0.yaw + dth),
+            };
+            self.state.speed = u.max(0.0);
+            self.state.yaw_rate = w;
+            self.lat_vel = v;
+        } else {
+            // Cannot happen with finite inputs; keep the state usable if it ever does.
+            self.state.speed = 0.0;
+            self.state.yaw_rate = 0.0;
+            self.lat_vel = 0.0;
+        }
+        self.state.accel = act.accel;
+        self.state.steer = act.steer;
+    }
+}
+
 impl Dynamics for RapierDynamics {
     fn name(&self) -> &'static str {
         "rapier2d"
@@ -654,66 +731,8 @@ impl Dynamics for RapierDynamics {
             self.fallback_steps += 1;
             self.culled_contacts(&origin, ego_radius + excursion + CULL_EPS_M, n);
         }
-        // The narrow phase of a rapier step sees the configuration at its start, so the
-        // final configuration is tested here, with the same shape query the narrow phase
-        // uses (a zero-length rapier step did it before, at the cost of an eleventh step).
-        let ego_end = self.ego_configs[n];
-        let ego_shape = self.ego_cuboid();
-        for (&id, slot) in &self.agents {
-            if slot.handles.is_some()
-                && intersection_test(
-                    &ego_end,
-                    &ego_shape,
-                    &to_local(&origin, &slot.cur),
-                    &slot.parry_cuboid(),
-                )
-                .is_ok_and(|i| i.intersecting)
-            {
-                self.contacts.push(id);
-            }
-        }
-
-        // Read back the displacement in the start frame and compose it in f64.
-        let ego = &mut self.world.bodies[self.ego_body];
-        ego.reset_forces(false);
-        ego.reset_torques(false);
-        let pos = *ego.position();
-        let lv = ego.linvel();
-        let (vx, vy) = (lv.x as f64, lv.y as f64);
-        let w = ego.angvel() as f64;
-        // rapier's symplectic Euler moves each substep with the *new* velocity; the sum of
-        // its excess over the trapezoidal rule telescopes to h/2·(V_N − V_0), removed here.
-        let half_h = 0.5 * h;
-        let dx = pos.translation.x as f64 - half_h * (vx - v_start.x as f64);
-        let dy = pos.translation.y as f64 - half_h * (vy - v_start.y as f64);
-        let dth = pos.rotation.angle() as f64 - half_h * (w - w_start as f64);
-        // Body-frame velocities relative to the body's actual (rapier) heading.
-        let (sr, cr) = (pos.rotation.sin() as f64, pos.rotation.cos() as f64);
-        let u = cr * vx + sr * vy;
-        let v = -sr * vx + cr * vy;
-        let finite = dx.is_finite()
-            && dy.is_finite()
-            && dth.is_finite()
-            && u.is_finite()
-            && v.is_finite()
-            && w.is_finite();
-        if finite {
-            self.state.pose = Pose2 {
-                x: p0.x + c0 * dx - s0 * dy,
-                y: p0.y + s0 * dx + c0 * dy,
-                yaw: wrap_angle(p0.yaw + dth),
-            };
-            self.state.speed = u.max(0.0);
-            self.state.yaw_rate = w;
-            self.lat_vel = v;
-        } else {
-            // Cannot happen with finite inputs; keep the state usable if it ever does.
-            self.state.speed = 0.0;
-            self.state.yaw_rate = 0.0;
-            self.lat_vel = 0.0;
-        }
-        self.state.accel = act.accel;
-        self.state.steer = act.steer;
+        self.end_pose_contacts(&origin, n);
+        self.read_back(&origin, v_start, w_start, h, act);
 
         for slot in self.agents.values_mut() {
             slot.prev = slot.cur;
