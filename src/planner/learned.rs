@@ -239,34 +239,13 @@ mod avx2 {
             // SAFETY (all blocks): rows r0..r0+rows < n and columns j..j+8V ≤ m.
             unsafe {
                 // At least 8 independent accumulators, so the adds' latency is hidden.
-                if rows <= 2 {
-                    let width = 32 * (3 - rows);
-                    while j + width <= m {
-                        match rows {
-                            2 => block::<2, 4>(l, x, out, r0, j),
-                            _ => block::<1, 8>(l, x, out, r0, j),
-                        }
-                        j += width;
-                    }
+                match rows {
+                    1 => j = columns::<8>(l, x, out, r0, rows, j),
+                    2 => j = columns::<4>(l, x, out, r0, rows, j),
+                    _ => {}
                 }
-                while j + 16 <= m {
-                    match rows {
-                        4 => block::<4, 2>(l, x, out, r0, j),
-                        3 => block::<3, 2>(l, x, out, r0, j),
-                        2 => block::<2, 2>(l, x, out, r0, j),
-                        _ => block::<1, 2>(l, x, out, r0, j),
-                    }
-                    j += 16;
-                }
-                while j + 8 <= m {
-                    match rows {
-                        4 => block::<4, 1>(l, x, out, r0, j),
-                        3 => block::<3, 1>(l, x, out, r0, j),
-                        2 => block::<2, 1>(l, x, out, r0, j),
-                        _ => block::<1, 1>(l, x, out, r0, j),
-                    }
-                    j += 8;
-                }
+                j = columns::<2>(l, x, out, r0, rows, j);
+                j = columns::<1>(l, x, out, r0, rows, j);
             }
             for r in r0..r0 + rows {
                 for jj in j..m {
@@ -279,6 +258,36 @@ mod avx2 {
             }
             r0 += rows;
         }
+    }
+
+    /// Blocks of `rows` rows (1 to 4) × 8·V columns from column `j` on, while they fit;
+    /// returns the first column left.
+    ///
+    /// # Safety
+    /// As [`dense`], with rows `r0..r0+rows` inside `x` and `out`.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn columns<const V: usize>(
+        l: &DenseLayer,
+        x: &[f32],
+        out: &mut [f32],
+        r0: usize,
+        rows: usize,
+        mut j: usize,
+    ) -> usize {
+        while j + 8 * V <= l.n_out {
+            // SAFETY: the caller's rows, and columns j..j+8V ≤ n_out.
+            unsafe {
+                match rows {
+                    4 => block::<4, V>(l, x, out, r0, j),
+                    3 => block::<3, V>(l, x, out, r0, j),
+                    2 => block::<2, V>(l, x, out, r0, j),
+                    _ => block::<1, V>(l, x, out, r0, j),
+                }
+            }
+            j += 8 * V;
+        }
+        j
     }
 
     /// Rows `r0..r0+R`, columns `j..j+8V`.
