@@ -119,6 +119,13 @@ impl Route {
             .map(|i| self.segment_projection(p, i).0)
             .fold(f64::INFINITY, f64::min);
         let cutoff = bound + 1e-6 * (1.0 + bound);
+        let skip = |k: usize| k != 0 && k != nb - 1 && lb2(&self.blocks[k]) > cutoff;
+        self.nearest_of(p, (0..nb).filter(|&k| !skip(k)).flat_map(segs))
+    }
+
+    /// The projection onto the nearest of `segments` (visited in ascending order: the first
+    /// one wins a tie).
+    fn nearest_of(&self, p: [f64; 2], segments: impl Iterator<Item = usize>) -> Frenet {
         let mut best = (
             f64::INFINITY,
             Frenet {
@@ -127,15 +134,10 @@ impl Route {
                 segment: 0,
             },
         );
-        for k in 0..nb {
-            if k != 0 && k != nb - 1 && lb2(&self.blocks[k]) > cutoff {
-                continue;
-            }
-            for i in segs(k) {
-                let c = self.segment_projection(p, i);
-                if c.0 < best.0 {
-                    best = c;
-                }
+        for i in segments {
+            let c = self.segment_projection(p, i);
+            if c.0 < best.0 {
+                best = c;
             }
         }
         best.1
@@ -180,21 +182,7 @@ impl Route {
             .s
             .partition_point(|&si| si <= s_hi)
             .clamp(first + 1, nseg);
-        let mut best = (
-            f64::INFINITY,
-            Frenet {
-                s: 0.0,
-                lateral: 0.0,
-                segment: 0,
-            },
-        );
-        for i in first..last {
-            let c = self.segment_projection(p, i);
-            if c.0 < best.0 {
-                best = c;
-            }
-        }
-        best.1
+        self.nearest_of(p, first..last)
     }
 
     /// Arc length of every point (the first is 0).
