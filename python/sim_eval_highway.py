@@ -422,6 +422,17 @@ def _expert_road(h: Handle):
     return road, idm
 
 
+def _frame_of(v) -> tuple:
+    """What a query reads of the expert vehicle each frame: x, y, heading, speed, crashed."""
+    return (
+        float(v.position[0]),
+        float(v.position[1]),
+        float(v.heading),
+        float(v.speed),
+        bool(v.crashed),
+    )
+
+
 def _expert_frames(h: Handle, n_frames: int):
     """The IDM expert's (x, y, heading, speed, crashed) now and after each of ``n_frames``
     simulation frames, stepping only a copy of the road: per frame what
@@ -446,16 +457,7 @@ def _expert_frames(h: Handle, n_frames: int):
     road, idm = _expert_road(h)
     dt = 1 / sim_f
 
-    def read():
-        return (
-            float(idm.position[0]),
-            float(idm.position[1]),
-            float(idm.heading),
-            float(idm.speed),
-            bool(idm.crashed),
-        )
-
-    frames = [read()]
+    frames = [_frame_of(idm)]
     for _ in range(n_frames):
         # action_type.act(action): ContinuousAction.get_action sets the speed range on the
         # controlled vehicle when it has one, and IDMVehicle.act ignores the action.
@@ -464,7 +466,7 @@ def _expert_frames(h: Handle, n_frames: int):
         idm.act()
         road.act()
         road.step(dt)
-        frames.append(read())
+        frames.append(_frame_of(idm))
     return frames
 
 
@@ -476,21 +478,12 @@ def _expert_frames_reference(h: Handle, n_frames: int):
     c = _expert_copy(h)
     idm = c.vehicle
 
-    def read():
-        return (
-            float(idm.position[0]),
-            float(idm.position[1]),
-            float(idm.heading),
-            float(idm.speed),
-            bool(idm.crashed),
-        )
-
-    frames = [read()]
+    frames = [_frame_of(idm)]
     action = np.zeros(2)
     steps0 = c.steps
     for _ in range(n_frames):
         c.step(action)
-        frames.append(read())
+        frames.append(_frame_of(idm))
     if c.steps - steps0 != n_frames:
         raise ValueError(
             f"expert_plan: {n_frames} env.step calls advanced {c.steps - steps0} simulation "
