@@ -753,6 +753,18 @@ impl Dynamics for RapierDynamics {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A step's state as bits (pose, speed, accel, steer, yaw rate) and its contacts.
+    fn outcome_bits(o: StepOutcome) -> ([u64; 7], Vec<usize>) {
+        let s = o.state;
+        (
+            [
+                s.pose.x, s.pose.y, s.pose.yaw, s.speed, s.accel, s.steer, s.yaw_rate,
+            ]
+            .map(f64::to_bits),
+            o.contacts,
+        )
+    }
     use crate::sim::dynamics::KinematicBicycle;
 
     fn run_pair(speed: f64, steer: f64, secs: f64, dt: f64) -> (VehicleState, VehicleState) {
@@ -1004,14 +1016,7 @@ mod tests {
                     })
                     .collect();
                 let o = r.step(cmd, 0.1, &agents);
-                let s = o.state;
-                out.push((
-                    [
-                        s.pose.x, s.pose.y, s.pose.yaw, s.speed, s.accel, s.steer, s.yaw_rate,
-                    ]
-                    .map(f64::to_bits),
-                    o.contacts,
-                ));
+                out.push(outcome_bits(o));
             }
             out
         };
@@ -1100,14 +1105,7 @@ mod tests {
                 width: 2.0,
             });
             let o = r.step(cmd, 0.1, &agents);
-            let s = o.state;
-            out.push((
-                [
-                    s.pose.x, s.pose.y, s.pose.yaw, s.speed, s.accel, s.steer, s.yaw_rate,
-                ]
-                .map(f64::to_bits),
-                o.contacts,
-            ));
+            out.push(outcome_bits(o));
             bodies.push(r.num_agent_bodies());
         }
         (out, bodies, r.fallback_steps())
