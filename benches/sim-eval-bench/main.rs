@@ -1054,6 +1054,13 @@ fn torch_throughput(
     }
 }
 
+/// A trainer's best-chunk samples/s over PyTorch's, when PyTorch ran.
+fn over_torch(t: &Throughput, torch: &Outcome<TorchThroughput>) -> Option<f64> {
+    torch
+        .measured()
+        .map(|p| t.best_samples_per_s / p.throughput.best_samples_per_s)
+}
+
 fn training_bench(opts: &BenchOptions) -> Result<TrainingBench> {
     let (cfg, opt) = default_model();
     let [fast, burn] = trainer_throughputs(opts, &cfg, &opt);
@@ -1072,25 +1079,17 @@ fn training_bench(opts: &BenchOptions) -> Result<TrainingBench> {
     };
     let [aware_fast, aware_burn] = trainer_throughputs(opts, &aware_cfg, &opt);
     let aware_torch = torch_throughput(opts, &aware_cfg, &opt);
-    let ratio = |t: &Throughput, p: &Outcome<TorchThroughput>| {
-        p.measured()
-            .map(|p| t.best_samples_per_s / p.throughput.best_samples_per_s)
-    };
     let scene_aware = Some(ModelVsTorch {
         model: model_name(&aware_cfg),
-        ratio_fast_over_torch: ratio(&aware_fast, &aware_torch),
-        ratio_burn_over_torch: ratio(&aware_burn, &aware_torch),
+        ratio_fast_over_torch: over_torch(&aware_fast, &aware_torch),
+        ratio_burn_over_torch: over_torch(&aware_burn, &aware_torch),
         fast: aware_fast,
         burn: aware_burn,
         torch: aware_torch,
     });
     let fast_breakdown = fast_breakdown(opts, &cfg, &opt);
     let burn_breakdown = burn_breakdown(opts, &cfg, &opt);
-    let over_torch = |t: &Throughput| {
-        torch
-            .measured()
-            .map(|p| t.best_samples_per_s / p.throughput.best_samples_per_s)
-    };
+
     Ok(TrainingBench {
         model: model_name(&cfg),
         optimizer: format!(
@@ -1099,8 +1098,8 @@ fn training_bench(opts: &BenchOptions) -> Result<TrainingBench> {
         ),
         loss: "L1 (relative encoding)".into(),
         warmup_steps: opts.warmup_steps,
-        ratio_fast_over_torch: over_torch(&fast),
-        ratio_burn_over_torch: over_torch(&burn),
+        ratio_fast_over_torch: over_torch(&fast, &torch),
+        ratio_burn_over_torch: over_torch(&burn, &torch),
         fast,
         fast_kernel: opts.kernel().to_string(),
         fast_breakdown,
@@ -1464,7 +1463,7 @@ fn drive_pass(
             None => &mut none,
         };
         let trs = drive_logs_probed(eps, p, cfg, probe)?;
-        Ok(trs.iter().map(|t| t.steps.len() - 1).sum::<usize>() + black_box(0))
+        Ok(black_box(trs).iter().map(|t| t.steps.len() - 1).sum())
     };
     let eps: Vec<(&LogScene, i64)> = episodes.iter().map(|&(i, t0)| (&scenes[i], t0)).collect();
     match planner {
@@ -2629,24 +2628,32 @@ fn render_training(o: &mut String, training: &Outcome<TrainingBench>) {
                     cpu_note(&t.timing)
                 );
             };
-            row(o, format!("sim-eval fast ({})", t.fast_kernel), &t.fast);
-            row(o, "burn flex (reference)".into(), &t.burn);
-            match &t.torch {
-                Outcome::Measured(p) => row(
-                    o,
-                    format!("PyTorch {} (CPU, {} thread)", p.torch_version, p.threads),
-                    &p.throughput,
-                ),
-                Outcome::NotAvailable(why) => {
-                    let _ = writeln!(o, "   PyTorch: not available ({why})");
+            let trio = |o: &mut String,
+                        fast: &Throughput,
+                        burn: &Throughput,
+                        torch: &Outcome<TorchThroughput>,
+                        ratios: (Option<f64>, Option<f64>)| {
+                row(o, format!("sim-eval fast ({})", t.fast_kernel), fast);
+                row(o, "burn flex (reference)".into(), burn);
+                match torch {
+                    Outcome::Measured(p) => row(
+                        o,
+                        format!("PyTorch {} (CPU, {} thread)", p.torch_version, p.threads),
+                        &p.throughput,
+                    ),
+                    Outcome::NotAvailable(why) => {
+                        let _ = writeln!(o, "   PyTorch: not available ({why})");
+                    }
                 }
-            }
-            if let (Some(f), Some(b)) = (t.ratio_fast_over_torch, t.ratio_burn_over_torch) {
-                let _ = writeln!(
-                    o,
-                    "   fast / PyTorch = {f:.2} (goal ≥ {GOAL_TRAIN_OVER_TORCH}), burn / PyTorch = {b:.2} (best chunks)"
-                );
-            }
+                if let (Some(f), Some(b)) = ratios {
+                    let _ = writeln!(
+                        o,
+                        "   fast / PyTorch = {f:.2} (goal ≥ {GOAL_TRAIN_OVER_TORCH}), burn / PyTorch = {b:.2} (best chunks)"
+                    );
+                }
+            };
+            let ratios = (t.ratio_fast_over_torch, t.ratio_burn_over_torch);
+            trio(o, &t.fast, &t.burn, &t.torch, ratios);
             let _ = writeln!(
                 o,
                 "   fast / burn = {:.2} (best chunks)",
@@ -2658,24 +2665,8 @@ fn render_training(o: &mut String, training: &Outcome<TrainingBench>) {
                     "   scene-aware network {} (same batch, optimiser, loss):",
                     a.model
                 );
-                row(o, format!("sim-eval fast ({})", t.fast_kernel), &a.fast);
-                row(o, "burn flex (reference)".into(), &a.burn);
-                match &a.torch {
-                    Outcome::Measured(p) => row(
-                        o,
-                        format!("PyTorch {} (CPU, {} thread)", p.torch_version, p.threads),
-                        &p.throughput,
-                    ),
-                    Outcome::NotAvailable(why) => {
-                        let _ = writeln!(o, "   PyTorch: not available ({why})");
-                    }
-                }
-                if let (Some(f), Some(b)) = (a.ratio_fast_over_torch, a.ratio_burn_over_torch) {
-                    let _ = writeln!(
-                        o,
-                        "   fast / PyTorch = {f:.2} (goal ≥ {GOAL_TRAIN_OVER_TORCH}), burn / PyTorch = {b:.2} (best chunks)"
-                    );
-                }
+                let ratios = (a.ratio_fast_over_torch, a.ratio_burn_over_torch);
+                trio(o, &a.fast, &a.burn, &a.torch, ratios);
             }
             let f = &t.fast_breakdown;
             let _ = writeln!(
