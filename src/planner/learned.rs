@@ -161,7 +161,7 @@ impl InferenceMlp {
     /// **Same bits as one row at a time.** Every output element is computed as
     /// `bias + x₀·w₀ + x₁·w₁ + …`, each product and sum rounded on its own (no fused
     /// multiply-add), in that order, whatever the batch size, the row's place in it, or the
-    /// kernel (AVX2 when the CPU has it, else the portable one): the kernels vectorise
+    /// kernel (AVX-512 or AVX2 when the CPU has it, else the portable one): the kernels vectorise
     /// across output columns and rows only. Tests compare against a plain per-row loop.
     pub fn forward_batch(&self, x: &[f32], n: usize) -> Vec<f32> {
         assert_eq!(
@@ -181,21 +181,50 @@ impl InferenceMlp {
     }
 }
 
-/// `out = x · W + b` (then ReLU when `relu`) for `n` rows, with the AVX2 kernel when the CPU
-/// has it, else the portable one (identical results: see [`InferenceMlp::forward_batch`]).
+/// `out = x · W + b` (then ReLU when `relu`) for `n` rows, with the widest kernel the CPU
+/// has: AVX-512, AVX2, else the portable one (identical results: see
+/// [`InferenceMlp::forward_batch`]).
 fn dense_layer(l: &DenseLayer, x: &[f32], n: usize, relu: bool, out: &mut [f32]) {
     assert!(x.len() >= n * l.n_in && out.len() >= n * l.n_out);
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2 (checked just above); the slices hold n rows (asserted).
-        unsafe { avx2::dense(l, x, n, out) };
-        return relu_in_place(relu, &mut out[..n * l.n_out]);
+    match Kernel::best() {
+        // SAFETY: `best` checked that the CPU has the kernel's feature; the slices hold n
+        // rows (asserted).
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => unsafe { avx512::dense(l, x, n, out) },
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2 => unsafe { avx2::dense(l, x, n, out) },
+        Kernel::Portable => dense_portable(l, x, n, out),
     }
-    dense_portable(l, x, n, out);
     relu_in_place(relu, &mut out[..n * l.n_out]);
 }
 
-/// The ReLU epilogue, shared by both kernels.
+/// The dense kernels (all give the same bits).
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Kernel {
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    Portable,
+}
+
+impl Kernel {
+    /// The widest kernel this CPU runs.
+    fn best() -> Kernel {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx512f") {
+                return Kernel::Avx512;
+            }
+            if std::is_x86_feature_detected!("avx2") {
+                return Kernel::Avx2;
+            }
+        }
+        Kernel::Portable
+    }
+}
+
+/// The ReLU epilogue, shared by every kernel.
 fn relu_in_place(relu: bool, out: &mut [f32]) {
     if relu {
         for o in out.iter_mut() {
@@ -217,122 +246,235 @@ fn dense_portable(l: &DenseLayer, x: &[f32], n: usize, out: &mut [f32]) {
     }
 }
 
-/// The AVX2 kernel: blocks of up to 4 rows × 16 (one row: 64, two rows: 32; then 8) output
-/// columns held in registers
-/// across the whole input dimension, then the leftover columns one by one. Products and
-/// sums are separate instructions (`vmulps`, `vaddps`), so every element is rounded exactly
-/// as in the portable kernel.
+/// The SIMD kernels, one per vector width: blocks of up to 4 rows × `V` vectors of output
+/// columns held in registers across the whole input dimension (the fewer the rows, the more
+/// columns, up to `ACC` accumulators), then narrower blocks, then the leftover columns by
+/// the next narrower kernel (AVX-512 hands its tail to AVX2) and finally one by one.
+/// Products and sums are separate instructions (`vmulps`, `vaddps`), so every element is
+/// rounded exactly as in the portable kernel.
+macro_rules! simd_kernel {
+    (
+        $name:ident, $feature:literal, $vec:ty, $lanes:literal, $acc:literal,
+        $zero:ident, $load:ident, $store:ident, $set1:ident, $add:ident, $mul:ident,
+        $load_tail:path, $store_tail:path
+    ) => {
+        #[cfg(target_arch = "x86_64")]
+        pub(super) mod $name {
+            use super::DenseLayer;
+            use std::arch::x86_64::*;
+
+            /// # Safety
+            /// The CPU must have the module's feature; `x` holds `n` rows of `l.n_in`, `out`
+            /// `n` rows of `l.n_out`.
+            #[target_feature(enable = $feature)]
+            pub(crate) unsafe fn dense(l: &DenseLayer, x: &[f32], n: usize, out: &mut [f32]) {
+                let mut r0 = 0;
+                while r0 < n {
+                    let rows = (n - r0).min(4);
+                    // SAFETY: rows r0..r0+rows < n, and every block stays within n_out.
+                    unsafe {
+                        let j = columns(l, x, out, r0, rows, 0);
+                        if j < l.n_out {
+                            match rows {
+                                4 => block::<4, 1, true>(l, x, out, r0, j),
+                                3 => block::<3, 1, true>(l, x, out, r0, j),
+                                2 => block::<2, 1, true>(l, x, out, r0, j),
+                                _ => block::<1, 1, true>(l, x, out, r0, j),
+                            }
+                        }
+                    }
+                    r0 += rows;
+                }
+            }
+
+            /// Every column block of this width for rows `r0..r0+rows`, widest first, from
+            /// column `j` on; returns the first column left.
+            ///
+            /// # Safety
+            /// As [`dense`], with rows `r0..r0+rows` inside `x` and `out`.
+            #[target_feature(enable = $feature)]
+            unsafe fn columns(
+                l: &DenseLayer,
+                x: &[f32],
+                out: &mut [f32],
+                r0: usize,
+                rows: usize,
+                mut j: usize,
+            ) -> usize {
+                // At least 8 independent accumulators where the rows allow, so the adds'
+                // latency is hidden.
+                // SAFETY (all): the caller's rows; `run` keeps columns within n_out.
+                unsafe {
+                    let most = $acc / rows;
+                    if most >= 8 {
+                        j = run::<8>(l, x, out, r0, rows, j);
+                    }
+                    if most >= 4 {
+                        j = run::<4>(l, x, out, r0, rows, j);
+                    }
+                    j = run::<2>(l, x, out, r0, rows, j);
+                    run::<1>(l, x, out, r0, rows, j)
+                }
+            }
+
+            /// Blocks of `rows` rows × `V` vectors from column `j` on, while they fit.
+            #[target_feature(enable = $feature)]
+            #[inline]
+            unsafe fn run<const V: usize>(
+                l: &DenseLayer,
+                x: &[f32],
+                out: &mut [f32],
+                r0: usize,
+                rows: usize,
+                mut j: usize,
+            ) -> usize {
+                while j + $lanes * V <= l.n_out {
+                    // SAFETY: the caller's rows, and columns j..j+lanes·V ≤ n_out.
+                    unsafe {
+                        match rows {
+                            4 => block::<4, V, false>(l, x, out, r0, j),
+                            3 => block::<3, V, false>(l, x, out, r0, j),
+                            2 => block::<2, V, false>(l, x, out, r0, j),
+                            _ => block::<1, V, false>(l, x, out, r0, j),
+                        }
+                    }
+                    j += $lanes * V;
+                }
+                j
+            }
+
+            /// Rows `r0..r0+R`, columns `j..j+lanes·V`; with `TAIL` (and `V` = 1), the
+            /// columns `j..n_out` left (fewer than a vector), through masked loads and
+            /// stores that touch no other column.
+            #[target_feature(enable = $feature)]
+            #[inline]
+            unsafe fn block<const R: usize, const V: usize, const TAIL: bool>(
+                l: &DenseLayer,
+                x: &[f32],
+                out: &mut [f32],
+                r0: usize,
+                j: usize,
+            ) {
+                let (k, m) = (l.n_in, l.n_out);
+                let left = m - j;
+                let (w, b, xp, op) = (
+                    l.weight.as_ptr(),
+                    l.bias.as_ptr(),
+                    x.as_ptr(),
+                    out.as_mut_ptr(),
+                );
+                // SAFETY: the caller keeps every index in bounds (see `dense`).
+                unsafe {
+                    let mut acc: [[$vec; V]; R] = [[$zero(); V]; R];
+                    let load = |p: *const f32| if TAIL { $load_tail(p, left) } else { $load(p) };
+                    for row in acc.iter_mut() {
+                        for (v, a) in row.iter_mut().enumerate() {
+                            *a = load(b.add(j + $lanes * v));
+                        }
+                    }
+                    for i in 0..k {
+                        let mut wv: [$vec; V] = [$zero(); V];
+                        for (v, wv) in wv.iter_mut().enumerate() {
+                            *wv = load(w.add(i * m + j + $lanes * v));
+                        }
+                        for (r, row) in acc.iter_mut().enumerate() {
+                            let xb = $set1(*xp.add((r0 + r) * k + i));
+                            for (a, wv) in row.iter_mut().zip(&wv) {
+                                *a = $add(*a, $mul(xb, *wv));
+                            }
+                        }
+                    }
+                    for (r, row) in acc.iter().enumerate() {
+                        for (v, a) in row.iter().enumerate() {
+                            let p = op.add((r0 + r) * m + j + $lanes * v);
+                            if TAIL {
+                                $store_tail(p, left, *a)
+                            } else {
+                                $store(p, *a)
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    };
+}
+
+simd_kernel!(
+    avx2,
+    "avx2",
+    __m256,
+    8,
+    8,
+    _mm256_setzero_ps,
+    _mm256_loadu_ps,
+    _mm256_storeu_ps,
+    _mm256_set1_ps,
+    _mm256_add_ps,
+    _mm256_mul_ps,
+    super::tails::load8,
+    super::tails::store8
+);
+simd_kernel!(
+    avx512,
+    "avx512f",
+    __m512,
+    16,
+    16,
+    _mm512_setzero_ps,
+    _mm512_loadu_ps,
+    _mm512_storeu_ps,
+    _mm512_set1_ps,
+    _mm512_add_ps,
+    _mm512_mul_ps,
+    super::tails::load16,
+    super::tails::store16
+);
+
+/// Masked loads and stores of the first `n` (fewer than a vector) lanes: the other lanes'
+/// memory is not touched (loads give 0 there).
 #[cfg(target_arch = "x86_64")]
-mod avx2 {
-    use super::DenseLayer;
+mod tails {
     use std::arch::x86_64::*;
 
-    /// # Safety
-    /// The CPU must have AVX2; `x` holds `n` rows of `l.n_in`, `out` `n` rows of `l.n_out`.
-    #[target_feature(enable = "avx2")]
-    pub(super) unsafe fn dense(l: &DenseLayer, x: &[f32], n: usize, out: &mut [f32]) {
-        let (k, m) = (l.n_in, l.n_out);
-        let mut r0 = 0;
-        while r0 < n {
-            let rows = (n - r0).min(4);
-            let mut j = 0;
-            // SAFETY (all blocks): rows r0..r0+rows < n and columns j..j+8V ≤ m.
-            unsafe {
-                // At least 8 independent accumulators, so the adds' latency is hidden.
-                match rows {
-                    1 => j = columns::<8>(l, x, out, r0, rows, j),
-                    2 => j = columns::<4>(l, x, out, r0, rows, j),
-                    _ => {}
-                }
-                j = columns::<2>(l, x, out, r0, rows, j);
-                j = columns::<1>(l, x, out, r0, rows, j);
-            }
-            for r in r0..r0 + rows {
-                for jj in j..m {
-                    let mut v = l.bias[jj];
-                    for i in 0..k {
-                        v += x[r * k + i] * l.weight[i * m + jj];
-                    }
-                    out[r * m + jj] = v;
-                }
-            }
-            r0 += rows;
-        }
-    }
-
-    /// Blocks of `rows` rows (1 to 4) × 8·V columns from column `j` on, while they fit;
-    /// returns the first column left.
-    ///
-    /// # Safety
-    /// As [`dense`], with rows `r0..r0+rows` inside `x` and `out`.
+    /// The AVX2 lane mask of the first `n` lanes.
     #[target_feature(enable = "avx2")]
     #[inline]
-    unsafe fn columns<const V: usize>(
-        l: &DenseLayer,
-        x: &[f32],
-        out: &mut [f32],
-        r0: usize,
-        rows: usize,
-        mut j: usize,
-    ) -> usize {
-        while j + 8 * V <= l.n_out {
-            // SAFETY: the caller's rows, and columns j..j+8V ≤ n_out.
-            unsafe {
-                match rows {
-                    4 => block::<4, V>(l, x, out, r0, j),
-                    3 => block::<3, V>(l, x, out, r0, j),
-                    2 => block::<2, V>(l, x, out, r0, j),
-                    _ => block::<1, V>(l, x, out, r0, j),
-                }
-            }
-            j += 8 * V;
-        }
-        j
+    fn mask8(n: usize) -> __m256i {
+        let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), idx)
     }
-
-    /// Rows `r0..r0+R`, columns `j..j+8V`.
+    /// # Safety
+    /// `p..p+n` is readable.
     #[target_feature(enable = "avx2")]
     #[inline]
-    unsafe fn block<const R: usize, const V: usize>(
-        l: &DenseLayer,
-        x: &[f32],
-        out: &mut [f32],
-        r0: usize,
-        j: usize,
-    ) {
-        let (k, m) = (l.n_in, l.n_out);
-        let (w, b, xp, op) = (
-            l.weight.as_ptr(),
-            l.bias.as_ptr(),
-            x.as_ptr(),
-            out.as_mut_ptr(),
-        );
-        // SAFETY: the caller keeps every index in bounds (see `dense`).
-        unsafe {
-            let mut acc = [[_mm256_setzero_ps(); V]; R];
-            for row in acc.iter_mut() {
-                for (v, a) in row.iter_mut().enumerate() {
-                    *a = _mm256_loadu_ps(b.add(j + 8 * v));
-                }
-            }
-            for i in 0..k {
-                let mut wv = [_mm256_setzero_ps(); V];
-                for (v, wv) in wv.iter_mut().enumerate() {
-                    *wv = _mm256_loadu_ps(w.add(i * m + j + 8 * v));
-                }
-                for (r, row) in acc.iter_mut().enumerate() {
-                    let xb = _mm256_set1_ps(*xp.add((r0 + r) * k + i));
-                    for (a, wv) in row.iter_mut().zip(&wv) {
-                        *a = _mm256_add_ps(*a, _mm256_mul_ps(xb, *wv));
-                    }
-                }
-            }
-            for (r, row) in acc.iter().enumerate() {
-                for (v, a) in row.iter().enumerate() {
-                    _mm256_storeu_ps(op.add((r0 + r) * m + j + 8 * v), *a);
-                }
-            }
-        }
+    pub(super) unsafe fn load8(p: *const f32, n: usize) -> __m256 {
+        // SAFETY: only the first n lanes are read.
+        unsafe { _mm256_maskload_ps(p, mask8(n)) }
+    }
+    /// # Safety
+    /// `p..p+n` is writable.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    pub(super) unsafe fn store8(p: *mut f32, n: usize, a: __m256) {
+        // SAFETY: only the first n lanes are written.
+        unsafe { _mm256_maskstore_ps(p, mask8(n), a) }
+    }
+    /// # Safety
+    /// `p..p+n` is readable.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    pub(super) unsafe fn load16(p: *const f32, n: usize) -> __m512 {
+        // SAFETY: only the first n lanes are read.
+        unsafe { _mm512_maskz_loadu_ps(((1u32 << n) - 1) as u16, p) }
+    }
+    /// # Safety
+    /// `p..p+n` is writable.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    pub(super) unsafe fn store16(p: *mut f32, n: usize, a: __m512) {
+        // SAFETY: only the first n lanes are written.
+        unsafe { _mm512_mask_storeu_ps(p, ((1u32 << n) - 1) as u16, a) }
     }
 }
 
@@ -415,22 +557,32 @@ mod tests {
     }
 
     #[test]
-    fn both_kernels_give_the_same_bits() {
+    fn every_kernel_gives_the_same_bits() {
         let mut rng = StdRng::seed_from_u64(11);
-        let l = layer(&mut rng, 37, 45);
-        let n = 6;
-        let x: Vec<f32> = (0..n * 37).map(|_| rng.random_range(-2.0..2.0)).collect();
-        let mut portable = vec![0.0; n * 45];
-        dense_portable(&l, &x, n, &mut portable);
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") {
-            let mut avx2 = vec![0.0; n * 45];
-            // SAFETY: checked just above.
-            unsafe { avx2::dense(&l, &x, n, &mut avx2) };
-            assert_eq!(
-                portable.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-                avx2.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-            );
+        // Widths that leave tails for every block width (16-lane, 8-lane, scalar).
+        for (n_in, n_out) in [(37, 45), (124, 256), (256, 12), (9, 83)] {
+            let l = layer(&mut rng, n_in, n_out);
+            for n in [1, 2, 3, 4, 6, 39] {
+                let x: Vec<f32> = (0..n * n_in).map(|_| rng.random_range(-2.0..2.0)).collect();
+                let bits = |v: &[f32]| v.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                let mut portable = vec![0.0; n * n_out];
+                dense_portable(&l, &x, n, &mut portable);
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if std::is_x86_feature_detected!("avx2") {
+                        let mut avx2 = vec![0.0; n * n_out];
+                        // SAFETY: checked just above.
+                        unsafe { avx2::dense(&l, &x, n, &mut avx2) };
+                        assert_eq!(bits(&portable), bits(&avx2), "avx2 {n_in}→{n_out} ×{n}");
+                    }
+                    if std::is_x86_feature_detected!("avx512f") {
+                        let mut avx512 = vec![0.0; n * n_out];
+                        // SAFETY: checked just above.
+                        unsafe { avx512::dense(&l, &x, n, &mut avx512) };
+                        assert_eq!(bits(&portable), bits(&avx512), "avx512 {n_in}→{n_out} ×{n}");
+                    }
+                }
+            }
         }
     }
 }
