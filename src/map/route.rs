@@ -21,6 +21,8 @@ pub struct Route {
     s: Vec<f64>,
     /// Bounding box `[min x, min y, max x, max y]` of each run of [`BLOCK`] segments.
     blocks: Vec<[f64; 4]>,
+    /// Unit direction of each segment, computed once as the projection would.
+    units: Vec<[f64; 2]>,
 }
 
 /// A point's position in the route's Frenet frame.
@@ -82,7 +84,19 @@ impl Route {
                 b
             })
             .collect();
-        Some(Route { pts, s, blocks })
+        let units = (0..pts.len() - 1)
+            .map(|i| {
+                let (a, b) = (pts[i], pts[i + 1]);
+                let l = s[i + 1] - s[i];
+                [(b[0] - a[0]) / l, (b[1] - a[1]) / l]
+            })
+            .collect();
+        Some(Route {
+            pts,
+            s,
+            blocks,
+            units,
+        })
     }
 
     pub fn points(&self) -> &[[f64; 2]] {
@@ -101,18 +115,26 @@ impl Route {
     /// answer, so only the other blocks are scanned, in order, as the full scan would. The
     /// end blocks are always scanned (their end segments extend past the box).
     pub fn frenet(&self, p: [f64; 2]) -> Frenet {
-        let nseg = self.pts.len() - 1;
+        self.nearest_in(p, 0, self.pts.len() - 1)
+    }
+
+    /// The nearest of segments `first..last` (the first one on a tie), as a scan over them
+    /// gives: the block of the nearest box bounds the answer from above; the blocks whose
+    /// box is farther than that (with a margin far above rounding) are skipped, except the
+    /// two end blocks, whose end segments extend past their box.
+    fn nearest_in(&self, p: [f64; 2], first: usize, last: usize) -> Frenet {
         let nb = self.blocks.len();
-        if nb <= 2 {
-            return self.frenet_within(p, f64::NEG_INFINITY, f64::INFINITY);
+        let (b0, b1) = (first / BLOCK, (last.max(first + 1) - 1) / BLOCK);
+        if b1 - b0 < 2 {
+            return self.nearest_of(p, first..last);
         }
         let lb2 = |b: &[f64; 4]| {
             let dx = (b[0] - p[0]).max(0.0).max(p[0] - b[2]);
             let dy = (b[1] - p[1]).max(0.0).max(p[1] - b[3]);
             dx * dx + dy * dy
         };
-        let segs = |k: usize| k * BLOCK..((k + 1) * BLOCK).min(nseg);
-        let nearest = (1..nb - 1)
+        let segs = |k: usize| (k * BLOCK).max(first)..((k + 1) * BLOCK).min(last);
+        let nearest = (b0..=b1)
             .min_by(|&a, &b| lb2(&self.blocks[a]).total_cmp(&lb2(&self.blocks[b])))
             .expect("three or more blocks");
         let bound = segs(nearest)
@@ -120,7 +142,7 @@ impl Route {
             .fold(f64::INFINITY, f64::min);
         let cutoff = bound + 1e-6 * (1.0 + bound);
         let skip = |k: usize| k != 0 && k != nb - 1 && lb2(&self.blocks[k]) > cutoff;
-        self.nearest_of(p, (0..nb).filter(|&k| !skip(k)).flat_map(segs))
+        self.nearest_of(p, (b0..=b1).filter(|&k| !skip(k)).flat_map(segs))
     }
 
     /// The projection onto the nearest of `segments` (visited in ascending order: the first
@@ -148,9 +170,9 @@ impl Route {
     #[inline]
     fn segment_projection(&self, p: [f64; 2], i: usize) -> (f64, Frenet) {
         let nseg = self.pts.len() - 1;
-        let (a, b) = (self.pts[i], self.pts[i + 1]);
+        let a = self.pts[i];
         let l = self.s[i + 1] - self.s[i];
-        let (ux, uy) = ((b[0] - a[0]) / l, (b[1] - a[1]) / l);
+        let [ux, uy] = self.units[i];
         let (px, py) = (p[0] - a[0], p[1] - a[1]);
         let mut t = px * ux + py * uy;
         if i > 0 {
@@ -173,16 +195,26 @@ impl Route {
     }
 
     /// The projection of `p` onto the segments that overlap arc lengths `[s_lo, s_hi]` (the
-    /// local projection near a known arc length, in O(those segments)); the end segments
-    /// still extend past the ends.
+    /// local projection near a known arc length); the end segments still extend past the
+    /// ends. What a scan over those segments gives, with the blocks of [`Route::frenet`].
     pub fn frenet_within(&self, p: [f64; 2], s_lo: f64, s_hi: f64) -> Frenet {
+        let (first, last) = self.segments_within(s_lo, s_hi);
+        self.nearest_in(p, first, last)
+    }
+
+    /// The segments `first..last` that overlap arc lengths `[s_lo, s_hi]` (at least one).
+    fn segments_within(&self, s_lo: f64, s_hi: f64) -> (usize, usize) {
         let nseg = self.pts.len() - 1;
-        let first = self.s.partition_point(|&si| si < s_lo).saturating_sub(1);
+        let first = self
+            .s
+            .partition_point(|&si| si < s_lo)
+            .saturating_sub(1)
+            .min(nseg - 1);
         let last = self
             .s
             .partition_point(|&si| si <= s_hi)
             .clamp(first + 1, nseg);
-        self.nearest_of(p, first..last)
+        (first, last)
     }
 
     /// Arc length of every point (the first is 0).
@@ -268,16 +300,30 @@ mod tests {
                     pts[k][1] + rng.random_range(-40.0..40.0),
                 ];
                 let fast = r.frenet(p);
-                let scan = r.frenet_within(p, f64::NEG_INFINITY, f64::INFINITY);
+                let scan = r.nearest_of(p, 0..r.pts.len() - 1);
                 assert_eq!(fast.segment, scan.segment, "case {case}, {p:?}");
                 assert_eq!(fast.s.to_bits(), scan.s.to_bits());
                 assert_eq!(fast.lateral.to_bits(), scan.lateral.to_bits());
+                // A window of arc lengths (as the drift's local projection asks).
+                let s0 = rng.random_range(-20.0..r.length() + 20.0);
+                let (lo, hi) = (
+                    s0 - rng.random_range(0.0..60.0),
+                    s0 + rng.random_range(0.0..60.0),
+                );
+                let (first, last) = r.segments_within(lo, hi);
+                let fast = r.frenet_within(p, lo, hi);
+                let scan = r.nearest_of(p, first..last);
+                assert_eq!(
+                    (fast.segment, fast.s.to_bits(), fast.lateral.to_bits()),
+                    (scan.segment, scan.s.to_bits(), scan.lateral.to_bits()),
+                    "case {case}, {p:?}, window [{lo}, {hi}]"
+                );
                 compared += 1;
             }
             // On the points themselves (ties between the two segments that meet there).
             for q in &pts {
                 let fast = r.frenet(*q);
-                let scan = r.frenet_within(*q, f64::NEG_INFINITY, f64::INFINITY);
+                let scan = r.nearest_of(*q, 0..r.pts.len() - 1);
                 assert_eq!(
                     (fast.segment, fast.s.to_bits()),
                     (scan.segment, scan.s.to_bits())
