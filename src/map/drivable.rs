@@ -44,6 +44,9 @@ pub const OUTSIDE_SEARCH_RADIUS: f64 = 50.0;
 /// Edges are registered in every cell they come within this distance of (metres), so that
 /// edges not in a cell are far enough for their crossing tests to be decided robustly.
 const CELL_MARGIN: f64 = 1e-6;
+/// Hits closer than the point where the ray's grid walk left a cell, minus this (metres,
+/// well below [`CELL_MARGIN`] and far above rounding), are settled before walking on.
+const RAY_SETTLE_MARGIN_M: f64 = 1e-7;
 /// Per-cell polygon bitmask width; cells with more distinct polygons use a slower path.
 const MASK_BITS: usize = 64;
 
@@ -339,30 +342,45 @@ impl DrivableArea {
     pub fn ray_boundary(&self, origin: [f64; 2], dir: [f64; 2], max: f64) -> f64 {
         let inside = self.contains_cached(origin);
         let end = [origin[0] + dir[0] * max, origin[1] + dir[1] * max];
-        RAY_HITS.with_borrow_mut(|ts| {
-            ts.clear();
-            self.grid.cells_along(origin, end, |k| {
-                for s in self.cells.get(k) {
-                    if let Some(t) = ray_segment(origin, dir, max, s.a, s.b) {
-                        ts.push(t);
-                    }
-                }
-            });
-            while !ts.is_empty() {
+        // The nearest pending hit at or before `limit` that changes inside/outside, nearest
+        // first; hits tested and not changing it are dropped.
+        let settle = |ts: &mut Vec<f64>, limit: f64| -> Option<f64> {
+            loop {
                 let mut m = 0;
                 for (i, &t) in ts.iter().enumerate().skip(1) {
                     if t.total_cmp(&ts[m]).is_lt() {
                         m = i;
                     }
                 }
+                if ts.get(m).is_none_or(|&t| t > limit) {
+                    return None;
+                }
                 let t = ts.swap_remove(m);
                 let q = t + 1e-6;
                 let p = [origin[0] + dir[0] * q, origin[1] + dir[1] * q];
                 if self.contains(p) != inside {
-                    return if inside { t } else { -t };
+                    return Some(if inside { t } else { -t });
                 }
             }
-            if inside { max } else { -max }
+        };
+        RAY_HITS.with_borrow_mut(|ts| {
+            ts.clear();
+            // Once the walk has left a cell, every hit before the point where it left is
+            // known (an edge is registered in every cell it comes within `CELL_MARGIN` of),
+            // so those can be settled without walking further.
+            let hit = self.grid.cells_along_until(origin, end, |k, exit| {
+                for s in self.cells.get(k) {
+                    if let Some(t) = ray_segment_culled(origin, dir, max, s.a, s.b) {
+                        ts.push(t);
+                    }
+                }
+                match settle(ts, exit * max - RAY_SETTLE_MARGIN_M) {
+                    Some(d) => std::ops::ControlFlow::Break(d),
+                    None => std::ops::ControlFlow::Continue(()),
+                }
+            });
+            hit.or_else(|| settle(ts, f64::INFINITY))
+                .unwrap_or(if inside { max } else { -max })
         })
     }
 
@@ -620,6 +638,34 @@ fn centre_parity(
     }
     overflow.sort_unstable_by_key(|(k, _)| *k);
     (cell_mask, cell_kind, overflow)
+}
+
+/// [`ray_segment`], with the same answers, skipping its two divisions where the products
+/// alone decide: a quotient `n / den` is certainly negative when the signs differ and
+/// `|n| ≥ |den|·1e-300` (no underflow to −0), and certainly above `m` when the signs agree
+/// and `|n| > |den|·m·(1 + 1e-12)` (rounding of the product is ~1e-16).
+#[inline(always)]
+pub fn ray_segment_culled(
+    origin: [f64; 2],
+    dir: [f64; 2],
+    max: f64,
+    a: [f64; 2],
+    b: [f64; 2],
+) -> Option<f64> {
+    let e = [b[0] - a[0], b[1] - a[1]];
+    let den = dir[0] * e[1] - dir[1] * e[0];
+    let w = [a[0] - origin[0], a[1] - origin[1]];
+    let tn = w[0] * e[1] - w[1] * e[0];
+    let un = w[0] * dir[1] - w[1] * dir[0];
+    let ad = den.abs();
+    let outside = |n: f64, m: f64| {
+        let same = (n < 0.0) == (den < 0.0);
+        (!same && n != 0.0 && n.abs() >= ad * 1e-300) || (same && n.abs() > ad * m * (1.0 + 1e-12))
+    };
+    if outside(un, 1.0) || outside(tn, max) {
+        return None;
+    }
+    ray_segment(origin, dir, max, a, b)
 }
 
 /// Ray parameter `t ∈ [0, max]` where the ray `origin + t·dir` (unit `dir`) meets segment
@@ -1277,6 +1323,55 @@ mod tests {
             }
         }
         if inside { max } else { -max }
+    }
+
+    /// The culled ray-segment test equals the plain one bit for bit: on random segments, and
+    /// on segments on a half-metre lattice with axis and diagonal rays, where the ray passes
+    /// exactly through vertices, starts on edges and ends exactly on them.
+    #[test]
+    fn culled_ray_segment_equals_the_plain_test() {
+        let mut rng = StdRng::seed_from_u64(5);
+        let (mut n, mut hits) = (0, 0);
+        let d = std::f64::consts::FRAC_1_SQRT_2;
+        let dirs = [
+            [1.0, 0.0],
+            [0.0, 1.0],
+            [-1.0, 0.0],
+            [0.0, -1.0],
+            [d, d],
+            [-d, d],
+        ];
+        for case in 0..400_000 {
+            let lattice = case % 2 == 0;
+            let mut pt = |r: f64| -> [f64; 2] {
+                if lattice {
+                    [
+                        (rng.random_range(-64..64) as f64) * 0.5,
+                        (rng.random_range(-64..64) as f64) * 0.5,
+                    ]
+                } else {
+                    [rng.random_range(-r..r), rng.random_range(-r..r)]
+                }
+            };
+            let (origin, a, b) = (pt(5.0), pt(40.0), pt(40.0));
+            let dir = if lattice {
+                dirs[case / 2 % dirs.len()]
+            } else {
+                let th: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                [th.cos(), th.sin()]
+            };
+            let max = if case % 3 == 0 { 30.0 } else { 12.5 };
+            let want = ray_segment(origin, dir, max, a, b);
+            let got = ray_segment_culled(origin, dir, max, a, b);
+            assert_eq!(
+                got.map(f64::to_bits),
+                want.map(f64::to_bits),
+                "origin {origin:?} dir {dir:?} max {max} a {a:?} b {b:?}"
+            );
+            n += 1;
+            hits += usize::from(want.is_some());
+        }
+        assert!(hits > n / 20, "{hits} hits of {n}");
     }
 
     /// 16 rays per origin (as the drivable input casts them) on every mini map, origins

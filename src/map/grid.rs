@@ -117,8 +117,22 @@ impl Grid {
     /// Call `f` with the index of every grid cell the segment `a → b` passes through, in
     /// order from `a` (a grid walk; cells outside the grid are skipped).
     pub fn cells_along(&self, a: [f64; 2], b: [f64; 2], mut f: impl FnMut(usize)) {
+        self.cells_along_until(a, b, |k, _| {
+            f(k);
+            std::ops::ControlFlow::<()>::Continue(())
+        });
+    }
+
+    /// [`Self::cells_along`], also giving `f` the fraction of `a → b` at which the walk
+    /// leaves the cell (1 for the last one), and stopping at the first `Break`.
+    pub fn cells_along_until<R>(
+        &self,
+        a: [f64; 2],
+        b: [f64; 2],
+        mut f: impl FnMut(usize, f64) -> std::ops::ControlFlow<R>,
+    ) -> Option<R> {
         if self.nx == 0 || self.ny == 0 {
-            return;
+            return None;
         }
         let to = |p: [f64; 2]| {
             [
@@ -156,10 +170,14 @@ impl Grid {
         let (nx, ny) = (self.nx as i64, self.ny as i64);
         let max_steps = (ie - i).abs() + (je - j).abs() + 2;
         for _ in 0..=max_steps {
+            let last = i == ie && j == je;
             if i >= 0 && j >= 0 && i < nx && j < ny {
-                f((j * nx + i) as usize);
+                let exit = if last { 1.0 } else { tx.min(ty).min(1.0) };
+                if let std::ops::ControlFlow::Break(r) = f((j * nx + i) as usize, exit) {
+                    return Some(r);
+                }
             }
-            if i == ie && j == je {
+            if last {
                 break;
             }
             if tx < ty {
@@ -170,6 +188,7 @@ impl Grid {
                 j += sj;
             }
         }
+        None
     }
 }
 

@@ -424,7 +424,8 @@ impl LaneMap {
                     continue;
                 }
                 for w in r.points.windows(2) {
-                    if let Some(t) = crate::map::drivable::ray_segment(origin, dir, max, w[0], w[1])
+                    if let Some(t) =
+                        crate::map::drivable::ray_segment_culled(origin, dir, max, w[0], w[1])
                     {
                         best = best.min(t);
                     }
