@@ -1,7 +1,8 @@
 //! The closed loop's fast paths against their slow references, on every nuScenes mini scene
 //! (`NUSCENES_DATAROOT`): the culled agent boxes of a step against every box
 //! ([`agents_near_pose`] vs [`agents_at`]), and the indexed `agents_near` of the observation
-//! against a scan over every agent, and the lockstep batched rollout (one batched MLP forward
+//! against a scan over every agent (and its nearest-k query against a sorted scan), and the
+//! lockstep batched rollout (one batched MLP forward
 //! per replan across episodes) against one episode at a time.
 
 mod common;
@@ -10,7 +11,7 @@ use sim_eval::data::nuscenes::{LoadOptions, load_nuscenes};
 use sim_eval::data::types::{DrivingLog, Pose2};
 use sim_eval::learn::mlp_fast::init_layers;
 use sim_eval::learn::model::ModelConfig;
-use sim_eval::observation::scene::{AGENT_RADIUS_M, agent_state};
+use sim_eval::observation::scene::{AGENT_RADIUS_M, AgentState, agent_state};
 use sim_eval::observation::{Frame, InputSet, N_OUT, Normalizer, ObsSpec};
 use sim_eval::observation::{LogScene, SceneSource};
 use sim_eval::planner::encoding::Encoding;
@@ -108,6 +109,77 @@ fn indexed_agents_near_equals_a_scan_over_every_agent() {
         }
     }
     assert!(found > 1000, "only {found} agents found in all");
+}
+
+/// The observation's nearest-k query (agent boxes per 0.5 s, exact poses in order of box
+/// distance, velocities for the k kept) against a scan over every agent, stably sorted by
+/// squared distance: the same agents in the same order, bit for bit. Queries at times off
+/// and on the annotation times and outside the log, from the log ego and from next to
+/// agents (where ties and near-ties of distance happen).
+#[test]
+fn nearest_agents_equal_a_sorted_scan_over_every_agent() {
+    let logs = mini();
+    let (mut queries, mut full) = (0usize, 0usize);
+    for log in &logs {
+        let scene = LogScene::new(log);
+        let (first, last) = log.time_span();
+        let annotation_times = log
+            .agents
+            .iter()
+            .flat_map(|a| a.poses.iter().map(|p| p.t_us));
+        let ts: Vec<i64> = times(log)
+            .step_by(3)
+            .chain(annotation_times.step_by(97))
+            .chain([
+                first - 700_000,
+                first,
+                last,
+                last + 300_000,
+                last + 2_000_000,
+            ])
+            .collect();
+        for t in ts {
+            let scan: Vec<_> = log
+                .agents
+                .iter()
+                .filter(|a| a.class.is_collision_partner())
+                .filter_map(|a| agent_state(a, a.size[1], a.size[0], t))
+                .collect();
+            let mut ats = vec![log.pose_clamped(t).xy()];
+            ats.extend(
+                scan.iter()
+                    .take(6)
+                    .map(|a| [a.pose.x + 3.0, a.pose.y - 1.5]),
+            );
+            for at in ats {
+                for (radius, k) in [(AGENT_RADIUS_M, 8), (AGENT_RADIUS_M, 1), (10.0, 3)] {
+                    let d2 =
+                        |a: &AgentState| (a.pose.x - at[0]).powi(2) + (a.pose.y - at[1]).powi(2);
+                    let mut want: Vec<AgentState> = scan
+                        .iter()
+                        .filter(|s| (s.pose.x - at[0]).hypot(s.pose.y - at[1]) <= radius)
+                        .copied()
+                        .collect();
+                    want.sort_by(|a, b| d2(a).total_cmp(&d2(b)));
+                    want.truncate(k);
+                    let mut got = Vec::new();
+                    assert!(scene.nearest_agents(t, at, radius, k, &mut got));
+                    assert_eq!(
+                        got, want,
+                        "{} at t = {t}, {at:?}, radius {radius}, k {k}",
+                        log.name
+                    );
+                    queries += 1;
+                    full += usize::from(got.len() == k);
+                }
+            }
+        }
+    }
+    assert!(queries > 5000, "{queries} queries");
+    assert!(
+        full > queries / 3,
+        "{full} of {queries} queries found k agents"
+    );
 }
 
 /// A planner of the shipped shape reading every input group (untrained weights: what is

@@ -67,35 +67,79 @@ pub enum Frame {
 }
 
 impl Frame {
+    /// This frame around `origin`, with the rotation computed once for many points (the
+    /// same numbers as the per-call methods).
+    pub fn placed(self, origin: &Pose2) -> PlacedFrame {
+        PlacedFrame {
+            frame: self,
+            origin: *origin,
+            sin_cos: match self {
+                Frame::Ego => origin.yaw.sin_cos(),
+                Frame::Translate => (0.0, 1.0),
+            },
+        }
+    }
     /// A world point expressed in this frame around `origin`.
     pub fn to_frame(&self, origin: &Pose2, p: [f64; 2]) -> [f64; 2] {
-        match self {
-            Frame::Ego => to_local(origin, p),
-            Frame::Translate => translate_only(origin, p),
-        }
+        self.placed(origin).to_frame(p)
     }
     /// A world heading expressed in this frame around `origin`.
     pub fn heading_in(&self, origin: &Pose2, yaw: f64) -> f64 {
-        match self {
-            Frame::Ego => crate::util::geometry::wrap_angle(yaw - origin.yaw),
-            Frame::Translate => yaw,
-        }
+        self.placed(origin).heading_in(yaw)
     }
     /// A world vector (a velocity) expressed in this frame around `origin`.
     pub fn vector_in(&self, origin: &Pose2, v: [f64; 2]) -> [f64; 2] {
-        match self {
-            Frame::Ego => {
-                let (s, c) = origin.yaw.sin_cos();
-                [c * v[0] + s * v[1], -s * v[0] + c * v[1]]
-            }
-            Frame::Translate => v,
-        }
+        self.placed(origin).vector_in(v)
     }
     /// A point in this frame around `origin` back to the world.
     pub fn to_world(&self, origin: &Pose2, p: [f64; 2]) -> [f64; 2] {
         match self {
             Frame::Ego => crate::util::geometry::to_world(origin, p),
             Frame::Translate => [p[0] + origin.x, p[1] + origin.y],
+        }
+    }
+}
+
+/// A [`Frame`] around one origin ([`Frame::placed`]).
+#[derive(Clone, Copy, Debug)]
+pub struct PlacedFrame {
+    frame: Frame,
+    origin: Pose2,
+    /// `origin.yaw.sin_cos()` (ego frame).
+    sin_cos: (f64, f64),
+}
+
+impl PlacedFrame {
+    /// A world point in the frame ([`to_local`] for the ego frame, term for term).
+    #[inline]
+    pub fn to_frame(&self, p: [f64; 2]) -> [f64; 2] {
+        match self.frame {
+            Frame::Ego => {
+                let (s, c) = self.sin_cos;
+                let dx = p[0] - self.origin.x;
+                let dy = p[1] - self.origin.y;
+                [c * dx + s * dy, -s * dx + c * dy]
+            }
+            Frame::Translate => translate_only(&self.origin, p),
+        }
+    }
+    /// A world heading in the frame.
+    #[inline]
+    pub fn heading_in(&self, yaw: f64) -> f64 {
+        match self.frame {
+            Frame::Ego => crate::util::geometry::wrap_angle(yaw - self.origin.yaw),
+            Frame::Translate => yaw,
+        }
+    }
+    /// A world vector (a velocity) in the frame.
+    #[inline]
+    pub fn vector_in(&self, v: [f64; 2]) -> [f64; 2] {
+        match self.frame {
+            Frame::Ego => {
+                let (s, c) = self.sin_cos;
+                [c * v[0] + s * v[1], -s * v[0] + c * v[1]]
+            }
+            Frame::Translate => v,
         }
     }
 }
@@ -176,7 +220,8 @@ impl PlannerInput {
         yaw_rate: f64,
         command: Command,
     ) -> Self {
-        let past = past_world.map(|p| frame.to_frame(origin, p));
+        let placed = frame.placed(origin);
+        let past = past_world.map(|p| placed.to_frame(p));
         let heading = match frame {
             Frame::Ego => 0.0,
             Frame::Translate => origin.yaw,

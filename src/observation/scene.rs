@@ -280,31 +280,26 @@ impl SceneObs {
         src: &dyn SceneSource,
     ) -> Option<SceneObs> {
         let mut out = SceneObs::default();
+        let placed = frame.placed(origin);
         if inputs.has(InputGroup::Route) {
             let route = src.route_at(t)?;
             let s0 = route.frenet(origin.xy()).s;
             let mut pts = [[0.0; 2]; ROUTE_POINTS];
             for (k, p) in pts.iter_mut().enumerate() {
-                *p = frame.to_frame(
-                    origin,
-                    route.point_at(s0 + ROUTE_SPACING_M * (k + 1) as f64),
-                );
+                *p = placed.to_frame(route.point_at(s0 + ROUTE_SPACING_M * (k + 1) as f64));
             }
             out.route = Some(pts);
         }
         if inputs.has(InputGroup::Agents) {
-            let mut near = Vec::new();
-            if !src.agents_near(t, origin.xy(), AGENT_RADIUS_M, &mut near) {
+            let mut near = Vec::with_capacity(MAX_AGENTS);
+            if !src.nearest_agents(t, origin.xy(), AGENT_RADIUS_M, MAX_AGENTS, &mut near) {
                 return None;
             }
-            let d2 = |a: &AgentState| (a.pose.x - origin.x).powi(2) + (a.pose.y - origin.y).powi(2);
-            // Stable: equal distances keep the source's (deterministic) order.
-            near.sort_by(|a, b| d2(a).total_cmp(&d2(b)));
             let mut slots = [[0.0; AGENT_FEATURES]; MAX_AGENTS];
             for (slot, a) in slots.iter_mut().zip(&near) {
-                let p = frame.to_frame(origin, a.pose.xy());
-                let h = frame.heading_in(origin, a.pose.yaw);
-                let v = frame.vector_in(origin, a.vel);
+                let p = placed.to_frame(a.pose.xy());
+                let h = placed.heading_in(a.pose.yaw);
+                let v = placed.vector_in(a.vel);
                 *slot = [
                     p[0],
                     p[1],
@@ -398,6 +393,18 @@ pub trait SceneSource {
     /// The agents known at `t` within `radius` of `at` (any order); `false` when the source
     /// has no agents at all.
     fn agents_near(&self, t: i64, at: [f64; 2], radius: f64, out: &mut Vec<AgentState>) -> bool;
+    /// The `k` nearest of [`Self::agents_near`], nearest first, equal distances in its order
+    /// (what [`nearest_by_scan`] gives, which is the default); `false` as there.
+    fn nearest_agents(
+        &self,
+        t: i64,
+        at: [f64; 2],
+        radius: f64,
+        k: usize,
+        out: &mut Vec<AgentState>,
+    ) -> bool {
+        nearest_by_scan(self, t, at, radius, k, out)
+    }
     /// The road; `None`: the source has no map.
     fn road(&self) -> Option<Road<'_>>;
     /// A short description for errors.
@@ -447,84 +454,154 @@ impl SceneSource for NoScene {
     }
 }
 
-/// Cell size of the agent index, metres.
-const AGENT_CELL_M: f64 = 25.0;
-/// Time buckets of the agent index, µs.
+/// Time buckets of the agent indexes, µs.
 const AGENT_BUCKET_US: i64 = 500_000;
-/// How far an agent may move within a bucket (added to query radii), metres.
-const AGENT_BUCKET_REACH_M: f64 = 25.0;
+/// Growth of every [`AgentIndex`] box, metres: far more than the rounding of the positions
+/// the box was built from (~1e-12 m), so that a box-to-point distance is a strict lower bound.
+const AGENT_BOUND_MARGIN_M: f64 = 1e-3;
 
-/// A spatial index of a log's agents (collision partners): per 0.5 s bucket, the agents by
-/// grid cell of their position at the bucket's start. Queries visit only the cells around
-/// the query point, then compute each candidate's causal state exactly.
+/// Axis-aligned boxes with ids, stored column by column (ids ascending) so that the scans
+/// over a bucket vectorise.
+#[derive(Clone, Debug, Default)]
+struct BoxColumns {
+    id: Vec<u32>,
+    lo: [Vec<f64>; 2],
+    hi: [Vec<f64>; 2],
+}
+
+/// Boxes tested per bit mask in the scans.
+const SCAN_CHUNK: usize = 64;
+
+impl BoxColumns {
+    fn push(&mut self, id: u32, lo: [f64; 2], hi: [f64; 2]) {
+        self.id.push(id);
+        for k in 0..2 {
+            self.lo[k].push(lo[k]);
+            self.hi[k].push(hi[k]);
+        }
+    }
+    /// Call `f(index)` for every box (ascending) where `keep(lo_x, lo_y, hi_x, hi_y)` holds;
+    /// `keep` is evaluated for whole chunks into a bit mask first.
+    #[inline]
+    fn scan(&self, keep: impl Fn(f64, f64, f64, f64) -> bool, mut f: impl FnMut(usize)) {
+        let n = self.id.len();
+        let mut c0 = 0;
+        while c0 < n {
+            let c1 = (c0 + SCAN_CHUNK).min(n);
+            let mut bits = 0u64;
+            for i in c0..c1 {
+                let k = keep(self.lo[0][i], self.lo[1][i], self.hi[0][i], self.hi[1][i]);
+                bits |= u64::from(k) << (i - c0);
+            }
+            while bits != 0 {
+                f(c0 + bits.trailing_zeros() as usize);
+                bits &= bits - 1;
+            }
+            c0 = c1;
+        }
+    }
+    /// Ids (ascending) of the boxes that meet the closed box `[min, max]`.
+    fn meeting(&self, min: [f64; 2], max: [f64; 2], out: &mut Vec<u32>) {
+        self.scan(
+            |lx, ly, hx, hy| lx <= max[0] && hx >= min[0] && ly <= max[1] && hy >= min[1],
+            |i| out.push(self.id[i]),
+        );
+    }
+    /// The squared distance from `p` to box `i` (0 inside).
+    #[inline]
+    fn dist2(&self, i: usize, p: [f64; 2]) -> f64 {
+        let dx = (self.lo[0][i] - p[0]).max(0.0).max(p[0] - self.hi[0][i]);
+        let dy = (self.lo[1][i] - p[1]).max(0.0).max(p[1] - self.hi[1][i]);
+        dx * dx + dy * dy
+    }
+    /// `(squared distance, id)` of the boxes within `r2` (squared) of `p`, ids ascending.
+    fn within(&self, p: [f64; 2], r2: f64, out: &mut Vec<(f64, u32)>) {
+        self.scan(
+            |lx, ly, hx, hy| {
+                let dx = (lx - p[0]).max(0.0).max(p[0] - hx);
+                let dy = (ly - p[1]).max(0.0).max(p[1] - hy);
+                dx * dx + dy * dy <= r2
+            },
+            |i| out.push((self.dist2(i, p), self.id[i])),
+        );
+    }
+}
+
+/// A time index of a log's agents (collision partners) for the observation: per 0.5 s
+/// bucket, every agent that is known somewhere in it, with a box that holds its causal
+/// position ([`agent_state`]'s pose) at every query time in the bucket; ids ascending.
 ///
-/// Stored flat: per bucket, `(id, cell)` of every indexed agent, ids ascending; a query
-/// keeps those whose cell lies in the query's cell range (the same candidates as looking the
-/// cells up one by one, without a map lookup per cell).
+/// Why the box holds: with `now = t`, [`causal_pose`](super::history::causal_pose) holds or
+/// extrapolates the last annotation at or before `t`, an affine function of `t` between
+/// consecutive "cuts" (annotation times, and the times where the gap limit starts to
+/// apply). The box is built from the causal poses at both ends of every such piece inside
+/// the bucket, grown by [`AGENT_BOUND_MARGIN_M`].
+///
+/// A query then tests only the agents whose box comes within the radius, and the nearest-k
+/// query computes exact poses in order of box distance, stopping once a box is farther than
+/// the k-th nearest pose: the same agents, in the same order, as a scan over every agent.
 #[derive(Clone, Debug, Default)]
 pub struct AgentIndex {
     t_first: i64,
-    buckets: Vec<Vec<(u32, (i64, i64))>>,
-}
-
-fn cell_of(p: [f64; 2]) -> (i64, i64) {
-    (
-        (p[0] / AGENT_CELL_M).floor() as i64,
-        (p[1] / AGENT_CELL_M).floor() as i64,
-    )
+    buckets: Vec<BoxColumns>,
 }
 
 impl AgentIndex {
     pub fn new(log: &DrivingLog) -> Self {
         let (t_first, t_last) = log.time_span();
         let n = ((t_last - t_first).max(0) / AGENT_BUCKET_US + 1) as usize;
-        let mut buckets = vec![Vec::<(u32, (i64, i64))>::new(); n];
+        let mut buckets = vec![BoxColumns::default(); n];
+        let gap = crate::data::types::MAX_INTERP_GAP_US;
+        let mut cuts = Vec::new();
         for (id, a) in log.agents.iter().enumerate() {
-            if !a.class.is_collision_partner() {
+            if !a.class.is_collision_partner() || a.poses.is_empty() {
                 continue;
             }
             for (b, bucket) in buckets.iter_mut().enumerate() {
                 let t = t_first + b as i64 * AGENT_BUCKET_US;
                 let end = t + AGENT_BUCKET_US;
-                // Index by the pose known at the bucket's start, else by the first annotation
-                // within the bucket (an agent appearing or reappearing): either is known at
-                // every query in the bucket that can see the agent at all, so changing the
-                // log after a query cannot change its answer.
-                let Some(p) = a.pose_known_at(t, t).or_else(|| {
-                    a.poses
-                        .iter()
-                        .find(|q| q.t_us >= t && q.t_us < end)
-                        .map(|q| q.pose)
-                }) else {
-                    continue;
-                };
-                bucket.push((id as u32, cell_of(p.xy())));
+                // The annotations that can be the last one visible in the bucket, and the
+                // ones that appear in it.
+                let lo = a.poses.partition_point(|q| q.t_us < t - gap - 1);
+                let hi = a.poses.partition_point(|q| q.t_us < end);
+                cuts.clear();
+                cuts.extend([t, end]);
+                for q in &a.poses[lo.saturating_sub(1)..hi] {
+                    for c in [q.t_us, q.t_us + gap + 1] {
+                        if c > t && c < end {
+                            cuts.push(c);
+                        }
+                    }
+                }
+                cuts.sort_unstable();
+                cuts.dedup();
+                let (mut mn, mut mx) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+                for w in cuts.windows(2) {
+                    for tau in [w[0], w[1] - 1] {
+                        if let Some(p) = a.pose_known_at(tau, tau) {
+                            for (k, v) in [p.x, p.y].into_iter().enumerate() {
+                                mn[k] = mn[k].min(v);
+                                mx[k] = mx[k].max(v);
+                            }
+                        }
+                    }
+                }
+                if mn[0] <= mx[0] && mn[1] <= mx[1] {
+                    let m = AGENT_BOUND_MARGIN_M;
+                    bucket.push(id as u32, [mn[0] - m, mn[1] - m], [mx[0] + m, mx[1] + m]);
+                }
             }
         }
         AgentIndex { t_first, buckets }
     }
 
-    /// Indices of the agents that may be within `radius` of `at` at time `t`.
-    fn candidates(&self, t: i64, at: [f64; 2], radius: f64, out: &mut Vec<u32>) {
-        let b = ((t - self.t_first).max(0) / AGENT_BUCKET_US) as usize;
-        let Some(bucket) = self
-            .buckets
-            .get(b.min(self.buckets.len().saturating_sub(1)))
-        else {
-            return;
-        };
-        let r = radius + AGENT_BUCKET_REACH_M;
-        let (lo, hi) = (
-            cell_of([at[0] - r, at[1] - r]),
-            cell_of([at[0] + r, at[1] + r]),
-        );
-        // Ids ascending, each once (agents are pushed in id order, once per bucket).
-        out.extend(
-            bucket
-                .iter()
-                .filter(|(_, (i, j))| lo.0 <= *i && *i <= hi.0 && lo.1 <= *j && *j <= hi.1)
-                .map(|e| e.0),
-        );
+    /// The bucket of `t`; `None` outside the indexed span (the caller scans every agent).
+    fn bucket(&self, t: i64) -> Option<&BoxColumns> {
+        if t < self.t_first {
+            return None;
+        }
+        let b = usize::try_from((t - self.t_first) / AGENT_BUCKET_US).ok()?;
+        self.buckets.get(b)
     }
 }
 
@@ -538,14 +615,14 @@ impl AgentIndex {
 pub struct BoxIndex {
     t_first: i64,
     t_last: i64,
-    buckets: Vec<Vec<(u32, [f64; 2], [f64; 2])>>,
+    buckets: Vec<BoxColumns>,
 }
 
 impl BoxIndex {
     pub fn new(log: &DrivingLog) -> Self {
         let (t_first, t_last) = log.time_span();
         let n = ((t_last - t_first).max(0) / AGENT_BUCKET_US + 1) as usize;
-        let mut buckets = vec![Vec::new(); n];
+        let mut buckets = vec![BoxColumns::default(); n];
         for (id, a) in log.agents.iter().enumerate() {
             if !a.class.is_collision_partner() || a.poses.is_empty() {
                 continue;
@@ -572,11 +649,11 @@ impl BoxIndex {
                         mx[k] = mx[k].max(v);
                     }
                 }
-                bucket.push((
+                bucket.push(
                     id as u32,
                     [mn[0] - half, mn[1] - half],
                     [mx[0] + half, mx[1] + half],
-                ));
+                );
             }
         }
         BoxIndex {
@@ -599,15 +676,7 @@ impl BoxIndex {
             return None;
         }
         let b = ((t - self.t_first) / AGENT_BUCKET_US) as usize;
-        let bucket = self.buckets.get(b)?;
-        out.extend(
-            bucket
-                .iter()
-                .filter(|(_, lo, hi)| {
-                    lo[0] <= max[0] && hi[0] >= min[0] && lo[1] <= max[1] && hi[1] >= min[1]
-                })
-                .map(|e| e.0),
-        );
+        self.buckets.get(b)?.meeting(min, max, out);
         Some(())
     }
 }
@@ -616,16 +685,69 @@ impl BoxIndex {
 /// [`AGENT_VELOCITY_SPAN_US`] (0 when it was not seen that long ago).
 pub fn agent_state(track: &dyn PoseHistory, length: f64, width: f64, t: i64) -> Option<AgentState> {
     let p = track.pose_known_at(t, t)?;
+    Some(agent_state_at(track, p, length, width, t))
+}
+
+/// [`agent_state`] of a track whose pose at `t` (`pose_known_at(t, t)`) is `p`.
+fn agent_state_at(
+    track: &dyn PoseHistory,
+    p: Pose2,
+    length: f64,
+    width: f64,
+    t: i64,
+) -> AgentState {
     let dt = AGENT_VELOCITY_SPAN_US as f64 * 1e-6;
     let vel = track
         .pose_known_at(t - AGENT_VELOCITY_SPAN_US, t)
         .map_or([0.0, 0.0], |q| [(p.x - q.x) / dt, (p.y - q.y) / dt]);
-    Some(AgentState {
+    AgentState {
         pose: p,
         vel,
         length,
         width,
-    })
+    }
+}
+
+/// Whether `p` is within `radius` of `at` by `hypot` (the observation's test), deciding
+/// from the squared distance where that is certain (9 orders of magnitude away from
+/// rounding) and calling `hypot` only in between.
+#[inline]
+fn within_radius(p: &Pose2, at: [f64; 2], radius: f64) -> bool {
+    let (d2, r2) = (agent_d2(p, at), radius * radius);
+    if d2 <= r2 * (1.0 - 1e-9) {
+        return true;
+    }
+    if d2 > r2 * (1.0 + 1e-9) {
+        return false;
+    }
+    (p.x - at[0]).hypot(p.y - at[1]) <= radius
+}
+
+/// The squared distance the observation sorts agents by.
+#[inline]
+fn agent_d2(p: &Pose2, at: [f64; 2]) -> f64 {
+    (p.x - at[0]).powi(2) + (p.y - at[1]).powi(2)
+}
+
+/// The `k` nearest of the agents `src.agents_near` gives, nearest first (a stable sort by
+/// squared distance: equal distances keep the source's order); `false` when the source has
+/// no agents. The reference of every faster [`SceneSource::nearest_agents`].
+pub fn nearest_by_scan<S: SceneSource + ?Sized>(
+    src: &S,
+    t: i64,
+    at: [f64; 2],
+    radius: f64,
+    k: usize,
+    out: &mut Vec<AgentState>,
+) -> bool {
+    let mut near = Vec::new();
+    if !src.agents_near(t, at, radius, &mut near) {
+        return false;
+    }
+    near.sort_by(|a, b| agent_d2(&a.pose, at).total_cmp(&agent_d2(&b.pose, at)));
+    near.truncate(k);
+    out.extend(near);
+    true
 }
 
 /// How a log's route is defined (see the module docs).
@@ -793,6 +915,11 @@ impl<'a> LogScene<'a> {
         }
     }
 
+    /// The log's agent index of the observation ([`AgentIndex`]), built on first use.
+    pub fn agent_index(&self) -> &AgentIndex {
+        self.agents.get_or_init(|| AgentIndex::new(self.log))
+    }
+
     /// The log's index of interpolated partner boxes ([`BoxIndex`]), built on first use.
     pub fn box_index(&self) -> &BoxIndex {
         self.boxes.get_or_init(|| BoxIndex::new(self.log))
@@ -871,23 +998,79 @@ impl SceneSource for LogScene<'_> {
         }
     }
     fn agents_near(&self, t: i64, at: [f64; 2], radius: f64, out: &mut Vec<AgentState>) -> bool {
-        let mut ids = Vec::new();
-        self.agents
-            .get_or_init(|| AgentIndex::new(self.log))
-            .candidates(t, at, radius, &mut ids);
-        for id in ids {
+        let log = self.log;
+        let state = |id: usize| {
+            let a = &log.agents[id];
+            // The distance test on the pose first: the velocity only for agents kept.
+            let p = a.pose_known_at(t, t)?;
+            within_radius(&p, at, radius).then(|| agent_state_at(a, p, a.size[1], a.size[0], t))
+        };
+        match self.agent_index().bucket(t) {
+            Some(bucket) => {
+                let mut cands = Vec::new();
+                bucket.within(at, radius * radius, &mut cands);
+                out.extend(cands.into_iter().filter_map(|(_, id)| state(id as usize)));
+            }
+            None => out.extend(
+                (0..log.agents.len())
+                    .filter(|&id| log.agents[id].class.is_collision_partner())
+                    .filter_map(state),
+            ),
+        }
+        true
+    }
+    fn nearest_agents(
+        &self,
+        t: i64,
+        at: [f64; 2],
+        radius: f64,
+        k: usize,
+        out: &mut Vec<AgentState>,
+    ) -> bool {
+        let Some(bucket) = self.agent_index().bucket(t) else {
+            return nearest_by_scan(self, t, at, radius, k, out);
+        };
+        if k == 0 {
+            return true;
+        }
+        let mut cands: Vec<(f64, u32)> = Vec::new();
+        bucket.within(at, radius * radius, &mut cands);
+        // The k best by (squared distance, id), ascending.
+        let mut best: Vec<(f64, u32, Pose2)> = Vec::with_capacity(k + 1);
+        let consider = |id: u32, best: &mut Vec<(f64, u32, Pose2)>| {
             let a = &self.log.agents[id as usize];
-            // The distance test on the pose first: the velocity only for agents kept
-            // (what [`agent_state`] gives, without its second lookup for the others).
             let Some(p) = a.pose_known_at(t, t) else {
-                continue;
+                return;
             };
-            if (p.x - at[0]).hypot(p.y - at[1]) <= radius {
-                if let Some(s) = agent_state(a, a.size[1], a.size[0], t) {
-                    out.push(s);
-                }
+            if !within_radius(&p, at, radius) {
+                return;
+            }
+            let d2 = agent_d2(&p, at);
+            let key = |e: &(f64, u32, Pose2)| e.0.total_cmp(&d2).then(e.1.cmp(&id));
+            let rank = best.partition_point(|e| key(e).is_lt());
+            if rank < k {
+                best.insert(rank, (d2, id, p));
+                best.truncate(k);
+            }
+        };
+        // The k nearest boxes first (no full sort); then only the boxes that come closer
+        // than the k-th nearest pose found so far can hold a better one.
+        let split = k.min(cands.len());
+        if cands.len() > k {
+            cands.select_nth_unstable_by(k, |a, b| a.0.total_cmp(&b.0));
+        }
+        for &(_, id) in &cands[..split] {
+            consider(id, &mut best);
+        }
+        for &(lb2, id) in &cands[split..] {
+            if best.len() < k || lb2 <= best[k - 1].0 {
+                consider(id, &mut best);
             }
         }
+        out.extend(best.into_iter().map(|(_, id, p)| {
+            let a = &self.log.agents[id as usize];
+            agent_state_at(a, p, a.size[1], a.size[0], t)
+        }));
         true
     }
     fn road(&self) -> Option<Road<'_>> {

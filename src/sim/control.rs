@@ -135,7 +135,54 @@ pub fn plan_speed_at(start: [f64; 2], plan: &[[f64; 2]], dt_wp: f64, t: f64) -> 
     seg(k) * (1.0 - f) + seg(k + 1) * f
 }
 
+/// A plan as the controller tracks it, prepared once: the waypoints it has already passed
+/// moved onto its start, and the path through them (`None`: the controller stops).
+#[derive(Clone, Debug)]
+pub struct PreparedPlan {
+    t0_us: i64,
+    start: Pose2,
+    dt_wp: f64,
+    points: Vec<[f64; 2]>,
+    path: Option<Path>,
+}
+
+impl PreparedPlan {
+    /// `plan` as [`Controller::actuation`] takes it.
+    pub fn new(t0_us: i64, start: Pose2, plan: &[[f64; 2]], dt_wp: f64) -> PreparedPlan {
+        let finite_plan = start.x.is_finite()
+            && start.y.is_finite()
+            && plan.iter().all(|p| p[0].is_finite() && p[1].is_finite());
+        let usable = !plan.is_empty() && finite_plan && dt_wp.is_finite() && dt_wp > 0.0;
+        // Waypoints the vehicle has already passed (behind `start` along its heading) are
+        // moved onto `start`: the vehicle is ahead of schedule there, so those intervals ask
+        // for speed 0 and steering ignores them. Without this, an unsigned segment length
+        // would ask for speed toward a point behind the car, and pursuit would turn it
+        // around.
+        let (sh, ch) = start.yaw.sin_cos();
+        let mut ahead_seen = false;
+        let points: Vec<[f64; 2]> = plan
+            .iter()
+            .map(|p| {
+                let along = (p[0] - start.x) * ch + (p[1] - start.y) * sh;
+                ahead_seen |= along > 0.0;
+                if ahead_seen { *p } else { start.xy() }
+            })
+            .collect();
+        let path = usable
+            .then(|| Path::new(start.xy(), &points))
+            .filter(|p| p.pts.len() >= 2 && p.length() >= STOP_PATH_LENGTH);
+        PreparedPlan {
+            t0_us,
+            start,
+            dt_wp,
+            points,
+            path,
+        }
+    }
+}
+
 /// A polyline with cumulative arc length, for projection and arc-length lookup.
+#[derive(Clone, Debug)]
 struct Path {
     pts: Vec<[f64; 2]>,
     /// Cumulative arc length at each point.
@@ -254,6 +301,7 @@ impl Controller {
     /// `plan`: world-frame waypoints (m) at times `plan_t0_us` + `dt_wp`·(k+1) s,
     /// k = 0..m−1, predicted at `plan_t0_us` (µs) when the vehicle was at `plan_start`.
     /// Returns the commanded accel (m/s²) and front-wheel steer (rad); always finite.
+    /// [`Controller::actuation_for`] on [`PreparedPlan::new`].
     pub fn actuation(
         &self,
         state: &VehicleState,
@@ -262,6 +310,21 @@ impl Controller {
         plan_start: Pose2,
         plan: &[[f64; 2]],
         dt_wp: f64,
+    ) -> Actuation {
+        self.actuation_for(
+            state,
+            now_us,
+            &PreparedPlan::new(plan_t0_us, plan_start, plan, dt_wp),
+        )
+    }
+
+    /// [`Controller::actuation`] for a plan prepared once when it was made (the rollout
+    /// tracks one plan over several steps): the same command.
+    pub fn actuation_for(
+        &self,
+        state: &VehicleState,
+        now_us: i64,
+        plan: &PreparedPlan,
     ) -> Actuation {
         let kp = if self.params.speed_kp.is_finite() {
             self.params.speed_kp
@@ -273,39 +336,15 @@ impl Controller {
         } else {
             0.0
         };
-        let finite_plan = plan_start.x.is_finite()
-            && plan_start.y.is_finite()
-            && plan.iter().all(|p| p[0].is_finite() && p[1].is_finite());
-        let usable = !plan.is_empty() && finite_plan && dt_wp.is_finite() && dt_wp > 0.0;
-        // Waypoints the vehicle has already passed (behind `plan_start` along its heading)
-        // are moved onto `plan_start`: the vehicle is ahead of schedule there, so those
-        // intervals ask for speed 0 and steering ignores them. Without this, an unsigned
-        // segment length would ask for speed toward a point behind the car, and pursuit
-        // would turn it around.
-        let (sh, ch) = plan_start.yaw.sin_cos();
-        let mut ahead_seen = false;
-        let plan: Vec<[f64; 2]> = plan
-            .iter()
-            .map(|p| {
-                let along = (p[0] - plan_start.x) * ch + (p[1] - plan_start.y) * sh;
-                ahead_seen |= along > 0.0;
-                if ahead_seen { *p } else { plan_start.xy() }
-            })
-            .collect();
-        let plan = plan.as_slice();
-        let path = if usable {
-            Some(Path::new(plan_start.xy(), plan))
-        } else {
-            None
-        };
-        let path = path.filter(|p| p.pts.len() >= 2 && p.length() >= STOP_PATH_LENGTH);
-        let Some(path) = path else {
+        let (plan_t0_us, plan_start, dt_wp) = (plan.t0_us, plan.start, plan.dt_wp);
+        let Some(path) = plan.path.as_ref() else {
             // Stop: target speed 0, wheels straight.
             return Actuation {
                 accel: finite_or_zero(kp * (0.0 - v)),
                 steer: 0.0,
             };
         };
+        let plan = plan.points.as_slice();
 
         // Speed.
         let preview = if self.params.preview.is_finite() {

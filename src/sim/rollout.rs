@@ -17,7 +17,7 @@ use rand_distr::{Distribution, Normal};
 
 use crate::observation::{DT_WP, Observation, observe};
 use crate::planner::Planner;
-use crate::sim::control::Controller;
+use crate::sim::control::{Controller, PreparedPlan};
 use crate::sim::dynamics::Actuation;
 use crate::sim::trace::{ReplanRecord, Trace};
 use crate::sim::world::World;
@@ -216,13 +216,6 @@ impl Default for RolloutOptions {
     }
 }
 
-/// The plan the controller is tracking.
-struct ActivePlan {
-    t_us: i64,
-    start: crate::data::types::Pose2,
-    points: Vec<[f64; 2]>,
-}
-
 /// Drive `world` with `planner` through `controller` until the world is done:
 /// [`rollout_batch`] with one world.
 pub fn rollout(
@@ -242,7 +235,8 @@ struct Episode {
     clock: ReplanClock,
     steps: Vec<crate::sim::trace::StepRecord>,
     replans: Vec<ReplanRecord>,
-    active: Option<ActivePlan>,
+    /// The plan the controller tracks now.
+    active: Option<PreparedPlan>,
 }
 
 /// Drive every world of `worlds` with `planner` in lockstep, each until it is done, and
@@ -305,7 +299,7 @@ pub fn rollout_batch(
             let plan = ep.active.as_ref().expect("the first step replans");
             let ego = world.ego();
             let mut cmd = timed(probe, Stage::Control, || {
-                controller.actuation(&ego, t, plan.t_us, plan.start, &plan.points, DT_WP)
+                controller.actuation_for(&ego, t, plan)
             });
             ep.noise.apply(&mut cmd);
             world.step(cmd, probe)?;
@@ -392,11 +386,7 @@ fn accept_plan(
         label,
         expert_drove,
     });
-    ep.active = Some(ActivePlan {
-        t_us: t,
-        start: origin,
-        points,
-    });
+    ep.active = Some(PreparedPlan::new(t, origin, &points, DT_WP));
     Ok(())
 }
 
