@@ -57,7 +57,7 @@ pub fn causal_pose(
     if visible == 0 {
         return None;
     }
-    let i = partition(&|ti| ti < t_query).min(visible);
+    let i = below(&t, visible, t_query, now);
     if i < visible && t(i) == t_query {
         return Some(pose(i));
     }
@@ -93,6 +93,31 @@ pub fn causal_pose(
         y: p1.y + (p1.y - p0.y) * s,
         yaw: wrap_angle(p1.yaw + wrap_angle(p1.yaw - p0.yaw) * s),
     })
+}
+
+/// `partition_point(t < t_query)` over the `visible` samples at or before `now`, for
+/// `t_query ≤ now` (what the full search capped at `visible` gives): for `t_query = now` it
+/// is `visible` less the samples at exactly `t_query` (found walking back), otherwise a
+/// search below `visible` only.
+#[inline]
+fn below(t: &impl Fn(usize) -> i64, visible: usize, t_query: i64, now: i64) -> usize {
+    if t_query == now {
+        let mut i = visible;
+        while i > 0 && t(i - 1) == t_query {
+            i -= 1;
+        }
+        return i;
+    }
+    let (mut lo, mut hi) = (0, visible);
+    while lo < hi {
+        let mid = (lo + hi) / 2;
+        if t(mid) < t_query {
+            lo = mid + 1;
+        } else {
+            hi = mid;
+        }
+    }
+    lo
 }
 
 /// The log's ego track; `None` before the log starts.
@@ -232,6 +257,33 @@ pub fn history_at(history: &[(i64, Pose2)], t: i64) -> [f64; 2] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The capped search equals the full partition point capped at `visible`, with repeated
+    /// sample times and queries on, between and before them.
+    #[test]
+    fn search_below_visible_equals_the_capped_partition_point() {
+        use rand::rngs::StdRng;
+        use rand::{RngExt, SeedableRng};
+        let mut rng = StdRng::seed_from_u64(9);
+        for _ in 0..2000 {
+            let n = rng.random_range(1..12);
+            let mut ts: Vec<i64> = (0..n).map(|_| rng.random_range(0..20) * 5).collect();
+            ts.sort_unstable();
+            let now = rng.random_range(-5..110);
+            let visible = ts.partition_point(|&x| x <= now);
+            let q = if rng.random_range(0..3) == 0 {
+                now
+            } else {
+                now - rng.random_range(0..60)
+            };
+            let want = ts.partition_point(|&x| x < q).min(visible);
+            assert_eq!(
+                below(&|i| ts[i], visible, q, now),
+                want,
+                "{ts:?} now {now} q {q}"
+            );
+        }
+    }
 
     fn track() -> Vec<(i64, Pose2)> {
         (0..5)
