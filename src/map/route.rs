@@ -12,7 +12,7 @@ use crate::util::geometry::wrap_angle;
 const MERGE_EPS: f64 = 1e-6;
 
 /// Segments per bounding box of the projection's index.
-const BLOCK: usize = 16;
+const BLOCK: usize = 8;
 
 /// A route polyline with cumulative arc length (at least two distinct points).
 #[derive(Clone, Debug, PartialEq)]
@@ -125,7 +125,7 @@ impl Route {
     fn nearest_in(&self, p: [f64; 2], first: usize, last: usize) -> Frenet {
         let nb = self.blocks.len();
         let (b0, b1) = (first / BLOCK, (last.max(first + 1) - 1) / BLOCK);
-        if b1 - b0 < 2 {
+        if b1 == b0 {
             return self.nearest_of(p, first..last);
         }
         let lb2 = |b: &[f64; 4]| {
@@ -136,7 +136,7 @@ impl Route {
         let segs = |k: usize| (k * BLOCK).max(first)..((k + 1) * BLOCK).min(last);
         let nearest = (b0..=b1)
             .min_by(|&a, &b| lb2(&self.blocks[a]).total_cmp(&lb2(&self.blocks[b])))
-            .expect("three or more blocks");
+            .expect("two or more blocks");
         let bound = segs(nearest)
             .map(|i| self.segment_projection(p, i).0)
             .fold(f64::INFINITY, f64::min);
