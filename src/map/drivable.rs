@@ -267,6 +267,48 @@ impl DrivableArea {
         mask != 0
     }
 
+    /// [`Self::contains`] of every point; points in one cell share one pass over its edges.
+    pub fn contains_all<const N: usize>(&self, ps: &[[f64; 2]; N]) -> [bool; N] {
+        let mut out = [false; N];
+        let mut done = [false; N];
+        for a in 0..N {
+            if done[a] {
+                continue;
+            }
+            let Some((i, j)) = self.grid.cell_of(ps[a]) else {
+                done[a] = true;
+                continue;
+            };
+            let k = self.grid.index(i, j);
+            let kind = self.cell_kind[k];
+            if kind != KIND_NORMAL {
+                out[a] = self.contains(ps[a]);
+                done[a] = true;
+                continue;
+            }
+            // The points of this cell, their masks toggled by the cell's edges in one pass.
+            let same: [bool; N] = std::array::from_fn(|b| {
+                !done[b] && b >= a && self.grid.cell_of(ps[b]) == Some((i, j))
+            });
+            let cx = self.grid.origin[0] + (i as f64 + 0.5) * self.grid.cell;
+            let mut mask = [self.cell_mask[k]; N];
+            for seg in self.cells.get(k) {
+                for b in 0..N {
+                    if same[b] && toggles(seg, ps[b], cx) {
+                        mask[b] ^= 1u64 << seg.local;
+                    }
+                }
+            }
+            for b in 0..N {
+                if same[b] {
+                    out[b] = mask[b] != 0;
+                    done[b] = true;
+                }
+            }
+        }
+        out
+    }
+
     #[cold]
     fn contains_overflow(&self, k: usize, segs: &[CellSeg], p: [f64; 2], cx: f64) -> bool {
         let n_local = segs.iter().map(|s| s.local as usize + 1).max().unwrap_or(0);
@@ -325,8 +367,22 @@ impl DrivableArea {
         if self.contains(p) {
             return 0.0;
         }
+        self.outside_distance(p)
+    }
+
+    /// [`Self::outside_by`] of a point known to be outside.
+    fn outside_distance(&self, p: [f64; 2]) -> f64 {
         self.distance_to_boundary(p, OUTSIDE_SEARCH_RADIUS)
             .unwrap_or(f64::INFINITY)
+    }
+
+    /// Whether any of `ps` is more than `tol` outside (`outside_by(p) > tol`), with the
+    /// inside tests of points that share a cell done in one pass ([`Self::contains_all`]).
+    pub fn any_outside_by<const N: usize>(&self, ps: &[[f64; 2]; N], tol: f64) -> bool {
+        let inside = self.contains_all(ps);
+        ps.iter()
+            .zip(inside)
+            .any(|(p, inside)| !inside && self.outside_distance(*p) > tol)
     }
 
     /// Signed distance (m) along the ray from `origin` in the unit direction `dir` to where
@@ -1323,6 +1379,48 @@ mod tests {
             }
         }
         if inside { max } else { -max }
+    }
+
+    /// The shared-cell inside test of several points equals `contains` point by point: the
+    /// corners of ego-sized boxes (mostly one cell) and of spread quadruples (several).
+    #[test]
+    fn contains_all_equals_contains_per_point() {
+        let (mut n, mut inside) = (0, 0);
+        for c in CITIES {
+            let area = load_city(c);
+            let pts = sample_points(&area, 400, 5);
+            for (k, &p) in pts.iter().enumerate() {
+                let h = [2.3, 0.9, 7.0][k % 3];
+                let corners = [
+                    [p[0] - h, p[1] - 1.0],
+                    [p[0] + h, p[1] - 1.0],
+                    [p[0] + h, p[1] + 1.0],
+                    [p[0] - h, p[1] + 1.0],
+                ];
+                let spread = [
+                    p,
+                    pts[(k + 1) % pts.len()],
+                    corners[2],
+                    pts[(k + 7) % pts.len()],
+                ];
+                for q in [corners, spread] {
+                    let want = q.map(|x| area.contains(x));
+                    assert_eq!(area.contains_all(&q), want, "{c} at {q:?}");
+                    for tol in [0.0, 0.1] {
+                        assert_eq!(
+                            area.any_outside_by(&q, tol),
+                            q.iter().any(|x| area.outside_by(*x) > tol)
+                        );
+                    }
+                    n += 4;
+                    inside += want.iter().filter(|b| **b).count();
+                }
+            }
+        }
+        assert!(
+            inside > n / 4 && inside < n * 3 / 4,
+            "{inside} of {n} inside"
+        );
     }
 
     /// The culled ray-segment test equals the plain one bit for bit: on random segments, and

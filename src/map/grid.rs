@@ -18,6 +18,19 @@ pub struct Grid {
     pub ny: usize,
 }
 
+/// `x.floor() as i64` without the libm call (baseline x86-64 has no rounding instruction):
+/// the truncation, one less where it rounded up; the same for every f64, NaN (0) and the
+/// saturated ends included.
+#[inline]
+pub fn floor_i64(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x {
+        i.saturating_sub(1)
+    } else {
+        i
+    }
+}
+
 impl Grid {
     /// A grid over the box `[lo, hi]` with `pad` spare cells on each side, cells of
     /// `cell_size` metres, doubled until there are at most [`MAX_CELLS`].
@@ -95,8 +108,8 @@ impl Grid {
     /// distance r (in cells) from p's (possibly virtual, outside the grid) cell. Rings start
     /// at the first that touches the grid and end with the one that covers all of it.
     pub fn rings(&self, p: [f64; 2]) -> Rings<'_> {
-        let pi = ((p[0] - self.origin[0]) * self.inv_cell).floor() as i64;
-        let pj = ((p[1] - self.origin[1]) * self.inv_cell).floor() as i64;
+        let pi = floor_i64((p[0] - self.origin[0]) * self.inv_cell);
+        let pj = floor_i64((p[1] - self.origin[1]) * self.inv_cell);
         let (nx, ny) = (self.nx as i64, self.ny as i64);
         let r0 = 0.max(-pi).max(pi - (nx - 1)).max(-pj).max(pj - (ny - 1));
         let r_far = pi
@@ -141,8 +154,8 @@ impl Grid {
             ]
         };
         let (ga, gb) = (to(a), to(b));
-        let (mut i, mut j) = (ga[0].floor() as i64, ga[1].floor() as i64);
-        let (ie, je) = (gb[0].floor() as i64, gb[1].floor() as i64);
+        let (mut i, mut j) = (floor_i64(ga[0]), floor_i64(ga[1]));
+        let (ie, je) = (floor_i64(gb[0]), floor_i64(gb[1]));
         let (dx, dy) = (gb[0] - ga[0], gb[1] - ga[1]);
         let (si, sj) = (dx.signum() as i64, dy.signum() as i64);
         let next = |g: f64, d: f64, c: i64| {
@@ -328,6 +341,43 @@ impl<T> CellLists<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn floor_i64_equals_floor_as_i64() {
+        let mut xs = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            2.999_999_999,
+            -2.000_000_001,
+            1e18,
+            -1e18,
+            9.3e18,
+            -9.3e18,
+            9.2e18,
+            f64::MAX,
+            f64::MIN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+            f64::EPSILON,
+            -f64::EPSILON,
+            4503599627370495.5,
+            -4503599627370495.5,
+        ];
+        let mut v = 0.37f64;
+        for _ in 0..10_000 {
+            v = (v * 7919.0 + 0.123).fract();
+            xs.push((v - 0.5) * 2e4);
+            xs.push((v - 0.5) * 8.0);
+        }
+        for x in xs {
+            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
+        }
+    }
 
     #[test]
     fn covering_pads_and_caps_the_cell_count() {
