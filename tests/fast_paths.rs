@@ -18,8 +18,8 @@ use sim_eval::planner::encoding::Encoding;
 use sim_eval::planner::learned::{InferenceMlp, LearnedPlanner};
 use sim_eval::sim::dynamics::DynamicsKind;
 use sim_eval::sim::log_replay::{
-    LoopConfig, agents_at, agents_near_pose, drive_log, drive_logs, episode_starts,
-    geometric_contacts,
+    LoopConfig, NearScratch, agents_at, agents_near_pose, agents_near_pose_into, drive_log,
+    drive_logs, episode_starts, geometric_contacts,
 };
 use sim_eval::sim::rollout::NoiseConfig;
 
@@ -50,6 +50,7 @@ fn culled_agent_boxes_give_the_same_contacts_as_every_box() {
     let (mut queries, mut with_contacts) = (0usize, 0usize);
     for log in &logs {
         let scene = LogScene::new(log);
+        let (mut scratch, mut kept) = (NearScratch::default(), Vec::new());
         for t in times(log) {
             let all = agents_at(log, t);
             // Poses on and next to every agent (so that contacts happen), and the log ego's.
@@ -61,6 +62,10 @@ fn culled_agent_boxes_give_the_same_contacts_as_every_box() {
             }
             for pose in &poses {
                 let near = agents_near_pose(&scene, t, pose);
+                // With the cache kept across queries (times in order, poses jumping between
+                // agents and back to the ego): the same boxes.
+                agents_near_pose_into(&scene, t, pose, &mut scratch, &mut kept);
+                assert_eq!(kept, near, "{} at t = {t}, pose {pose:?}, cached", log.name);
                 // The culled boxes are boxes of `agents_at`, ids ascending.
                 assert!(near.windows(2).all(|w| w[0].id < w[1].id));
                 for b in &near {

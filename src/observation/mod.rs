@@ -93,10 +93,7 @@ impl Frame {
     }
     /// A point in this frame around `origin` back to the world.
     pub fn to_world(&self, origin: &Pose2, p: [f64; 2]) -> [f64; 2] {
-        match self {
-            Frame::Ego => crate::util::geometry::to_world(origin, p),
-            Frame::Translate => [p[0] + origin.x, p[1] + origin.y],
-        }
+        self.placed(origin).to_world(p)
     }
 }
 
@@ -121,6 +118,19 @@ impl PlacedFrame {
                 [c * dx + s * dy, -s * dx + c * dy]
             }
             Frame::Translate => translate_only(&self.origin, p),
+        }
+    }
+    /// A point in the frame back to the world ([`crate::util::geometry::to_world`] for the
+    /// ego frame, term for term).
+    #[inline]
+    pub fn to_world(&self, p: [f64; 2]) -> [f64; 2] {
+        match self.frame {
+            Frame::Ego => {
+                let (s, c) = self.sin_cos;
+                let o = &self.origin;
+                [o.x + c * p[0] - s * p[1], o.y + s * p[0] + c * p[1]]
+            }
+            Frame::Translate => [p[0] + self.origin.x, p[1] + self.origin.y],
         }
     }
     /// A world heading in the frame.

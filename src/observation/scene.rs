@@ -473,6 +473,9 @@ struct BoxColumns {
 const SCAN_CHUNK: usize = 64;
 
 impl BoxColumns {
+    fn len(&self) -> usize {
+        self.id.len()
+    }
     fn push(&mut self, id: u32, lo: [f64; 2], hi: [f64; 2]) {
         self.id.push(id);
         for k in 0..2 {
@@ -500,12 +503,20 @@ impl BoxColumns {
             c0 = c1;
         }
     }
-    /// Ids (ascending) of the boxes that meet the closed box `[min, max]`.
-    fn meeting(&self, min: [f64; 2], max: [f64; 2], out: &mut Vec<u32>) {
+    /// Rows (ascending) of the boxes that meet the closed box `[min, max]`.
+    fn meeting_rows(&self, min: [f64; 2], max: [f64; 2], out: &mut Vec<u32>) {
         self.scan(
             |lx, ly, hx, hy| lx <= max[0] && hx >= min[0] && ly <= max[1] && hy >= min[1],
-            |i| out.push(self.id[i]),
+            |i| out.push(i as u32),
         );
+    }
+    /// Whether box `i` meets the closed box `[min, max]` (the test of [`Self::meeting_rows`]).
+    #[inline]
+    fn meets(&self, i: usize, min: [f64; 2], max: [f64; 2]) -> bool {
+        self.lo[0][i] <= max[0]
+            && self.hi[0][i] >= min[0]
+            && self.lo[1][i] <= max[1]
+            && self.hi[1][i] >= min[1]
     }
     /// The squared distance from `p` to box `i` (0 inside).
     #[inline]
@@ -672,13 +683,63 @@ impl BoxIndex {
         max: [f64; 2],
         out: &mut Vec<u32>,
     ) -> Option<()> {
+        self.candidates_cached(t, min, max, &mut NearCache::default(), out)
+    }
+
+    /// [`Self::candidates`], reusing `cache`: the boxes of the bucket that meet a box grown
+    /// by [`NEAR_CACHE_MARGIN_M`] around an earlier query. A query inside that box, in the
+    /// same bucket, tests only those (every box meeting the query meets the grown box), so a
+    /// closed loop's consecutive steps scan a handful of boxes instead of the whole bucket.
+    pub fn candidates_cached(
+        &self,
+        t: i64,
+        min: [f64; 2],
+        max: [f64; 2],
+        cache: &mut NearCache,
+        out: &mut Vec<u32>,
+    ) -> Option<()> {
         if t < self.t_first || t > self.t_last {
             return None;
         }
         let b = ((t - self.t_first) / AGENT_BUCKET_US) as usize;
-        self.buckets.get(b)?.meeting(min, max, out);
+        let bucket = self.buckets.get(b)?;
+        let covered = cache.bucket == Some(b)
+            && cache.lo[0] <= min[0]
+            && cache.lo[1] <= min[1]
+            && cache.hi[0] >= max[0]
+            && cache.hi[1] >= max[1];
+        if !covered {
+            let m = NEAR_CACHE_MARGIN_M;
+            cache.bucket = Some(b);
+            cache.lo = [min[0] - m, min[1] - m];
+            cache.hi = [max[0] + m, max[1] + m];
+            cache.rows.clear();
+            bucket.meeting_rows(cache.lo, cache.hi, &mut cache.rows);
+        }
+        out.extend(
+            cache
+                .rows
+                .iter()
+                .map(|&i| i as usize)
+                .filter(|&i| bucket.meets(i, min, max))
+                .map(|i| bucket.id[i]),
+        );
         Some(())
     }
+}
+
+/// How far [`BoxIndex::candidates_cached`] grows the box it caches, metres (more than an ego
+/// travels in the 0.5 s of a bucket at highway speed).
+pub const NEAR_CACHE_MARGIN_M: f64 = 20.0;
+
+/// The cache of [`BoxIndex::candidates_cached`] (one per closed loop).
+#[derive(Clone, Debug, Default)]
+pub struct NearCache {
+    bucket: Option<usize>,
+    lo: [f64; 2],
+    hi: [f64; 2],
+    /// Rows of the bucket's columns meeting `[lo, hi]`, ascending.
+    rows: Vec<u32>,
 }
 
 /// The causal state of a track at `t`: its pose as known at `t`, its velocity over the last
@@ -1007,7 +1068,7 @@ impl SceneSource for LogScene<'_> {
         };
         match self.agent_index().bucket(t) {
             Some(bucket) => {
-                let mut cands = Vec::new();
+                let mut cands = Vec::with_capacity(bucket.len());
                 bucket.within(at, radius * radius, &mut cands);
                 out.extend(cands.into_iter().filter_map(|(_, id)| state(id as usize)));
             }
@@ -1033,7 +1094,7 @@ impl SceneSource for LogScene<'_> {
         if k == 0 {
             return true;
         }
-        let mut cands: Vec<(f64, u32)> = Vec::new();
+        let mut cands: Vec<(f64, u32)> = Vec::with_capacity(bucket.len());
         bucket.within(at, radius * radius, &mut cands);
         // The k best by (squared distance, id), ascending.
         let mut best: Vec<(f64, u32, Pose2)> = Vec::with_capacity(k + 1);

@@ -98,7 +98,10 @@ impl Planner for LearnedPlanner {
         self.plan_batch(obs)
             .into_iter()
             .zip(obs)
-            .map(|(plan, o)| plan.iter().map(|p| o.to_world(*p)).collect())
+            .map(|(plan, o)| {
+                let placed = o.frame.placed(&o.origin);
+                plan.iter().map(|p| placed.to_world(*p)).collect()
+            })
             .collect()
     }
 }

@@ -18,6 +18,7 @@ use anyhow::{Result, bail};
 use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, Pose2};
 use crate::observation::history::{StartOffset, moved_history};
 use crate::observation::kinematics::LOOKBACK_US;
+use crate::observation::scene::NearCache;
 use crate::observation::{
     Command, LogScene, Observation, PoseHistory, SceneSource, log_command, log_command_clamped,
 };
@@ -160,27 +161,54 @@ pub fn agents_at(log: &DrivingLog, t: i64) -> Vec<AgentBox> {
 /// `pose`: culled with the scene's [`crate::observation::scene::BoxIndex`] first, so
 /// [`geometric_contacts`] on them equals it on every box. Outside the log's span, every box.
 pub fn agents_near_pose(scene: &LogScene<'_>, t: i64, pose: &Pose2) -> Vec<AgentBox> {
+    let mut out = Vec::new();
+    agents_near_pose_into(scene, t, pose, &mut NearScratch::default(), &mut out);
+    out
+}
+
+/// What a closed loop keeps across steps for [`agents_near_pose_into`].
+#[derive(Default)]
+pub struct NearScratch {
+    ids: Vec<u32>,
+    cache: NearCache,
+}
+
+/// [`agents_near_pose`] into `out` (cleared first), with `scratch` kept across steps: the
+/// candidate list and the cache of the box index
+/// ([`crate::observation::scene::BoxIndex::candidates_cached`]).
+pub fn agents_near_pose_into(
+    scene: &LogScene<'_>,
+    t: i64,
+    pose: &Pose2,
+    scratch: &mut NearScratch,
+    out: &mut Vec<AgentBox>,
+) {
+    let ids = &mut scratch.ids;
     let log = scene.log;
     let reach = 0.5 * EGO_LENGTH.hypot(EGO_WIDTH);
-    let mut ids = Vec::new();
+    ids.clear();
+    out.clear();
     let (lo, hi) = (
         [pose.x - reach, pose.y - reach],
         [pose.x + reach, pose.y + reach],
     );
-    if scene.box_index().candidates(t, lo, hi, &mut ids).is_none() {
-        return agents_at(log, t);
+    if scene
+        .box_index()
+        .candidates_cached(t, lo, hi, &mut scratch.cache, ids)
+        .is_none()
+    {
+        out.extend(agents_at(log, t));
+        return;
     }
-    ids.into_iter()
-        .filter_map(|id| {
-            let a = &log.agents[id as usize];
-            a.pose_at(t).map(|pose| AgentBox {
-                id: id as usize,
-                pose,
-                length: a.size[1],
-                width: a.size[0],
-            })
+    out.extend(ids.iter().filter_map(|&id| {
+        let a = &log.agents[id as usize];
+        a.pose_at(t).map(|pose| AgentBox {
+            id: id as usize,
+            pose,
+            length: a.size[1],
+            width: a.size[0],
         })
-        .collect()
+    }));
 }
 
 /// Ids of agents whose boxes overlap the ego box at `pose`.
@@ -204,11 +232,7 @@ pub fn geometric_contacts(pose: &Pose2, agents: &[AgentBox]) -> Vec<usize> {
 pub fn offroad_at(log: &DrivingLog, pose: &Pose2) -> Option<bool> {
     let corners = Obb::from_pose(pose, EGO_LENGTH, EGO_WIDTH).corners();
     if let Some(map) = log.map.as_ref() {
-        return Some(
-            corners
-                .iter()
-                .any(|c| map.outside_by(*c) > OFFROAD_TOLERANCE_M),
-        );
+        return Some(map.any_outside_by(&corners, OFFROAD_TOLERANCE_M));
     }
     let lanes = log.lanes.as_ref().filter(|l| !l.is_empty())?;
     Some(corners.iter().any(|c| lanes.offroad(*c)))
@@ -258,6 +282,8 @@ pub struct LogReplay<'a> {
     dynamics: Box<dyn Dynamics>,
     history: Vec<(i64, Pose2)>,
     record: StepRecord,
+    /// Scratch of the per-step agent culling (candidates and their cache, boxes).
+    scratch: (NearScratch, Vec<AgentBox>),
 }
 
 impl<'a> LogReplay<'a> {
@@ -312,6 +338,7 @@ impl<'a> LogReplay<'a> {
             dynamics,
             history,
             record,
+            scratch: (NearScratch::default(), Vec::new()),
         })
     }
 }
@@ -375,12 +402,12 @@ impl World for LogReplay<'_> {
         let contacts = if simulates_agents {
             outcome.contacts
         } else {
-            let scene = self.scene;
-            let near = timed(probe, Stage::Agents, || {
-                agents_near_pose(scene, t_next, &state.pose)
+            let (scene, scratch) = (self.scene, &mut self.scratch);
+            timed(probe, Stage::Agents, || {
+                agents_near_pose_into(scene, t_next, &state.pose, &mut scratch.0, &mut scratch.1)
             });
             timed(probe, Stage::Collision, || {
-                geometric_contacts(&state.pose, &near)
+                geometric_contacts(&state.pose, &scratch.1)
             })
         };
         self.history.push((t_next, state.pose));
