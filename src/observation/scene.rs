@@ -624,10 +624,15 @@ impl AgentIndex {
 /// box tests changes no contact.
 #[derive(Clone, Debug, Default)]
 pub struct BoxIndex {
+    /// Unique per built index: what a [`NearCache`] was filled from.
+    id: u64,
     t_first: i64,
     t_last: i64,
     buckets: Vec<BoxColumns>,
 }
+
+/// Source of [`BoxIndex`] ids.
+static NEXT_BOX_INDEX_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
 
 impl BoxIndex {
     pub fn new(log: &DrivingLog) -> Self {
@@ -668,6 +673,7 @@ impl BoxIndex {
             }
         }
         BoxIndex {
+            id: NEXT_BOX_INDEX_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             t_first,
             t_last,
             buckets,
@@ -703,14 +709,14 @@ impl BoxIndex {
         }
         let b = ((t - self.t_first) / AGENT_BUCKET_US) as usize;
         let bucket = self.buckets.get(b)?;
-        let covered = cache.bucket == Some(b)
+        let covered = cache.filled_by == (self.id, b)
             && cache.lo[0] <= min[0]
             && cache.lo[1] <= min[1]
             && cache.hi[0] >= max[0]
             && cache.hi[1] >= max[1];
         if !covered {
             let m = NEAR_CACHE_MARGIN_M;
-            cache.bucket = Some(b);
+            cache.filled_by = (self.id, b);
             cache.lo = [min[0] - m, min[1] - m];
             cache.hi = [max[0] + m, max[1] + m];
             cache.rows.clear();
@@ -732,10 +738,12 @@ impl BoxIndex {
 /// travels in the 0.5 s of a bucket at highway speed).
 pub const NEAR_CACHE_MARGIN_M: f64 = 20.0;
 
-/// The cache of [`BoxIndex::candidates_cached`] (one per closed loop).
+/// The cache of [`BoxIndex::candidates_cached`] (one per closed loop; one filled from
+/// another index or bucket is refilled).
 #[derive(Clone, Debug, Default)]
 pub struct NearCache {
-    bucket: Option<usize>,
+    /// (index id, bucket) it was filled from; index ids start at 1, so the default is empty.
+    filled_by: (u64, usize),
     lo: [f64; 2],
     hi: [f64; 2],
     /// Rows of the bucket's columns meeting `[lo, hi]`, ascending.
