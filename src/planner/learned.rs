@@ -164,8 +164,9 @@ impl InferenceMlp {
     /// **Same bits as one row at a time.** Every output element is computed as
     /// `bias + x₀·w₀ + x₁·w₁ + …`, each product and sum rounded on its own (no fused
     /// multiply-add), in that order, whatever the batch size, the row's place in it, or the
-    /// kernel (AVX-512 or AVX2 when the CPU has it, else the portable one): the kernels vectorise
-    /// across output columns and rows only. Tests compare against a plain per-row loop.
+    /// kernel (AVX-512 or AVX2 when the CPU has it, else the portable one): the kernels
+    /// vectorise across output columns and rows only. Tests compare against a plain per-row
+    /// loop.
     pub fn forward_batch(&self, x: &[f32], n: usize) -> Vec<f32> {
         assert_eq!(
             x.len(),
@@ -251,10 +252,10 @@ fn dense_portable(l: &DenseLayer, x: &[f32], n: usize, out: &mut [f32]) {
 
 /// The SIMD kernels, one per vector width: blocks of up to 4 rows × `V` vectors of output
 /// columns held in registers across the whole input dimension (the fewer the rows, the more
-/// columns, up to `ACC` accumulators), then narrower blocks, then the leftover columns by
-/// the next narrower kernel (AVX-512 hands its tail to AVX2) and finally one by one.
-/// Products and sums are separate instructions (`vmulps`, `vaddps`), so every element is
-/// rounded exactly as in the portable kernel.
+/// columns, up to `ACC` accumulators), then narrower blocks, then the leftover columns (fewer
+/// than a vector) through masked loads and stores. Products and sums are separate
+/// instructions (`vmulps`, `vaddps`), so every element is rounded exactly as in the portable
+/// kernel.
 macro_rules! simd_kernel {
     (
         $name:ident, $feature:literal, $vec:ty, $lanes:literal, $acc:literal,
