@@ -41,19 +41,7 @@ pub fn causal_pose(
     if t_query > now || n == 0 {
         return None;
     }
-    let partition = |pred: &dyn Fn(i64) -> bool| {
-        let (mut lo, mut hi) = (0, n);
-        while lo < hi {
-            let mid = (lo + hi) / 2;
-            if pred(t(mid)) {
-                lo = mid + 1;
-            } else {
-                hi = mid;
-            }
-        }
-        lo
-    };
-    let visible = partition(&|ti| ti <= now);
+    let visible = partition(&t, n, |ti| ti <= now);
     if visible == 0 {
         return None;
     }
@@ -108,10 +96,17 @@ fn below(t: &impl Fn(usize) -> i64, visible: usize, t_query: i64, now: i64) -> u
         }
         return i;
     }
-    let (mut lo, mut hi) = (0, visible);
+    partition(t, visible, |ti| ti < t_query)
+}
+
+/// The first of samples `0..end` whose time fails `pred` (`pred` holds for a prefix), by
+/// binary search.
+#[inline]
+fn partition(t: &impl Fn(usize) -> i64, end: usize, pred: impl Fn(i64) -> bool) -> usize {
+    let (mut lo, mut hi) = (0, end);
     while lo < hi {
         let mid = (lo + hi) / 2;
-        if t(mid) < t_query {
+        if pred(t(mid)) {
             lo = mid + 1;
         } else {
             hi = mid;
