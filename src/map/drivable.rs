@@ -271,11 +271,12 @@ impl DrivableArea {
     pub fn contains_all<const N: usize>(&self, ps: &[[f64; 2]; N]) -> [bool; N] {
         let mut out = [false; N];
         let mut done = [false; N];
+        let cells = ps.map(|p| self.grid.cell_of(p));
         for a in 0..N {
             if done[a] {
                 continue;
             }
-            let Some((i, j)) = self.grid.cell_of(ps[a]) else {
+            let Some((i, j)) = cells[a] else {
                 done[a] = true;
                 continue;
             };
@@ -287,9 +288,7 @@ impl DrivableArea {
                 continue;
             }
             // The points of this cell, their masks toggled by the cell's edges in one pass.
-            let same: [bool; N] = std::array::from_fn(|b| {
-                !done[b] && b >= a && self.grid.cell_of(ps[b]) == Some((i, j))
-            });
+            let same: [bool; N] = std::array::from_fn(|b| !done[b] && cells[b] == Some((i, j)));
             let cx = self.grid.origin[0] + (i as f64 + 0.5) * self.grid.cell;
             let mut mask = [self.cell_mask[k]; N];
             for seg in self.cells.get(k) {
@@ -708,11 +707,7 @@ pub fn ray_segment_culled(
     a: [f64; 2],
     b: [f64; 2],
 ) -> Option<f64> {
-    let e = [b[0] - a[0], b[1] - a[1]];
-    let den = dir[0] * e[1] - dir[1] * e[0];
-    let w = [a[0] - origin[0], a[1] - origin[1]];
-    let tn = w[0] * e[1] - w[1] * e[0];
-    let un = w[0] * dir[1] - w[1] * dir[0];
+    let [den, tn, un] = ray_products(origin, dir, a, b);
     let ad = den.abs();
     let outside = |n: f64, m: f64| {
         let same = (n < 0.0) == (den < 0.0);
@@ -721,7 +716,7 @@ pub fn ray_segment_culled(
     if outside(un, 1.0) || outside(tn, max) {
         return None;
     }
-    ray_segment(origin, dir, max, a, b)
+    ray_hit([den, tn, un], max)
 }
 
 /// Ray parameter `t ∈ [0, max]` where the ray `origin + t·dir` (unit `dir`) meets segment
@@ -733,14 +728,32 @@ pub fn ray_segment(
     a: [f64; 2],
     b: [f64; 2],
 ) -> Option<f64> {
+    ray_hit(ray_products(origin, dir, a, b), max)
+}
+
+/// `[den, tn, un]` of ray `origin + t·dir` and segment `a b`: with `e = b − a` and
+/// `w = a − origin`, `den = dir × e`, `tn = w × e`, `un = w × dir` (`t = tn / den`,
+/// `u = un / den` along the segment).
+#[inline(always)]
+fn ray_products(origin: [f64; 2], dir: [f64; 2], a: [f64; 2], b: [f64; 2]) -> [f64; 3] {
     let e = [b[0] - a[0], b[1] - a[1]];
-    let den = dir[0] * e[1] - dir[1] * e[0];
+    let w = [a[0] - origin[0], a[1] - origin[1]];
+    [
+        dir[0] * e[1] - dir[1] * e[0],
+        w[0] * e[1] - w[1] * e[0],
+        w[0] * dir[1] - w[1] * dir[0],
+    ]
+}
+
+/// The hit of [`ray_products`]: `t = tn / den` when the ray and the segment are not
+/// parallel, `t ∈ [0, max]` and `u = un / den ∈ [0, 1]`.
+#[inline(always)]
+fn ray_hit([den, tn, un]: [f64; 3], max: f64) -> Option<f64> {
     if den.abs() < 1e-12 {
         return None;
     }
-    let w = [a[0] - origin[0], a[1] - origin[1]];
-    let t = (w[0] * e[1] - w[1] * e[0]) / den;
-    let u = (w[0] * dir[1] - w[1] * dir[0]) / den;
+    let t = tn / den;
+    let u = un / den;
     (t >= 0.0 && t <= max && (0.0..=1.0).contains(&u)).then_some(t)
 }
 
