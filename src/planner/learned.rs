@@ -279,12 +279,7 @@ macro_rules! simd_kernel {
                     unsafe {
                         let j = columns(l, x, out, r0, rows, 0);
                         if j < l.n_out {
-                            match rows {
-                                4 => block::<4, 1, true>(l, x, out, r0, j),
-                                3 => block::<3, 1, true>(l, x, out, r0, j),
-                                2 => block::<2, 1, true>(l, x, out, r0, j),
-                                _ => block::<1, 1, true>(l, x, out, r0, j),
-                            }
+                            rows_block::<1, true>(l, x, out, r0, rows, j);
                         }
                     }
                     r0 += rows;
@@ -334,17 +329,32 @@ macro_rules! simd_kernel {
             ) -> usize {
                 while j + $lanes * V <= l.n_out {
                     // SAFETY: the caller's rows, and columns j..j+lanes·V ≤ n_out.
-                    unsafe {
-                        match rows {
-                            4 => block::<4, V, false>(l, x, out, r0, j),
-                            3 => block::<3, V, false>(l, x, out, r0, j),
-                            2 => block::<2, V, false>(l, x, out, r0, j),
-                            _ => block::<1, V, false>(l, x, out, r0, j),
-                        }
-                    }
+                    unsafe { rows_block::<V, false>(l, x, out, r0, rows, j) };
                     j += $lanes * V;
                 }
                 j
+            }
+
+            /// [`block`] for `rows` (1 to 4) rows from `r0`.
+            #[target_feature(enable = $feature)]
+            #[inline]
+            unsafe fn rows_block<const V: usize, const TAIL: bool>(
+                l: &DenseLayer,
+                x: &[f32],
+                out: &mut [f32],
+                r0: usize,
+                rows: usize,
+                j: usize,
+            ) {
+                // SAFETY: the caller's rows and columns.
+                unsafe {
+                    match rows {
+                        4 => block::<4, V, TAIL>(l, x, out, r0, j),
+                        3 => block::<3, V, TAIL>(l, x, out, r0, j),
+                        2 => block::<2, V, TAIL>(l, x, out, r0, j),
+                        _ => block::<1, V, TAIL>(l, x, out, r0, j),
+                    }
+                }
             }
 
             /// Rows `r0..r0+R`, columns `j..j+lanes·V`; with `TAIL` (and `V` = 1), the
