@@ -506,36 +506,46 @@ impl BoxColumns {
     /// Rows (ascending) of the boxes that meet the closed box `[min, max]`.
     fn meeting_rows(&self, min: [f64; 2], max: [f64; 2], out: &mut Vec<u32>) {
         self.scan(
-            |lx, ly, hx, hy| lx <= max[0] && hx >= min[0] && ly <= max[1] && hy >= min[1],
+            |lx, ly, hx, hy| box_meets([lx, ly], [hx, hy], min, max),
             |i| out.push(i as u32),
         );
     }
     /// Whether box `i` meets the closed box `[min, max]` (the test of [`Self::meeting_rows`]).
     #[inline]
     fn meets(&self, i: usize, min: [f64; 2], max: [f64; 2]) -> bool {
-        self.lo[0][i] <= max[0]
-            && self.hi[0][i] >= min[0]
-            && self.lo[1][i] <= max[1]
-            && self.hi[1][i] >= min[1]
-    }
-    /// The squared distance from `p` to box `i` (0 inside).
-    #[inline]
-    fn dist2(&self, i: usize, p: [f64; 2]) -> f64 {
-        let dx = (self.lo[0][i] - p[0]).max(0.0).max(p[0] - self.hi[0][i]);
-        let dy = (self.lo[1][i] - p[1]).max(0.0).max(p[1] - self.hi[1][i]);
-        dx * dx + dy * dy
+        let (lo, hi) = (
+            [self.lo[0][i], self.lo[1][i]],
+            [self.hi[0][i], self.hi[1][i]],
+        );
+        box_meets(lo, hi, min, max)
     }
     /// `(squared distance, id)` of the boxes within `r2` (squared) of `p`, ids ascending.
     fn within(&self, p: [f64; 2], r2: f64, out: &mut Vec<(f64, u32)>) {
         self.scan(
-            |lx, ly, hx, hy| {
-                let dx = (lx - p[0]).max(0.0).max(p[0] - hx);
-                let dy = (ly - p[1]).max(0.0).max(p[1] - hy);
-                dx * dx + dy * dy <= r2
+            |lx, ly, hx, hy| box_dist2([lx, ly], [hx, hy], p) <= r2,
+            |i| {
+                let (lo, hi) = (
+                    [self.lo[0][i], self.lo[1][i]],
+                    [self.hi[0][i], self.hi[1][i]],
+                );
+                out.push((box_dist2(lo, hi, p), self.id[i]))
             },
-            |i| out.push((self.dist2(i, p), self.id[i])),
         );
     }
+}
+
+/// Whether the closed boxes `[lo, hi]` and `[min, max]` meet.
+#[inline(always)]
+fn box_meets(lo: [f64; 2], hi: [f64; 2], min: [f64; 2], max: [f64; 2]) -> bool {
+    lo[0] <= max[0] && hi[0] >= min[0] && lo[1] <= max[1] && hi[1] >= min[1]
+}
+
+/// The squared distance from `p` to the box `[lo, hi]` (0 inside).
+#[inline(always)]
+fn box_dist2(lo: [f64; 2], hi: [f64; 2], p: [f64; 2]) -> f64 {
+    let dx = (lo[0] - p[0]).max(0.0).max(p[0] - hi[0]);
+    let dy = (lo[1] - p[1]).max(0.0).max(p[1] - hi[1]);
+    dx * dx + dy * dy
 }
 
 /// A time index of a log's agents (collision partners) for the observation: per 0.5 s
@@ -989,6 +999,18 @@ impl<'a> LogScene<'a> {
         self.agents.get_or_init(|| AgentIndex::new(self.log))
     }
 
+    /// Agent `id`'s pose as known at `t`, if it is within `radius` of `at`.
+    fn pose_within(&self, id: usize, t: i64, at: [f64; 2], radius: f64) -> Option<Pose2> {
+        let p = self.log.agents[id].pose_known_at(t, t)?;
+        within_radius(&p, at, radius).then_some(p)
+    }
+
+    /// Agent `id`'s causal state at `t`, its pose there being `p`.
+    fn state_of(&self, id: usize, p: Pose2, t: i64) -> AgentState {
+        let a = &self.log.agents[id];
+        agent_state_at(a, p, a.size[1], a.size[0], t)
+    }
+
     /// The log's index of interpolated partner boxes ([`BoxIndex`]), built on first use.
     pub fn box_index(&self) -> &BoxIndex {
         self.boxes.get_or_init(|| BoxIndex::new(self.log))
@@ -1068,11 +1090,10 @@ impl SceneSource for LogScene<'_> {
     }
     fn agents_near(&self, t: i64, at: [f64; 2], radius: f64, out: &mut Vec<AgentState>) -> bool {
         let log = self.log;
+        // The distance test on the pose first: the velocity only for agents kept.
         let state = |id: usize| {
-            let a = &log.agents[id];
-            // The distance test on the pose first: the velocity only for agents kept.
-            let p = a.pose_known_at(t, t)?;
-            within_radius(&p, at, radius).then(|| agent_state_at(a, p, a.size[1], a.size[0], t))
+            let p = self.pose_within(id, t, at, radius)?;
+            Some(self.state_of(id, p, t))
         };
         match self.agent_index().bucket(t) {
             Some(bucket) => {
@@ -1107,13 +1128,9 @@ impl SceneSource for LogScene<'_> {
         // The k best by (squared distance, id), ascending.
         let mut best: Vec<(f64, u32, Pose2)> = Vec::with_capacity(k + 1);
         let consider = |id: u32, best: &mut Vec<(f64, u32, Pose2)>| {
-            let a = &self.log.agents[id as usize];
-            let Some(p) = a.pose_known_at(t, t) else {
+            let Some(p) = self.pose_within(id as usize, t, at, radius) else {
                 return;
             };
-            if !within_radius(&p, at, radius) {
-                return;
-            }
             let d2 = agent_d2(&p, at);
             let key = |e: &(f64, u32, Pose2)| e.0.total_cmp(&d2).then(e.1.cmp(&id));
             let rank = best.partition_point(|e| key(e).is_lt());
@@ -1136,10 +1153,10 @@ impl SceneSource for LogScene<'_> {
                 consider(id, &mut best);
             }
         }
-        out.extend(best.into_iter().map(|(_, id, p)| {
-            let a = &self.log.agents[id as usize];
-            agent_state_at(a, p, a.size[1], a.size[0], t)
-        }));
+        out.extend(
+            best.into_iter()
+                .map(|(_, id, p)| self.state_of(id as usize, p, t)),
+        );
         true
     }
     fn road(&self) -> Option<Road<'_>> {
