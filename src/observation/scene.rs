@@ -692,21 +692,12 @@ impl BoxIndex {
 
     /// Ids (ascending) of the partners whose box may reach into `[min, max]` at `t`; `None`
     /// when `t` is outside the log's span (the caller then tests every agent).
-    pub fn candidates(
-        &self,
-        t: i64,
-        min: [f64; 2],
-        max: [f64; 2],
-        out: &mut Vec<u32>,
-    ) -> Option<()> {
-        self.candidates_cached(t, min, max, &mut NearCache::default(), out)
-    }
-
-    /// [`Self::candidates`], reusing `cache`: the boxes of the bucket that meet a box grown
-    /// by [`NEAR_CACHE_MARGIN_M`] around an earlier query. A query inside that box, in the
-    /// same bucket, tests only those (every box meeting the query meets the grown box), so a
+    ///
+    /// `cache` keeps the boxes of the bucket that meet a box grown by
+    /// [`NEAR_CACHE_MARGIN_M`] around an earlier query. A query inside that box, in the same
+    /// bucket, tests only those (every box meeting the query meets the grown box), so a
     /// closed loop's consecutive steps scan a handful of boxes instead of the whole bucket.
-    pub fn candidates_cached(
+    pub fn candidates(
         &self,
         t: i64,
         min: [f64; 2],
@@ -744,11 +735,11 @@ impl BoxIndex {
     }
 }
 
-/// How far [`BoxIndex::candidates_cached`] grows the box it caches, metres (more than an ego
+/// How far [`BoxIndex::candidates`] grows the box it caches, metres (more than an ego
 /// travels in the 0.5 s of a bucket at highway speed).
 pub const NEAR_CACHE_MARGIN_M: f64 = 20.0;
 
-/// The cache of [`BoxIndex::candidates_cached`] (one per closed loop; one filled from
+/// The cache of [`BoxIndex::candidates`] (one per closed loop; one filled from
 /// another index or bucket is refilled).
 #[derive(Clone, Debug, Default)]
 pub struct NearCache {

@@ -175,7 +175,7 @@ pub struct NearScratch {
 
 /// [`agents_near_pose`] into `out` (cleared first), with `scratch` kept across steps: the
 /// candidate list and the cache of the box index
-/// ([`crate::observation::scene::BoxIndex::candidates_cached`]).
+/// ([`crate::observation::scene::BoxIndex::candidates`]).
 pub fn agents_near_pose_into(
     scene: &LogScene<'_>,
     t: i64,
@@ -194,7 +194,7 @@ pub fn agents_near_pose_into(
     );
     if scene
         .box_index()
-        .candidates_cached(t, lo, hi, &mut scratch.cache, ids)
+        .candidates(t, lo, hi, &mut scratch.cache, ids)
         .is_none()
     {
         out.extend(agents_at(log, t));
