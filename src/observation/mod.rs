@@ -83,9 +83,12 @@ impl Frame {
     pub fn to_frame(&self, origin: &Pose2, p: [f64; 2]) -> [f64; 2] {
         self.placed(origin).to_frame(p)
     }
-    /// A world heading expressed in this frame around `origin`.
+    /// A world heading expressed in this frame around `origin` (no rotation needed).
     pub fn heading_in(&self, origin: &Pose2, yaw: f64) -> f64 {
-        self.placed(origin).heading_in(yaw)
+        match self {
+            Frame::Ego => crate::util::geometry::wrap_angle(yaw - origin.yaw),
+            Frame::Translate => yaw,
+        }
     }
     /// A world vector (a velocity) expressed in this frame around `origin`.
     pub fn vector_in(&self, origin: &Pose2, v: [f64; 2]) -> [f64; 2] {
@@ -136,10 +139,7 @@ impl PlacedFrame {
     /// A world heading in the frame.
     #[inline]
     pub fn heading_in(&self, yaw: f64) -> f64 {
-        match self.frame {
-            Frame::Ego => crate::util::geometry::wrap_angle(yaw - self.origin.yaw),
-            Frame::Translate => yaw,
-        }
+        self.frame.heading_in(&self.origin, yaw)
     }
     /// A world vector (a velocity) in the frame.
     #[inline]
