@@ -34,8 +34,11 @@ use std::path::Path;
 use super::grid::{CellLists, Grid};
 use crate::util::geometry::seg_dist2;
 
-/// Default grid cell size, metres.
-pub const DEFAULT_CELL_SIZE: f64 = 10.0;
+/// Default grid cell size, metres. The ray casts of the observation (16 per replan) test
+/// every edge of each cell they cross, and the inside test every edge of one cell: 5 m
+/// cells made the scene-aware closed loop 4–5% faster than 10 m ones on nuScenes-mini (3 and
+/// 4 m were no faster). Every query is exact for any cell size.
+pub const DEFAULT_CELL_SIZE: f64 = 5.0;
 /// Largest accepted |coordinate| of a GeoJSON position, metres: a city map spans kilometres,
 /// so anything beyond ±10⁷ m is a broken file (and would make the grid degenerate).
 pub const MAX_ABS_COORDINATE_M: f64 = 1e7;
@@ -377,11 +380,45 @@ impl DrivableArea {
 
     /// Whether any of `ps` is more than `tol` outside (`outside_by(p) > tol`), with the
     /// inside tests of points that share a cell done in one pass ([`Self::contains_all`]).
+    ///
+    /// For `0 ≤ tol < 50 m` an outside point is more than `tol` outside unless an edge lies
+    /// within `tol` of it ([`Self::edge_within`]), which needs no search in rings out to
+    /// [`OUTSIDE_SEARCH_RADIUS`].
     pub fn any_outside_by<const N: usize>(&self, ps: &[[f64; 2]; N], tol: f64) -> bool {
         let inside = self.contains_all(ps);
-        ps.iter()
-            .zip(inside)
-            .any(|(p, inside)| !inside && self.outside_distance(*p) > tol)
+        let near = (0.0..OUTSIDE_SEARCH_RADIUS - 1e-3).contains(&tol);
+        ps.iter().zip(inside).any(|(&p, inside)| {
+            !inside
+                && if near {
+                    !self.edge_within(p, tol)
+                } else {
+                    self.outside_distance(p) > tol
+                }
+        })
+    }
+
+    /// Whether some ring edge's distance to `p`, as [`Self::distance_to_boundary`] computes
+    /// it (the square root of [`seg_dist2`]), is at most `tol` (`0 ≤ tol`): the same as
+    /// that nearest distance being at most `tol`, since the square root keeps order. Only
+    /// the cells within `r = tol` + 1 mm of `p` can hold such an edge (each edge is
+    /// registered in every cell it touches), and only edges whose bounding box comes within
+    /// `r` of `p` are measured: an edge farther than `r` is farther than `tol` far above
+    /// rounding.
+    fn edge_within(&self, p: [f64; 2], tol: f64) -> bool {
+        let r = tol + 1e-3;
+        let (lo, hi) = ([p[0] - r, p[1] - r], [p[0] + r, p[1] + r]);
+        let mut found = false;
+        self.grid.cells_in_box(lo, hi, |k| {
+            found = found
+                || self.cells.get(k).iter().any(|s| {
+                    s.a[0].max(s.b[0]) >= lo[0]
+                        && s.a[0].min(s.b[0]) <= hi[0]
+                        && s.a[1].max(s.b[1]) >= lo[1]
+                        && s.a[1].min(s.b[1]) <= hi[1]
+                        && seg_dist2(p, s.a, s.b).sqrt() <= tol
+                });
+        });
+        found
     }
 
     /// Signed distance (m) along the ray from `origin` in the unit direction `dir` to where
@@ -455,24 +492,10 @@ impl DrivableArea {
     /// Ring edges `[a, b]` intersecting the closed box `[min, max]` (m), each once, in input
     /// order. For drawing the outline near an episode.
     pub fn edges_near(&self, min: [f64; 2], max: [f64; 2]) -> Vec<[[f64; 2]; 2]> {
-        if !(min[0] <= max[0] && min[1] <= max[1]) {
-            return Vec::new();
-        }
-        let g = &self.grid;
-        let to_idx = |v: f64, o: f64, n: usize| -> i64 {
-            (((v - o) * g.inv_cell).floor() as i64).clamp(-1, n as i64)
-        };
-        let i0 = to_idx(min[0], g.origin[0], g.nx).max(0);
-        let i1 = to_idx(max[0], g.origin[0], g.nx).min(g.nx as i64 - 1);
-        let j0 = to_idx(min[1], g.origin[1], g.ny).max(0);
-        let j1 = to_idx(max[1], g.origin[1], g.ny).min(g.ny as i64 - 1);
         let mut ids: Vec<u32> = Vec::new();
-        for j in j0..=j1 {
-            for i in i0..=i1 {
-                let k = g.index(i as usize, j as usize);
-                ids.extend(self.cells.get(k).iter().map(|s| s.id));
-            }
-        }
+        self.grid.cells_in_box(min, max, |k| {
+            ids.extend(self.cells.get(k).iter().map(|s| s.id));
+        });
         ids.sort_unstable();
         ids.dedup();
         ids.into_iter()
@@ -1419,10 +1442,10 @@ mod tests {
                 for q in [corners, spread] {
                     let want = q.map(|x| area.contains(x));
                     assert_eq!(area.contains_all(&q), want, "{c} at {q:?}");
-                    for tol in [0.0, 0.1] {
+                    for tol in [0.0, 0.1, 0.3, 2.0, 60.0] {
                         assert_eq!(
                             area.any_outside_by(&q, tol),
-                            q.iter().any(|x| area.outside_by(*x) > tol)
+                            q.iter().any(|x| area.outside_by(*x) > tol), "{c} at {q:?}, tol {tol}"
                         );
                     }
                     n += 4;

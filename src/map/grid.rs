@@ -104,6 +104,27 @@ impl Grid {
         ]
     }
 
+    /// Call `f` with the index of every grid cell that meets the box `[min, max]` (rows
+    /// from the bottom, left to right; cells outside the grid skipped, nothing for an empty
+    /// or NaN box).
+    pub fn cells_in_box(&self, min: [f64; 2], max: [f64; 2], mut f: impl FnMut(usize)) {
+        if !(min[0] <= max[0] && min[1] <= max[1]) {
+            return;
+        }
+        let to_idx = |v: f64, o: f64, n: usize| -> i64 {
+            floor_i64((v - o) * self.inv_cell).clamp(-1, n as i64)
+        };
+        let i0 = to_idx(min[0], self.origin[0], self.nx).max(0);
+        let i1 = to_idx(max[0], self.origin[0], self.nx).min(self.nx as i64 - 1);
+        let j0 = to_idx(min[1], self.origin[1], self.ny).max(0);
+        let j1 = to_idx(max[1], self.origin[1], self.ny).min(self.ny as i64 - 1);
+        for j in j0..=j1 {
+            for i in i0..=i1 {
+                f(self.index(i as usize, j as usize));
+            }
+        }
+    }
+
     /// Square rings of cells around `p`, nearest first: ring r holds the cells at Chebyshev
     /// distance r (in cells) from p's (possibly virtual, outside the grid) cell. Rings start
     /// at the first that touches the grid and end with the one that covers all of it.

@@ -23,6 +23,41 @@ pub struct Route {
     blocks: Vec<[f64; 4]>,
     /// Unit direction of each segment, computed once as the projection would.
     units: Vec<[f64; 2]>,
+    /// The segments of each block lane by lane, for the distance pass of the projection.
+    lanes: Vec<BlockLanes>,
+}
+
+/// The [`BLOCK`] segments of one block as columns: start point, unit direction, and the
+/// clamp of the projection's parameter (`[0, length]`; −∞ / +∞ on the side where an end
+/// segment extends past the route's end). Lanes past the last segment are zero and unused.
+#[derive(Clone, Debug, PartialEq)]
+struct BlockLanes {
+    ax: [f64; BLOCK],
+    ay: [f64; BLOCK],
+    ux: [f64; BLOCK],
+    uy: [f64; BLOCK],
+    lo: [f64; BLOCK],
+    hi: [f64; BLOCK],
+}
+
+impl BlockLanes {
+    /// The squared distance from `p` to each lane's segment, computed as
+    /// [`Route::segment_projection`] computes it (the same operations in the same order, so
+    /// the same bits; `max(−∞)` and `min(+∞)` leave a finite parameter as it is).
+    #[inline(always)]
+    fn dist2(&self, p: [f64; 2]) -> [f64; BLOCK] {
+        let mut d2 = [0.0; BLOCK];
+        for l in 0..BLOCK {
+            let (px, py) = (p[0] - self.ax[l], p[1] - self.ay[l]);
+            let t = (px * self.ux[l] + py * self.uy[l])
+                .max(self.lo[l])
+                .min(self.hi[l]);
+            let (qx, qy) = (self.ax[l] + self.ux[l] * t, self.ay[l] + self.uy[l] * t);
+            let (dx, dy) = (p[0] - qx, p[1] - qy);
+            d2[l] = dx * dx + dy * dy;
+        }
+        d2
+    }
 }
 
 /// A point's position in the route's Frenet frame.
@@ -84,11 +119,36 @@ impl Route {
                 b
             })
             .collect();
-        let units = (0..pts.len() - 1)
+        let units: Vec<[f64; 2]> = (0..pts.len() - 1)
             .map(|i| {
                 let (a, b) = (pts[i], pts[i + 1]);
                 let l = s[i + 1] - s[i];
                 [(b[0] - a[0]) / l, (b[1] - a[1]) / l]
+            })
+            .collect();
+        let nseg = pts.len() - 1;
+        let lanes = (0..nseg)
+            .step_by(BLOCK)
+            .map(|i0| {
+                let mut b = BlockLanes {
+                    ax: [0.0; BLOCK],
+                    ay: [0.0; BLOCK],
+                    ux: [0.0; BLOCK],
+                    uy: [0.0; BLOCK],
+                    lo: [f64::NEG_INFINITY; BLOCK],
+                    hi: [f64::INFINITY; BLOCK],
+                };
+                for (l, i) in (i0..(i0 + BLOCK).min(nseg)).enumerate() {
+                    let u: [f64; 2] = units[i];
+                    (b.ax[l], b.ay[l], b.ux[l], b.uy[l]) = (pts[i][0], pts[i][1], u[0], u[1]);
+                    if i > 0 {
+                        b.lo[l] = 0.0;
+                    }
+                    if i + 1 < nseg {
+                        b.hi[l] = s[i + 1] - s[i];
+                    }
+                }
+                b
             })
             .collect();
         Some(Route {
@@ -96,6 +156,7 @@ impl Route {
             s,
             blocks,
             units,
+            lanes,
         })
     }
 
@@ -121,32 +182,63 @@ impl Route {
     /// The nearest of segments `first..last` (the first one on a tie), as a scan over them
     /// gives: the block of the nearest box bounds the answer from above; the blocks whose
     /// box is farther than that (with a margin far above rounding) are skipped, except the
-    /// two end blocks, whose end segments extend past their box.
+    /// two end blocks, whose end segments extend past their box. The distances of a block
+    /// are computed lane by lane ([`BlockLanes::dist2`]); each kept block's first nearest
+    /// lane, blocks in order with the first kept on a tie, is the scan's first nearest
+    /// segment, and its projection is computed as the scan computes it.
     fn nearest_in(&self, p: [f64; 2], first: usize, last: usize) -> Frenet {
-        let nb = self.blocks.len();
         let (b0, b1) = (first / BLOCK, (last.max(first + 1) - 1) / BLOCK);
-        if b1 == b0 {
-            return self.nearest_of(p, first..last);
-        }
-        let lb2 = |b: &[f64; 4]| {
-            let dx = (b[0] - p[0]).max(0.0).max(p[0] - b[2]);
-            let dy = (b[1] - p[1]).max(0.0).max(p[1] - b[3]);
-            dx * dx + dy * dy
+        // Block k's nearest segment within the window: (squared distance, segment).
+        let in_block = |k: usize| -> (f64, usize) {
+            let d2 = self.lanes[k].dist2(p);
+            let base = k * BLOCK;
+            let mut best = (f64::INFINITY, usize::MAX);
+            for i in base.max(first)..(base + BLOCK).min(last) {
+                if d2[i - base] < best.0 {
+                    best = (d2[i - base], i);
+                }
+            }
+            best
         };
-        let segs = |k: usize| (k * BLOCK).max(first)..((k + 1) * BLOCK).min(last);
-        let nearest = (b0..=b1)
-            .min_by(|&a, &b| lb2(&self.blocks[a]).total_cmp(&lb2(&self.blocks[b])))
-            .expect("two or more blocks");
-        let bound = segs(nearest)
-            .map(|i| self.segment_projection(p, i).0)
-            .fold(f64::INFINITY, f64::min);
-        let cutoff = bound + 1e-6 * (1.0 + bound);
-        let skip = |k: usize| k != 0 && k != nb - 1 && lb2(&self.blocks[k]) > cutoff;
-        self.nearest_of(p, (b0..=b1).filter(|&k| !skip(k)).flat_map(segs))
+        let best = if b1 == b0 {
+            in_block(b0)
+        } else {
+            let nb = self.blocks.len();
+            let lb2 = |b: &[f64; 4]| {
+                let dx = (b[0] - p[0]).max(0.0).max(p[0] - b[2]);
+                let dy = (b[1] - p[1]).max(0.0).max(p[1] - b[3]);
+                dx * dx + dy * dy
+            };
+            let nearest = (b0..=b1)
+                .min_by(|&a, &b| lb2(&self.blocks[a]).total_cmp(&lb2(&self.blocks[b])))
+                .expect("two or more blocks");
+            let bounding = in_block(nearest);
+            let cutoff = bounding.0 + 1e-6 * (1.0 + bounding.0);
+            let mut best = (f64::INFINITY, usize::MAX);
+            for k in b0..=b1 {
+                if k != 0 && k != nb - 1 && lb2(&self.blocks[k]) > cutoff {
+                    continue;
+                }
+                let c = if k == nearest { bounding } else { in_block(k) };
+                if c.0 < best.0 {
+                    best = c;
+                }
+            }
+            best
+        };
+        if best.1 == usize::MAX {
+            return Frenet {
+                s: 0.0,
+                lateral: 0.0,
+                segment: 0,
+            };
+        }
+        self.segment_projection(p, best.1).1
     }
 
     /// The projection onto the nearest of `segments` (visited in ascending order: the first
-    /// one wins a tie).
+    /// one wins a tie): the plain scan the tests hold [`Route::nearest_in`] to.
+    #[cfg(test)]
     fn nearest_of(&self, p: [f64; 2], segments: impl Iterator<Item = usize>) -> Frenet {
         let mut best = (
             f64::INFINITY,

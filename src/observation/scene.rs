@@ -881,7 +881,10 @@ impl LogPath {
     /// `p` in the path's Frenet frame, projected locally around the log's position at `t`
     /// (within the distance to it plus 5 m of arc length).
     pub fn frenet_near(&self, p: [f64; 2], t: i64) -> crate::map::Frenet {
-        let s_log = self.s_at(t);
+        self.frenet_near_s(p, self.s_at(t))
+    }
+    /// [`Self::frenet_near`] around the log's arc length `s_log`.
+    fn frenet_near_s(&self, p: [f64; 2], s_log: f64) -> crate::map::Frenet {
         let q = self.route.point_at(s_log);
         let w = (p[0] - q[0]).hypot(p[1] - q[1]) + PATH_SEARCH_MARGIN_M;
         self.route.frenet_within(p, s_log - w, s_log + w)
@@ -889,8 +892,9 @@ impl LogPath {
     /// `[d_lat, d_lon]` of `p` at `t`: its signed cross-track offset from the path (left
     /// positive) and its along-track position minus the log's at `t`.
     pub fn drift(&self, p: [f64; 2], t: i64) -> [f64; 2] {
-        let f = self.frenet_near(p, t);
-        [f.lateral, f.s - self.s_at(t)]
+        let s_log = self.s_at(t);
+        let f = self.frenet_near_s(p, s_log);
+        [f.lateral, f.s - s_log]
     }
 }
 

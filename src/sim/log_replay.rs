@@ -13,7 +13,7 @@
 //! [`drive_log`] runs both through the one [`rollout`] and merges them into an
 //! [`EpisodeTrace`].
 
-use anyhow::{Result, bail};
+use anyhow::{Result, anyhow, bail};
 
 use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, Pose2};
 use crate::observation::history::{StartOffset, moved_history};
@@ -124,13 +124,17 @@ fn steer_from_yaw_rate(speed: f64, yaw_rate: f64, limits: &Limits) -> f64 {
         .clamp(-limits.max_steer, limits.max_steer)
 }
 
+/// The log's interpolated ego state at `t` clamped to the log's span.
+fn log_ego_state(log: &DrivingLog, t: i64) -> Result<crate::data::types::EgoState> {
+    let (first, last) = log.time_span();
+    log.ego_state_at(t.clamp(first, last))
+        .ok_or_else(|| anyhow!("{}: no ego pose at t = {} µs", log.name, t))
+}
+
 /// The log's ego as a vehicle state at `t` (clamped to the log's span): speed ≥ 0,
 /// acceleration within the limits, steering from the yaw rate.
 pub fn log_vehicle_state(log: &DrivingLog, t: i64, limits: &Limits) -> Result<VehicleState> {
-    let (first, last) = log.time_span();
-    let Some(s) = log.ego_state_at(t.clamp(first, last)) else {
-        bail!("{}: no ego pose at t = {} µs", log.name, t)
-    };
+    let s = log_ego_state(log, t)?;
     Ok(VehicleState {
         pose: s.pose,
         speed: s.speed.max(0.0),
@@ -278,7 +282,6 @@ pub struct LogReplay<'a> {
     scene: &'a LogScene<'a>,
     recovery_tau_s: f64,
     clock: StepClock,
-    limits: Limits,
     dynamics: Box<dyn Dynamics>,
     history: Vec<(i64, Pose2)>,
     record: StepRecord,
@@ -334,7 +337,6 @@ impl<'a> LogReplay<'a> {
                 n_steps,
                 step: 0,
             },
-            limits: cfg.limits,
             dynamics,
             history,
             record,
@@ -412,10 +414,8 @@ impl World for LogReplay<'_> {
         };
         self.history.push((t_next, state.pose));
         self.clock.step += 1;
-        let limits = self.limits;
-        let log_next = timed(probe, Stage::Reference, || {
-            log_vehicle_state(log, t_next, &limits)
-        })?;
+        // The record keeps the log's pose and speed only (as [`log_vehicle_state`] gives them).
+        let log_next = timed(probe, Stage::Reference, || log_ego_state(log, t_next))?;
         let offroad = timed(probe, Stage::Offroad, || offroad_at(log, &state.pose));
         let path = self.scene.path();
         let lat_lon = timed(probe, Stage::Reference, || {
@@ -425,7 +425,7 @@ impl World for LogReplay<'_> {
             t_us: t_next,
             sim: state,
             log: log_next.pose,
-            log_speed: log_next.speed,
+            log_speed: log_next.speed.max(0.0),
             open_loop: log_next.pose,
             applied: state.actuation(),
             collision: !contacts.is_empty(),
