@@ -8,6 +8,7 @@ use std::sync::Arc;
 
 use crate::map::DrivableArea;
 use crate::map::lanes::LaneMap;
+use crate::util::search::partition_slice_by_time;
 
 /// Ego footprint of the nuScenes car (Renault Zoe), metres.
 pub const EGO_LENGTH: f64 = 4.084;
@@ -95,7 +96,7 @@ impl AgentTrack {
     /// (yaw by the shortest arc). `None` outside the annotated span or across a gap longer
     /// than [`MAX_INTERP_GAP_US`].
     pub fn pose_at(&self, t_us: i64) -> Option<Pose2> {
-        let i = self.poses.partition_point(|p| p.t_us < t_us);
+        let i = partition_slice_by_time(&self.poses, |p| p.t_us, t_us, |ti| ti < t_us);
         if i < self.poses.len() && self.poses[i].t_us == t_us {
             return Some(self.poses[i].pose);
         }
@@ -152,7 +153,7 @@ impl DrivingLog {
     /// Ego pose interpolated at `t_us` between the surrounding ego samples. `None` outside the log.
     pub fn ego_pose_at(&self, t_us: i64) -> Option<Pose2> {
         let ego = &self.ego;
-        let i = ego.partition_point(|e| e.t_us < t_us);
+        let i = partition_slice_by_time(ego, |e| e.t_us, t_us, |ti| ti < t_us);
         if i < ego.len() && ego[i].t_us == t_us {
             return Some(ego[i].pose);
         }
@@ -167,7 +168,7 @@ impl DrivingLog {
     /// Full ego state interpolated at `t_us` (pose and derivatives). `None` outside the log.
     pub fn ego_state_at(&self, t_us: i64) -> Option<EgoState> {
         let ego = &self.ego;
-        let i = ego.partition_point(|e| e.t_us < t_us);
+        let i = partition_slice_by_time(ego, |e| e.t_us, t_us, |ti| ti < t_us);
         if i < ego.len() && ego[i].t_us == t_us {
             return Some(ego[i]);
         }

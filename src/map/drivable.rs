@@ -1445,7 +1445,8 @@ mod tests {
                     for tol in [0.0, 0.1, 0.3, 2.0, 60.0] {
                         assert_eq!(
                             area.any_outside_by(&q, tol),
-                            q.iter().any(|x| area.outside_by(*x) > tol), "{c} at {q:?}, tol {tol}"
+                            q.iter().any(|x| area.outside_by(*x) > tol),
+                            "{c} at {q:?}, tol {tol}"
                         );
                     }
                     n += 4;

@@ -4,6 +4,7 @@
 //! or before `now` only ([`causal_pose`]).
 
 use crate::data::types::{AgentTrack, DrivingLog, MAX_INTERP_GAP_US, Pose2, lerp_pose, wrap_angle};
+use crate::util::search::partition_by_time;
 
 /// A pose track over time (world frame), read causally.
 pub trait PoseHistory {
@@ -41,7 +42,7 @@ pub fn causal_pose(
     if t_query > now || n == 0 {
         return None;
     }
-    let visible = partition(&t, n, |ti| ti <= now);
+    let visible = partition_by_time(n, &t, now, |ti| ti <= now);
     if visible == 0 {
         return None;
     }
@@ -96,23 +97,7 @@ fn below(t: &impl Fn(usize) -> i64, visible: usize, t_query: i64, now: i64) -> u
         }
         return i;
     }
-    partition(t, visible, |ti| ti < t_query)
-}
-
-/// The first of samples `0..end` whose time fails `pred` (`pred` holds for a prefix), by
-/// binary search.
-#[inline]
-fn partition(t: &impl Fn(usize) -> i64, end: usize, pred: impl Fn(i64) -> bool) -> usize {
-    let (mut lo, mut hi) = (0, end);
-    while lo < hi {
-        let mid = (lo + hi) / 2;
-        if pred(t(mid)) {
-            lo = mid + 1;
-        } else {
-            hi = mid;
-        }
-    }
-    lo
+    partition_by_time(visible, t, t_query, |ti| ti < t_query)
 }
 
 /// The log's ego track; `None` before the log starts.

@@ -28,6 +28,7 @@ use super::Frame;
 use super::history::PoseHistory;
 use crate::data::types::{DrivingLog, LogSource, Pose2};
 use crate::map::{DrivableArea, LaneMap, Route};
+use crate::util::search::partition_slice_by_time;
 
 /// Route points in the observation.
 pub const ROUTE_POINTS: usize = 10;
@@ -867,7 +868,7 @@ impl LogPath {
     }
     /// The log's arc length at `t`, interpolated between its samples (clamped to its span).
     pub fn s_at(&self, t: i64) -> f64 {
-        let i = self.times.partition_point(|&ti| ti <= t);
+        let i = partition_slice_by_time(&self.times, |&ti| ti, t, |ti| ti <= t);
         if i == 0 {
             return self.s[0];
         }

@@ -314,6 +314,7 @@ impl<'a> LogReplay<'a> {
             SIM_DT_US,
             HISTORY_US + LOOKBACK_US,
         );
+        history.reserve(n_steps + 1);
         history.push((t0, state.pose));
         let contacts = geometric_contacts(&state.pose, &agents_at(log, t0));
         let record = StepRecord {
@@ -357,6 +358,9 @@ impl World for LogReplay<'_> {
     }
     fn done(&self) -> bool {
         self.clock.done()
+    }
+    fn steps_left(&self) -> usize {
+        self.clock.n_steps.saturating_sub(self.clock.step)
     }
     fn ego(&self) -> VehicleState {
         self.dynamics.state()

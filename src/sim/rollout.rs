@@ -266,10 +266,12 @@ pub fn rollout_batch(
             .scene()
             .check(spec.inputs, world.now())
             .map_err(|e| anyhow!("{}: planner {}: {e}", world.name(), planner.name()))?;
+        let mut steps = Vec::with_capacity(1 + world.steps_left());
+        steps.push(world.record());
         eps.push(Episode {
             noise: ActuationNoise::new(opts.noise, world.name(), world.t0())?,
             clock: ReplanClock::new(world.now(), opts.replan_us),
-            steps: vec![world.record()],
+            steps,
             replans: Vec::new(),
             active: None,
         });

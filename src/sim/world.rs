@@ -43,6 +43,11 @@ pub trait World {
     fn begin_replan(&mut self) -> Result<()> {
         Ok(())
     }
+    /// How many more steps the episode takes at most, when known (the trace reserves room
+    /// for them); 0 when not known.
+    fn steps_left(&self) -> usize {
+        0
+    }
     /// Advance one step with `cmd` held over it; `probe` times the world's own stages.
     fn step(&mut self, cmd: Actuation, probe: &mut dyn Probe) -> Result<()>;
     /// The record of the current step.

@@ -7,4 +7,5 @@ pub mod hash;
 pub mod io;
 pub mod progress;
 pub mod python;
+pub mod search;
 pub mod stats;

@@ -1,0 +1,122 @@
+//! The partition point of time-sorted samples, found from a guess: samples in logs and
+//! tracks are nearly evenly spaced, so the index a time's place between the first and the
+//! last sample suggests is within a step or two of the answer, where a binary search takes
+//! log₂ n unpredictable branches.
+
+/// Samples walked from the guess before falling back to a binary search.
+const WALK: usize = 4;
+
+/// `partition_point` of samples `0..n` whose times `t(i)` do not decrease, for a predicate
+/// that holds for a prefix and switches at time `key` (`ti < key` or `ti <= key`): the one
+/// index where `pred` stops holding, as a binary search finds it, started from the index
+/// that `key`'s place between `t(0)` and `t(n − 1)` suggests.
+#[inline]
+pub fn partition_by_time(
+    n: usize,
+    t: impl Fn(usize) -> i64,
+    key: i64,
+    pred: impl Fn(i64) -> bool,
+) -> usize {
+    if n == 0 {
+        return 0;
+    }
+    let (t0, t1) = (t(0), t(n - 1));
+    let g = if key <= t0 {
+        0
+    } else if key >= t1 {
+        n - 1
+    } else {
+        ((key as i128 - t0 as i128) * (n - 1) as i128 / (t1 as i128 - t0 as i128)) as usize
+    };
+    let bisect = |mut lo: usize, mut hi: usize| {
+        while lo < hi {
+            let mid = (lo + hi) / 2;
+            if pred(t(mid)) {
+                lo = mid + 1;
+            } else {
+                hi = mid;
+            }
+        }
+        lo
+    };
+    if pred(t(g)) {
+        // The answer is above g.
+        let limit = (g + 1 + WALK).min(n);
+        let mut i = g + 1;
+        while i < limit && pred(t(i)) {
+            i += 1;
+        }
+        if i < limit || i == n {
+            return i;
+        }
+        bisect(i, n)
+    } else {
+        // The answer is at or below g.
+        let stop = g.saturating_sub(WALK);
+        let mut i = g;
+        while i > stop && !pred(t(i - 1)) {
+            i -= 1;
+        }
+        if i > stop || i == 0 {
+            return i;
+        }
+        bisect(0, i)
+    }
+}
+
+/// [`partition_by_time`] over a slice, `time` giving each element's time.
+#[inline]
+pub fn partition_slice_by_time<T>(
+    v: &[T],
+    time: impl Fn(&T) -> i64,
+    key: i64,
+    pred: impl Fn(i64) -> bool,
+) -> usize {
+    partition_by_time(v.len(), |i| time(&v[i]), key, pred)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::rngs::StdRng;
+    use rand::{RngExt, SeedableRng};
+
+    /// Equal to the binary search of `partition_point` on sorted times with repeats, gaps
+    /// and clusters (where the guess is far off), for keys inside, on and outside the span.
+    #[test]
+    fn partition_by_time_equals_partition_point() {
+        let mut rng = StdRng::seed_from_u64(11);
+        let mut far = 0;
+        for case in 0..3000 {
+            let n = rng.random_range(0..60);
+            let mut ts: Vec<i64> = (0..n)
+                .map(|_| match case % 3 {
+                    0 => rng.random_range(0..40) * 50_000,
+                    1 => rng.random_range(0..4) * 1_000_000 + rng.random_range(0..5),
+                    _ => rng.random_range(-3..3) * i64::MAX / 4,
+                })
+                .collect();
+            ts.sort_unstable();
+            for _ in 0..20 {
+                let key = if !ts.is_empty() && rng.random_range(0..3) == 0 {
+                    ts[rng.random_range(0..ts.len())]
+                } else {
+                    rng.random_range(-100_000..2_100_000) * [1, 2][case % 2]
+                };
+                let lt = ts.partition_point(|&x| x < key);
+                let le = ts.partition_point(|&x| x <= key);
+                assert_eq!(partition_slice_by_time(&ts, |&x| x, key, |x| x < key), lt);
+                assert_eq!(partition_slice_by_time(&ts, |&x| x, key, |x| x <= key), le);
+                let (t0, t1) = (ts.first().copied(), ts.last().copied());
+                if let (Some(a), Some(b)) = (t0, t1) {
+                    if b > a && key > a && key < b {
+                        let g = ((key - a) as i128 * (n as i128 - 1) / (b - a) as i128) as usize;
+                        far += usize::from(g.abs_diff(lt) > WALK);
+                    }
+                }
+            }
+        }
+        // The fallback search is exercised too.
+        assert!(far > 100, "{far}");
+    }
+}
