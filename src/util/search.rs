@@ -26,7 +26,9 @@ pub fn partition_by_time(
     } else if key >= t1 {
         n - 1
     } else {
-        ((key as i128 - t0 as i128) * (n - 1) as i128 / (t1 as i128 - t0 as i128)) as usize
+        // Only a guess (any index gives the same answer): in f64, no integer division.
+        let (d, span) = (key.wrapping_sub(t0) as u64, t1.wrapping_sub(t0) as u64);
+        ((d as f64 / span as f64 * (n - 1) as f64) as usize).min(n - 1)
     };
     let bisect = |mut lo: usize, mut hi: usize| {
         while lo < hi {
@@ -110,7 +112,8 @@ mod tests {
                 let (t0, t1) = (ts.first().copied(), ts.last().copied());
                 if let (Some(a), Some(b)) = (t0, t1) {
                     if b > a && key > a && key < b {
-                        let g = ((key - a) as i128 * (n as i128 - 1) / (b - a) as i128) as usize;
+                        let (d, span) = (key.wrapping_sub(a) as u64, b.wrapping_sub(a) as u64);
+                        let g = ((d as f64 / span as f64 * (n - 1) as f64) as usize).min(n - 1);
                         far += usize::from(g.abs_diff(lt) > WALK);
                     }
                 }
