@@ -209,14 +209,29 @@ impl Route {
                 let dy = (b[1] - p[1]).max(0.0).max(p[1] - b[3]);
                 dx * dx + dy * dy
             };
-            let nearest = (b0..=b1)
-                .min_by(|&a, &b| lb2(&self.blocks[a]).total_cmp(&lb2(&self.blocks[b])))
-                .expect("two or more blocks");
+            // Each block's bound once (on the stack for windows of up to 64 blocks).
+            let mut bounds = [0.0; 64];
+            let kept = (b1 - b0 < bounds.len()).then(|| {
+                for k in b0..=b1 {
+                    bounds[k - b0] = lb2(&self.blocks[k]);
+                }
+            });
+            let bound = |k: usize| match kept {
+                Some(()) => bounds[k - b0],
+                None => lb2(&self.blocks[k]),
+            };
+            // The first block of the smallest bound, as `min_by` picks it.
+            let mut nearest = b0;
+            for k in b0 + 1..=b1 {
+                if bound(k).total_cmp(&bound(nearest)).is_lt() {
+                    nearest = k;
+                }
+            }
             let bounding = in_block(nearest);
             let cutoff = bounding.0 + 1e-6 * (1.0 + bounding.0);
             let mut best = (f64::INFINITY, usize::MAX);
             for k in b0..=b1 {
-                if k != 0 && k != nb - 1 && lb2(&self.blocks[k]) > cutoff {
+                if k != 0 && k != nb - 1 && bound(k) > cutoff {
                     continue;
                 }
                 let c = if k == nearest { bounding } else { in_block(k) };
@@ -364,8 +379,9 @@ mod tests {
         let mut compared = 0;
         for case in 0..40 {
             // Random walks (they cross themselves), a circle driven twice (exact ties between
-            // laps), and short routes of one to three blocks.
-            let n = [2, 17, 33, 50, 400][case % 5];
+            // laps), short routes of one to three blocks, and one of 150 blocks (more than the
+            // 64 block bounds kept on the stack).
+            let n = [2, 17, 33, 50, 400, 1200][case % 6];
             let pts: Vec<[f64; 2]> = if case % 7 == 3 {
                 (0..n)
                     .map(|k| {
