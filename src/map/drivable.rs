@@ -17,7 +17,7 @@
 //!
 //! # Index and cost
 //!
-//! Every ring edge is stored in each grid cell (default 10 m) that it touches. Each cell keeps
+//! Every ring edge is stored in each grid cell (default 5 m) that it touches. Each cell keeps
 //! the per-polygon inside/outside state of its centre `c`. A query point `p` in the cell is
 //! resolved from `c` along the path `p → q = (c.x, p.y) → c`, testing only the cell's own
 //! edges, so [`DrivableArea::contains`] costs O(edges in the cell) (about 10–50 on the nuScenes
