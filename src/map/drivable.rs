@@ -20,7 +20,7 @@
 //! Every ring edge is stored in each grid cell (default 5 m) that it touches. Each cell keeps
 //! the per-polygon inside/outside state of its centre `c`. A query point `p` in the cell is
 //! resolved from `c` along the path `p → q = (c.x, p.y) → c`, testing only the cell's own
-//! edges, so [`DrivableArea::contains`] costs O(edges in the cell) (about 10–50 on the nuScenes
+//! edges, so [`DrivableArea::contains`] costs O(edges in the cell) (tens at most on the nuScenes
 //! maps), independent of the map size. The result equals brute-force ray casting except for
 //! points whose helper point `q` lies within floating-point rounding (~1e-12 m) of a
 //! non-axis-aligned edge or exactly on a vertex — a set of measure zero.
@@ -37,7 +37,9 @@ use crate::util::geometry::seg_dist2;
 /// Default grid cell size, metres. The ray casts of the observation (16 per replan) test
 /// every edge of each cell they cross, and the inside test every edge of one cell: 5 m
 /// cells made the scene-aware closed loop 4–5% faster than 10 m ones on nuScenes-mini (3 and
-/// 4 m were no faster). Every query is exact for any cell size.
+/// 4 m were no faster). The answers do not depend on the cell size (the inside test up to
+/// the measure-zero cases in the module docs); `sim-eval check --all` reproduced every
+/// baseline after the change from 10 m.
 pub const DEFAULT_CELL_SIZE: f64 = 5.0;
 /// Largest accepted |coordinate| of a GeoJSON position, metres: a city map spans kilometres,
 /// so anything beyond ±10⁷ m is a broken file (and would make the grid degenerate).
