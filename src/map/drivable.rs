@@ -20,8 +20,8 @@
 //! Every ring edge is stored in each grid cell (default 5 m) that it touches. Each cell keeps
 //! the per-polygon inside/outside state of its centre `c`. A query point `p` in the cell is
 //! resolved from `c` along the path `p → q = (c.x, p.y) → c`, testing only the cell's own
-//! edges, so [`DrivableArea::contains`] costs O(edges in the cell) (tens at most on the nuScenes
-//! maps), independent of the map size. The result equals brute-force ray casting except for
+//! edges, so [`DrivableArea::contains`] costs O(edges in the cell) (2.1–2.5 on average over the
+//! non-empty cells of the four nuScenes maps, at most 17), independent of the map size. The result equals brute-force ray casting except for
 //! points whose helper point `q` lies within floating-point rounding (~1e-12 m) of a
 //! non-axis-aligned edge or exactly on a vertex — a set of measure zero.
 //!
