@@ -21,13 +21,12 @@ pub struct Route {
     s: Vec<f64>,
     /// Bounding box `[min x, min y, max x, max y]` of each run of [`BLOCK`] segments.
     blocks: Vec<[f64; 4]>,
-    /// Unit direction of each segment, computed once as the projection would.
-    units: Vec<[f64; 2]>,
     /// The segments of each block lane by lane, for the distance pass of the projection.
     lanes: Vec<BlockLanes>,
 }
 
-/// The [`BLOCK`] segments of one block as columns: start point, unit direction, and the
+/// The [`BLOCK`] segments of one block as columns: start point, unit direction (computed
+/// once as the projection would; [`Route::segment_projection`] reads it here too), and the
 /// clamp of the projection's parameter (`[0, length]`; −∞ / +∞ on the side where an end
 /// segment extends past the route's end). Lanes past the last segment are zero and unused.
 #[derive(Clone, Debug, PartialEq)]
@@ -155,7 +154,6 @@ impl Route {
             pts,
             s,
             blocks,
-            units,
             lanes,
         })
     }
@@ -279,7 +277,8 @@ impl Route {
         let nseg = self.pts.len() - 1;
         let a = self.pts[i];
         let l = self.s[i + 1] - self.s[i];
-        let [ux, uy] = self.units[i];
+        let lane = &self.lanes[i / BLOCK];
+        let [ux, uy] = [lane.ux[i % BLOCK], lane.uy[i % BLOCK]];
         let (px, py) = (p[0] - a[0], p[1] - a[1]);
         let mut t = px * ux + py * uy;
         if i > 0 {

@@ -274,6 +274,9 @@ impl StepClock {
     fn done(&self) -> bool {
         self.step >= self.n_steps
     }
+    fn left(&self) -> usize {
+        self.n_steps.saturating_sub(self.step)
+    }
 }
 
 /// The closed loop on a log (see the module docs).
@@ -360,7 +363,7 @@ impl World for LogReplay<'_> {
         self.clock.done()
     }
     fn steps_left(&self) -> usize {
-        self.clock.n_steps.saturating_sub(self.clock.step)
+        self.clock.left()
     }
     fn ego(&self) -> VehicleState {
         self.dynamics.state()
@@ -504,6 +507,9 @@ impl World for OpenLoopReplay<'_> {
     }
     fn done(&self) -> bool {
         self.clock.done()
+    }
+    fn steps_left(&self) -> usize {
+        self.clock.left()
     }
     fn ego(&self) -> VehicleState {
         self.dynamics.state()

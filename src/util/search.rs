@@ -20,16 +20,7 @@ pub fn partition_by_time(
     if n == 0 {
         return 0;
     }
-    let (t0, t1) = (t(0), t(n - 1));
-    let g = if key <= t0 {
-        0
-    } else if key >= t1 {
-        n - 1
-    } else {
-        // Only a guess (any index gives the same answer): in f64, no integer division.
-        let (d, span) = (key.wrapping_sub(t0) as u64, t1.wrapping_sub(t0) as u64);
-        ((d as f64 / span as f64 * (n - 1) as f64) as usize).min(n - 1)
-    };
+    let g = guess(n, t(0), t(n - 1), key);
     let bisect = |mut lo: usize, mut hi: usize| {
         while lo < hi {
             let mid = (lo + hi) / 2;
@@ -63,6 +54,20 @@ pub fn partition_by_time(
             return i;
         }
         bisect(0, i)
+    }
+}
+
+/// The index `key`'s place between the first time `t0` and the last `t1` of `n ≥ 1`
+/// samples suggests (clamped to `0..n`). Only a guess, so in f64, without an integer division.
+#[inline]
+fn guess(n: usize, t0: i64, t1: i64, key: i64) -> usize {
+    if key <= t0 {
+        0
+    } else if key >= t1 {
+        n - 1
+    } else {
+        let (d, span) = (key.wrapping_sub(t0) as u64, t1.wrapping_sub(t0) as u64);
+        ((d as f64 / span as f64 * (n - 1) as f64) as usize).min(n - 1)
     }
 }
 
@@ -109,13 +114,8 @@ mod tests {
                 let le = ts.partition_point(|&x| x <= key);
                 assert_eq!(partition_slice_by_time(&ts, |&x| x, key, |x| x < key), lt);
                 assert_eq!(partition_slice_by_time(&ts, |&x| x, key, |x| x <= key), le);
-                let (t0, t1) = (ts.first().copied(), ts.last().copied());
-                if let (Some(a), Some(b)) = (t0, t1) {
-                    if b > a && key > a && key < b {
-                        let (d, span) = (key.wrapping_sub(a) as u64, b.wrapping_sub(a) as u64);
-                        let g = ((d as f64 / span as f64 * (n - 1) as f64) as usize).min(n - 1);
-                        far += usize::from(g.abs_diff(lt) > WALK);
-                    }
+                if let (Some(&a), Some(&b)) = (ts.first(), ts.last()) {
+                    far += usize::from(guess(n, a, b, key).abs_diff(lt) > WALK);
                 }
             }
         }
