@@ -117,22 +117,36 @@ pub fn plan_speed_at(start: [f64; 2], plan: &[[f64; 2]], dt_wp: f64, t: f64) -> 
     if plan.is_empty() || !(dt_wp.is_finite() && dt_wp > 0.0) {
         return 0.0;
     }
-    let seg = |k: usize| -> f64 {
-        let a = if k == 0 { start } else { plan[k - 1] };
-        let b = plan[k];
-        (b[0] - a[0]).hypot(b[1] - a[1]) / dt_wp
-    };
-    let m = plan.len();
+    let speeds: Vec<f64> = step_lengths(start, plan)
+        .iter()
+        .map(|l| l / dt_wp)
+        .collect();
+    speed_profile_at(&speeds, dt_wp, t)
+}
+
+/// |p_{k+1} − p_k| along `start`, `plan[0]`, `plan[1]`, …: the lengths behind the segment
+/// speeds of [`plan_speed_at`] and the path's arc length.
+fn step_lengths(start: [f64; 2], plan: &[[f64; 2]]) -> Vec<f64> {
+    std::iter::once(start)
+        .chain(plan.iter().copied())
+        .zip(plan)
+        .map(|(a, b)| (b[0] - a[0]).hypot(b[1] - a[1]))
+        .collect()
+}
+
+/// [`plan_speed_at`] from its segment speeds (at least one).
+fn speed_profile_at(seg: &[f64], dt_wp: f64, t: f64) -> f64 {
+    let m = seg.len();
     let x = t / dt_wp - 0.5; // fractional segment index
     if x.is_nan() || x <= 0.0 {
-        return seg(0);
+        return seg[0];
     }
     if x >= (m - 1) as f64 {
-        return seg(m - 1);
+        return seg[m - 1];
     }
     let k = x.floor() as usize;
     let f = x - k as f64;
-    seg(k) * (1.0 - f) + seg(k + 1) * f
+    seg[k] * (1.0 - f) + seg[k + 1] * f
 }
 
 /// A plan as the controller tracks it, prepared once: the waypoints it has already passed
@@ -140,9 +154,10 @@ pub fn plan_speed_at(start: [f64; 2], plan: &[[f64; 2]], dt_wp: f64, t: f64) -> 
 #[derive(Clone, Debug)]
 pub struct PreparedPlan {
     t0_us: i64,
-    start: Pose2,
     dt_wp: f64,
-    points: Vec<[f64; 2]>,
+    /// The segment speeds of [`plan_speed_at`] through the (moved) waypoints, computed
+    /// once; filled whenever `path` is.
+    speeds: Vec<f64>,
     path: Option<Path>,
 }
 
@@ -168,14 +183,23 @@ impl PreparedPlan {
                 if ahead_seen { *p } else { start.xy() }
             })
             .collect();
+        let lengths = if usable {
+            step_lengths(start.xy(), &points)
+        } else {
+            Vec::new()
+        };
         let path = usable
-            .then(|| Path::new(start.xy(), &points))
+            .then(|| Path::new(start.xy(), &points, &lengths))
             .filter(|p| p.pts.len() >= 2 && p.length() >= STOP_PATH_LENGTH);
+        let speeds = if path.is_some() {
+            lengths.iter().map(|l| l / dt_wp).collect()
+        } else {
+            Vec::new()
+        };
         PreparedPlan {
             t0_us,
-            start,
             dt_wp,
-            points,
+            speeds,
             path,
         }
     }
@@ -187,24 +211,43 @@ struct Path {
     pts: Vec<[f64; 2]>,
     /// Cumulative arc length at each point.
     s: Vec<f64>,
+    /// Each segment's direction, `(b − a) / l` (its length `l` from `s`), computed once.
+    dirs: Vec<[f64; 2]>,
 }
 
 impl Path {
-    fn new(start: [f64; 2], plan: &[[f64; 2]]) -> Self {
+    /// Through `start` and `plan`, merging points closer than [`MERGE_EPS`] to the last one
+    /// kept; `lengths` are [`step_lengths`] of the same points (each the distance to the last
+    /// one kept while the previous point was kept).
+    fn new(start: [f64; 2], plan: &[[f64; 2]], lengths: &[f64]) -> Self {
         let mut pts = Vec::with_capacity(plan.len() + 1);
         let mut s = Vec::with_capacity(plan.len() + 1);
         pts.push(start);
         s.push(0.0);
-        for &p in plan {
+        let mut prev_kept = true;
+        for (&p, &step) in plan.iter().zip(lengths) {
             let q = pts[pts.len() - 1];
-            let l = (p[0] - q[0]).hypot(p[1] - q[1]);
-            if l > MERGE_EPS {
+            let l = if prev_kept {
+                step
+            } else {
+                (p[0] - q[0]).hypot(p[1] - q[1])
+            };
+            prev_kept = l > MERGE_EPS;
+            if prev_kept {
                 let total = s[s.len() - 1];
                 pts.push(p);
                 s.push(total + l);
             }
         }
-        Self { pts, s }
+        let dirs = pts
+            .windows(2)
+            .zip(s.windows(2))
+            .map(|(p, s)| {
+                let l = s[1] - s[0];
+                [(p[1][0] - p[0][0]) / l, (p[1][1] - p[0][1]) / l]
+            })
+            .collect();
+        Self { pts, s, dirs }
     }
 
     fn length(&self) -> f64 {
@@ -218,9 +261,9 @@ impl Path {
         let nseg = self.pts.len() - 1;
         let mut best = (f64::INFINITY, 0.0);
         for i in 0..nseg {
-            let (a, b) = (self.pts[i], self.pts[i + 1]);
+            let a = self.pts[i];
             let l = self.s[i + 1] - self.s[i];
-            let (dx, dy) = ((b[0] - a[0]) / l, (b[1] - a[1]) / l);
+            let [dx, dy] = self.dirs[i];
             let mut t = (p[0] - a[0]) * dx + (p[1] - a[1]) * dy;
             if i > 0 {
                 t = t.max(0.0);
@@ -336,7 +379,7 @@ impl Controller {
         } else {
             0.0
         };
-        let (plan_t0_us, plan_start, dt_wp) = (plan.t0_us, plan.start, plan.dt_wp);
+        let (plan_t0_us, dt_wp) = (plan.t0_us, plan.dt_wp);
         let Some(path) = plan.path.as_ref() else {
             // Stop: target speed 0, wheels straight.
             return Actuation {
@@ -344,8 +387,6 @@ impl Controller {
                 steer: 0.0,
             };
         };
-        let plan = plan.points.as_slice();
-
         // Speed.
         let preview = if self.params.preview.is_finite() {
             self.params.preview
@@ -353,11 +394,11 @@ impl Controller {
             0.0
         };
         let t = now_us.saturating_sub(plan_t0_us) as f64 * 1e-6 + preview;
-        let v_target = plan_speed_at(plan_start.xy(), plan, dt_wp, t);
+        let v_target = speed_profile_at(&plan.speeds, dt_wp, t);
         let accel = finite_or_zero(kp * (v_target - v));
 
         // Steering: pure pursuit from the rear axle.
-        let (sy, cy) = state.pose.yaw.sin_cos();
+        let (sy, cy) = crate::util::geometry::sin_cos(state.pose.yaw);
         let rear = [
             state.pose.x - self.rear_offset * cy,
             state.pose.y - self.rear_offset * sy,
@@ -470,6 +511,52 @@ mod tests {
             (d.lookahead_min + d.lookahead_gain * 10.0).clamp(d.lookahead_min, d.lookahead_max);
         assert!((c.lookahead(10.0) - ld10).abs() < 1e-12);
         assert_eq!(c.lookahead(100.0), 15.0);
+    }
+
+    #[test]
+    fn path_from_step_lengths_equals_measuring_to_the_last_kept_point() {
+        // The path as first written: each point measured against the last one kept.
+        let reference = |start: [f64; 2], plan: &[[f64; 2]]| {
+            let (mut pts, mut s) = (vec![start], vec![0.0]);
+            for &p in plan {
+                let q = pts[pts.len() - 1];
+                let l: f64 = (p[0] - q[0]).hypot(p[1] - q[1]);
+                if l > MERGE_EPS {
+                    pts.push(p);
+                    s.push(s[s.len() - 1] + l);
+                }
+            }
+            (pts, s)
+        };
+        let e = 0.4 * MERGE_EPS;
+        let start = [0.3, -0.7];
+        let plans: [&[[f64; 2]]; 5] = [
+            &[[1.0, 0.0], [3.0, 0.5], [6.0, 1.5]],
+            // Repeats and steps below MERGE_EPS, in a row: the next point is measured from
+            // the last kept one, not from the merged one.
+            &[
+                [0.3, -0.7],
+                [0.3 + e, -0.7],
+                [0.3 + 2.0 * e, -0.7],
+                [2.0, 0.0],
+            ],
+            &[
+                [1.0, 1.0],
+                [1.0, 1.0],
+                [1.0 + e, 1.0 - e],
+                [1.0 + 3.0 * e, 1.0],
+                [4.0, 2.0],
+            ],
+            &[[0.3 + e, -0.7]],
+            &[],
+        ];
+        for plan in plans {
+            let p = Path::new(start, plan, &step_lengths(start, plan));
+            let (pts, s) = reference(start, plan);
+            assert_eq!(p.pts, pts, "{plan:?}");
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&p.s), bits(&s), "{plan:?}");
+        }
     }
 
     #[test]

@@ -24,6 +24,30 @@ impl Pose2 {
     }
 }
 
+thread_local! {
+    /// The last angle [`sin_cos`] was asked for (its bits) and its answer.
+    static LAST_SIN_COS: std::cell::Cell<(u64, (f64, f64))> =
+        const { std::cell::Cell::new((0, (0.0, 1.0))) };
+}
+
+/// `a.sin_cos()`, remembered per thread for the last angle asked: a closed-loop step asks for
+/// its new heading's sine and cosine in the dynamics, the off-road box, the collision box and
+/// the next step's controller. The same bits as `a.sin_cos()` (the cache starts at angle
+/// +0, whose answer is exactly (0, 1)).
+#[inline]
+pub fn sin_cos(a: f64) -> (f64, f64) {
+    let bits = a.to_bits();
+    LAST_SIN_COS.with(|c| {
+        let (k, v) = c.get();
+        if k == bits {
+            return v;
+        }
+        let v = a.sin_cos();
+        c.set((bits, v));
+        v
+    })
+}
+
 /// Wrap an angle to (−π, π].
 pub fn wrap_angle(a: f64) -> f64 {
     // Already in range: unchanged, bit for bit (re-wrapping would round).
@@ -143,7 +167,7 @@ impl Obb {
     /// The four corners in counter-clockwise order: front-left, rear-left, rear-right,
     /// front-right ("front" is +yaw direction, "left" is +90°).
     pub fn corners(&self) -> [[f64; 2]; 4] {
-        let (s, c) = self.yaw.sin_cos();
+        let (s, c) = sin_cos(self.yaw);
         let (hl, hw) = (0.5 * self.length, 0.5 * self.width);
         let f = [c * hl, s * hl]; // half-length along heading
         let l = [-s * hw, c * hw]; // half-width to the left
@@ -173,7 +197,7 @@ impl Obb {
     /// boxes). Boxes are closed sets: boxes that merely touch (an edge or a corner in common)
     /// **count as overlapping**. Zero-size boxes are allowed (a zero-width box is a segment).
     pub fn overlaps(&self, other: &Obb) -> bool {
-        let (sa, ca) = self.yaw.sin_cos();
+        let (sa, ca) = sin_cos(self.yaw);
         let (sb, cb) = other.yaw.sin_cos();
         let (ha_l, ha_w) = (0.5 * self.length.abs(), 0.5 * self.width.abs());
         let (hb_l, hb_w) = (0.5 * other.length.abs(), 0.5 * other.width.abs());
@@ -288,6 +312,20 @@ mod tests {
     }
     fn close2(a: [f64; 2], b: [f64; 2]) -> bool {
         close(a[0], b[0]) && close(a[1], b[1])
+    }
+
+    #[test]
+    fn remembered_sin_cos_equals_sin_cos() {
+        // The fresh cache (angle +0), −0 (other bits), repeats, and angles in between.
+        for a in [0.0, -0.0, 0.0, 1.3, 1.3, -2.9, 0.0, f64::NAN, 1e300, 1.3] {
+            let (s, c) = sin_cos(a);
+            let (s0, c0) = a.sin_cos();
+            assert_eq!(
+                (s.to_bits(), c.to_bits()),
+                (s0.to_bits(), c0.to_bits()),
+                "{a}"
+            );
+        }
     }
 
     #[test]

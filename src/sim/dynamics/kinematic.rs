@@ -105,7 +105,7 @@ impl KinematicBicycle {
         let (sm, cm) = (yaw0 + 0.5 * dpsi).sin_cos();
         self.rear += Vector2::new(cm, sm) * chord;
         let yaw1 = wrap_angle(yaw0 + dpsi);
-        let (s1, c1) = yaw1.sin_cos();
+        let (s1, c1) = crate::util::geometry::sin_cos(yaw1);
         self.state = VehicleState {
             pose: Pose2 {
                 x: self.rear.x + self.rear_offset * c1,
