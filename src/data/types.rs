@@ -14,6 +14,9 @@ use crate::util::search::partition_slice_by_time;
 pub const EGO_LENGTH: f64 = 4.084;
 /// Ego footprint width, metres.
 pub const EGO_WIDTH: f64 = 1.730;
+/// Half the ego box's diagonal, `0.5 · EGO_LENGTH.hypot(EGO_WIDTH)` (a test checks the
+/// bits), metres: how far the box reaches from its centre.
+pub const EGO_REACH: f64 = 2.2176539405416706;
 /// Ego wheelbase, metres.
 pub const EGO_WHEELBASE: f64 = 2.588;
 
@@ -262,4 +265,17 @@ pub fn derive_ego_states(samples: &[(i64, Pose2)]) -> Vec<EgoState> {
 pub fn quaternion_yaw(q: [f64; 4]) -> f64 {
     let [w, x, y, z] = q;
     (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ego_reach_is_half_the_diagonal_bit_for_bit() {
+        assert_eq!(
+            EGO_REACH.to_bits(),
+            (0.5 * EGO_LENGTH.hypot(EGO_WIDTH)).to_bits()
+        );
+    }
 }

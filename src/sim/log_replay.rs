@@ -15,7 +15,7 @@
 
 use anyhow::{Result, anyhow, bail};
 
-use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, Pose2};
+use crate::data::types::{DrivingLog, EGO_LENGTH, EGO_REACH, EGO_WHEELBASE, EGO_WIDTH, Pose2};
 use crate::observation::history::{StartOffset, moved_history};
 use crate::observation::kinematics::LOOKBACK_US;
 use crate::observation::scene::NearCache;
@@ -189,7 +189,7 @@ pub fn agents_near_pose_into(
 ) {
     let ids = &mut scratch.ids;
     let log = scene.log;
-    let reach = 0.5 * EGO_LENGTH.hypot(EGO_WIDTH);
+    let reach = EGO_REACH;
     ids.clear();
     out.clear();
     let (lo, hi) = (
@@ -218,7 +218,7 @@ pub fn agents_near_pose_into(
 /// Ids of agents whose boxes overlap the ego box at `pose`.
 pub fn geometric_contacts(pose: &Pose2, agents: &[AgentBox]) -> Vec<usize> {
     let ego = Obb::from_pose(pose, EGO_LENGTH, EGO_WIDTH);
-    let reach = 0.5 * (EGO_LENGTH.hypot(EGO_WIDTH));
+    let reach = EGO_REACH;
     agents
         .iter()
         .filter(|a| {
