@@ -736,9 +736,12 @@ impl BoxIndex {
     }
 }
 
-/// How far [`BoxIndex::candidates`] grows the box it caches, metres (more than an ego
-/// travels in the 0.5 s of a bucket at highway speed).
-pub const NEAR_CACHE_MARGIN_M: f64 = 20.0;
+/// How far [`BoxIndex::candidates`] grows the box it caches, metres: more than an ego at
+/// 20 m/s travels between its first and last step in one 0.5 s bucket (0.4 s), so such an
+/// ego fills the cache once per bucket. A faster one refills it more often, with the same
+/// candidates. On mini_val a query then tests about 10 cached boxes, against 26 with a
+/// 20 m margin, and the cache is still filled only at bucket changes.
+pub const NEAR_CACHE_MARGIN_M: f64 = 8.0;
 
 /// The cache of [`BoxIndex::candidates`] (one per closed loop; one filled from
 /// another index or bucket is refilled).
