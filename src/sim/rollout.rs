@@ -19,7 +19,7 @@ use crate::observation::{DT_WP, Observation, observe};
 use crate::planner::Planner;
 use crate::sim::control::{Controller, PreparedPlan};
 use crate::sim::dynamics::Actuation;
-use crate::sim::trace::{ReplanRecord, Trace};
+use crate::sim::trace::{ReplanRecord, SIM_DT_US, Trace};
 use crate::sim::world::World;
 use crate::util::hash::fnv;
 
@@ -268,11 +268,13 @@ pub fn rollout_batch(
             .map_err(|e| anyhow!("{}: planner {}: {e}", world.name(), planner.name()))?;
         let mut steps = Vec::with_capacity(1 + world.steps_left());
         steps.push(world.record());
+        // The replans of steps of SIM_DT_US (a world stepping otherwise just grows it).
+        let replans = world.steps_left() * SIM_DT_US as usize / opts.replan_us.max(1) as usize;
         eps.push(Episode {
             noise: ActuationNoise::new(opts.noise, world.name(), world.t0())?,
             clock: ReplanClock::new(world.now(), opts.replan_us),
             steps,
-            replans: Vec::new(),
+            replans: Vec::with_capacity(replans + 2),
             active: None,
         });
     }
