@@ -18,7 +18,9 @@
 //!    ([`scene_aware_planner`]); plus a per-component profile with plain timers (each part
 //!    replayed alone over the recorded episodes). Beside them, highway-env's frames/s through
 //!    the bridge in the same run, and each kinematic figure as a multiple of it (goal
-//!    [`GOAL_OVER_HIGHWAY_ENV`] with the scene-aware inputs).
+//!    [`GOAL_OVER_HIGHWAY_ENV`] with the scene-aware inputs). Both sides get one estimator:
+//!    the best of 3 rounds of about a second each ([`CLOSED_LOOP_ROUNDS`]); the closed loop's
+//!    mean over its rounds is reported beside it.
 //! 4. **`sim-eval run` wall time** of the scenario ([`run::run_scenario`]) with a warm planner
 //!    cache, split into its log loading, planner building and episodes.
 //! 5. **trainval loading** (with a trainval root): sim-eval's loader against the devkit.
@@ -79,6 +81,9 @@ pub const GOAL_SIM_STEPS_PER_S: f64 = 100_000.0;
 /// Goal for the kinematic closed loop with the scene-aware inputs, as a multiple of
 /// highway-env's frames per second through the bridge in the same run (issue #12).
 pub const GOAL_OVER_HIGHWAY_ENV: f64 = 1000.0;
+/// Rounds of each closed-loop measurement; the best is compared, as highway-env's rate is
+/// the best of its [`sim_eval::sim::highway::bridge::BENCH_ROUNDS`].
+pub const CLOSED_LOOP_ROUNDS: usize = sim_eval::sim::highway::bridge::BENCH_ROUNDS;
 /// Goal for one DAgger iteration (rollouts, labels, retraining) on mini_train, seconds (#15).
 pub const GOAL_DAGGER_ITERATION_S: f64 = 30.0;
 /// Goal for `compare --seeds 5` plus `run nuscenes-mini-cv` from an empty cache, seconds (#10).
@@ -151,7 +156,8 @@ pub struct BenchOptions {
     /// Timed matmuls (half before the training section, half after); the best is the
     /// reference.
     pub matmul_reps: usize,
-    /// Each closed-loop backend repeats passes over all episodes until this much wall time.
+    /// Each closed-loop backend repeats passes over all episodes until this much wall time,
+    /// in each of its [`CLOSED_LOOP_ROUNDS`] rounds.
     pub closed_loop_min_s: f64,
     /// Also time the closed loop's parts one by one (section 3).
     pub profile: bool,
@@ -379,12 +385,20 @@ pub struct BackendBench {
     /// step across the episodes), or one episode after the other.
     #[serde(default)]
     pub lockstep: bool,
-    /// Passes over all episodes.
+    /// Passes over all episodes in the best round.
     pub passes: usize,
+    /// Steps, timing, rate and time per step of the best of [`Self::rounds`] rounds (each
+    /// at least `closed_loop_min_s` of passes): the figure compared, the estimator
+    /// highway-env's rate gets.
     pub steps: usize,
     pub timing: Timing,
     pub steps_per_s: f64,
     pub ns_per_step: f64,
+    #[serde(default)]
+    pub rounds: usize,
+    /// Over every round.
+    #[serde(default)]
+    pub mean_steps_per_s: f64,
     /// The parts timed one at a time; the last entry is what they leave unexplained.
     pub profile: Vec<ProfilePart>,
 }
@@ -1318,14 +1332,30 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
             lockstep,
             None,
         )?);
-        let mut passes = 0;
-        let mut steps = 0;
-        let sw = Stopwatch::start();
-        while passes == 0 || sw.wall.elapsed().as_secs_f64() < opts.closed_loop_min_s {
-            steps += drive_pass(&log_scenes, &episodes, planner, &cfg, lockstep, None)?;
-            passes += 1;
+        // Rounds of passes, the best one compared: the estimator highway-env's rate gets
+        // (the best of its rounds); the mean over every round is kept beside it.
+        let (mut passes, mut steps) = (0, 0);
+        let (mut all_steps, mut all_wall) = (0, 0.0);
+        let mut timing = None::<Timing>;
+        for _ in 0..CLOSED_LOOP_ROUNDS {
+            let (mut round_passes, mut round_steps) = (0, 0);
+            let sw = Stopwatch::start();
+            while round_passes == 0 || sw.wall.elapsed().as_secs_f64() < opts.closed_loop_min_s {
+                round_steps += drive_pass(&log_scenes, &episodes, planner, &cfg, lockstep, None)?;
+                round_passes += 1;
+            }
+            let t = sw.stop();
+            all_steps += round_steps;
+            all_wall += t.wall_s;
+            let rate = |steps: usize, t: &Timing| steps as f64 / t.wall_s;
+            if timing
+                .as_ref()
+                .is_none_or(|b| rate(round_steps, &t) > rate(steps, b))
+            {
+                (passes, steps, timing) = (round_passes, round_steps, Some(t));
+            }
         }
-        let timing = sw.stop();
+        let timing = timing.expect("at least one round");
         let ns_per_step = 1e9 * timing.wall_s / steps as f64;
         let profile = if opts.profile {
             profile_parts(
@@ -1348,6 +1378,8 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
             steps,
             steps_per_s: steps as f64 / timing.wall_s,
             ns_per_step,
+            rounds: CLOSED_LOOP_ROUNDS,
+            mean_steps_per_s: all_steps as f64 / all_wall,
             timing,
             profile,
         });
@@ -2779,7 +2811,7 @@ pub fn render(r: &BenchReport) -> String {
             );
             let _ = writeln!(
                 o,
-                "   {:<12} {:<44} {:<26} {:<13} {:>7} {:>9} {:>12} {:>8}  goal",
+                "   {:<12} {:<44} {:<26} {:<13} {:>7} {:>9} {:>12} {:>8} {:>12}  goal",
                 "dynamics",
                 "planner",
                 "inputs",
@@ -2787,7 +2819,8 @@ pub fn render(r: &BenchReport) -> String {
                 "passes",
                 "steps",
                 "sim steps/s",
-                "µs/step"
+                "µs/step",
+                "mean steps/s"
             );
             for b in &c.backends {
                 let goal = if b.dynamics == "kinematic" {
@@ -2801,7 +2834,7 @@ pub fn render(r: &BenchReport) -> String {
                 };
                 let _ = writeln!(
                     o,
-                    "   {:<12} {:<44} {:<26} {:<13} {:>7} {:>9} {:>12.0} {:>8.2}  {goal}{}",
+                    "   {:<12} {:<44} {:<26} {:<13} {:>7} {:>9} {:>12.0} {:>8.2} {:>12.0}  {goal}{}",
                     b.dynamics,
                     b.planner,
                     b.inputs,
@@ -2810,6 +2843,7 @@ pub fn render(r: &BenchReport) -> String {
                     b.steps,
                     b.steps_per_s,
                     b.ns_per_step / 1e3,
+                    b.mean_steps_per_s,
                     cpu_note(&b.timing)
                 );
             }
@@ -3323,8 +3357,9 @@ fn highway_section(a: &BenchArgs, report: &BenchReport) -> Result<serde_json::Va
             "-".into()
         };
         let mode = if k.lockstep { "lockstep" } else { "one by one" };
+        let x_mean = k.mean_steps_per_s / b.bridge_frames_per_s;
         println!(
-            "Rust kinematic closed loop, inputs {:<26} {mode:<10} {:>9.0} sim steps/s = {x:>6.0}× highway-env's frames through the bridge  {goal}",
+            "Rust kinematic closed loop, inputs {:<26} {mode:<10} {:>9.0} sim steps/s = {x:>6.0}× highway-env's frames through the bridge (mean over its rounds {x_mean:.0}×)  {goal}",
             k.inputs, k.steps_per_s
         );
         ratios.push(serde_json::json!({
@@ -3333,6 +3368,8 @@ fn highway_section(a: &BenchArgs, report: &BenchReport) -> Result<serde_json::Va
             "planner": k.planner,
             "sim_steps_per_s": k.steps_per_s,
             "over_highway_env_bridge": x,
+            "mean_sim_steps_per_s": k.mean_steps_per_s,
+            "mean_over_highway_env_bridge": x_mean,
         }));
     }
     let mut v = serde_json::to_value(&b)?;
