@@ -1332,30 +1332,10 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
             lockstep,
             None,
         )?);
-        // Rounds of passes, the best one compared: the estimator highway-env's rate gets
-        // (the best of its rounds); the mean over every round is kept beside it.
-        let (mut passes, mut steps) = (0, 0);
-        let (mut all_steps, mut all_wall) = (0, 0.0);
-        let mut timing = None::<Timing>;
-        for _ in 0..CLOSED_LOOP_ROUNDS {
-            let (mut round_passes, mut round_steps) = (0, 0);
-            let sw = Stopwatch::start();
-            while round_passes == 0 || sw.wall.elapsed().as_secs_f64() < opts.closed_loop_min_s {
-                round_steps += drive_pass(&log_scenes, &episodes, planner, &cfg, lockstep, None)?;
-                round_passes += 1;
-            }
-            let t = sw.stop();
-            all_steps += round_steps;
-            all_wall += t.wall_s;
-            let rate = |steps: usize, t: &Timing| steps as f64 / t.wall_s;
-            if timing
-                .as_ref()
-                .is_none_or(|b| rate(round_steps, &t) > rate(steps, b))
-            {
-                (passes, steps, timing) = (round_passes, round_steps, Some(t));
-            }
-        }
-        let timing = timing.expect("at least one round");
+        let rounds = best_round(opts.closed_loop_min_s, || {
+            drive_pass(&log_scenes, &episodes, planner, &cfg, lockstep, None)
+        })?;
+        let (passes, steps, timing) = (rounds.passes, rounds.steps, rounds.timing);
         let ns_per_step = 1e9 * timing.wall_s / steps as f64;
         let profile = if opts.profile {
             profile_parts(
@@ -1379,7 +1359,7 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
             steps_per_s: steps as f64 / timing.wall_s,
             ns_per_step,
             rounds: CLOSED_LOOP_ROUNDS,
-            mean_steps_per_s: all_steps as f64 / all_wall,
+            mean_steps_per_s: rounds.mean_steps_per_s,
             timing,
             profile,
         });
@@ -1474,6 +1454,47 @@ pub fn scene_aware_planner(seed: u64) -> Result<SharedPlanner> {
         },
     )?;
     Ok(std::sync::Arc::new(p))
+}
+
+/// The best round of [`best_round`]: its passes, steps and timing.
+struct Rounds {
+    passes: usize,
+    steps: usize,
+    timing: Timing,
+    /// Over every round.
+    mean_steps_per_s: f64,
+}
+
+/// The best of [`CLOSED_LOOP_ROUNDS`] rounds of `pass` (each repeated for at least `min_s`
+/// of wall time; `pass` returns its steps): the estimator highway-env's rate gets (the best
+/// of its rounds), with the mean rate over every round.
+fn best_round(min_s: f64, mut pass: impl FnMut() -> Result<usize>) -> Result<Rounds> {
+    let mut best: Option<Rounds> = None;
+    let (mut all_steps, mut all_wall) = (0, 0.0);
+    for _ in 0..CLOSED_LOOP_ROUNDS {
+        let (mut passes, mut steps) = (0, 0);
+        let sw = Stopwatch::start();
+        while passes == 0 || sw.wall.elapsed().as_secs_f64() < min_s {
+            steps += pass()?;
+            passes += 1;
+        }
+        let timing = sw.stop();
+        all_steps += steps;
+        all_wall += timing.wall_s;
+        let rate = |r: &Rounds| r.steps as f64 / r.timing.wall_s;
+        let round = Rounds {
+            passes,
+            steps,
+            timing,
+            mean_steps_per_s: 0.0,
+        };
+        if best.as_ref().is_none_or(|b| rate(&round) > rate(b)) {
+            best = Some(round);
+        }
+    }
+    let mut best = best.expect("at least one round");
+    best.mean_steps_per_s = all_steps as f64 / all_wall;
+    Ok(best)
 }
 
 /// One pass over every episode with the scenario's planner (the log expert when it has
