@@ -31,9 +31,9 @@ thread_local! {
 }
 
 /// `a.sin_cos()`, remembered per thread for the last angle asked: a closed-loop step asks for
-/// its new heading's sine and cosine in the dynamics, the off-road box, the collision box and
-/// the next step's controller. The same bits as `a.sin_cos()` (the cache starts at angle
-/// +0, whose answer is exactly (0, 1)).
+/// its new heading's sine and cosine in the dynamics, the off-road box and the collision box
+/// (and, when one world runs alone, in the next step's controller). The same bits as
+/// `a.sin_cos()` (the cache starts at angle +0, whose answer is exactly (0, 1)).
 #[inline]
 pub fn sin_cos(a: f64) -> (f64, f64) {
     let bits = a.to_bits();
