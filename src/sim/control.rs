@@ -191,11 +191,9 @@ impl PreparedPlan {
         let path = usable
             .then(|| Path::new(start.xy(), &points, &lengths))
             .filter(|p| p.pts.len() >= 2 && p.length() >= STOP_PATH_LENGTH);
-        let speeds = if path.is_some() {
-            lengths.iter().map(|l| l / dt_wp).collect()
-        } else {
-            Vec::new()
-        };
+        // The lengths become the segment speeds in place (a plan without a path has none).
+        let mut speeds = if path.is_some() { lengths } else { Vec::new() };
+        speeds.iter_mut().for_each(|l| *l /= dt_wp);
         PreparedPlan {
             t0_us,
             dt_wp,
