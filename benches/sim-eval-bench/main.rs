@@ -1456,7 +1456,7 @@ pub fn scene_aware_planner(seed: u64) -> Result<SharedPlanner> {
     Ok(std::sync::Arc::new(p))
 }
 
-/// The best round of [`best_round`]: its passes, steps and timing.
+/// What [`best_round`] measured: the best round's passes, steps and timing.
 struct Rounds {
     passes: usize,
     steps: usize,
@@ -1469,7 +1469,7 @@ struct Rounds {
 /// of wall time; `pass` returns its steps): the estimator highway-env's rate gets (the best
 /// of its rounds), with the mean rate over every round.
 fn best_round(min_s: f64, mut pass: impl FnMut() -> Result<usize>) -> Result<Rounds> {
-    let mut best: Option<Rounds> = None;
+    let mut best: Option<(usize, usize, Timing)> = None;
     let (mut all_steps, mut all_wall) = (0, 0.0);
     for _ in 0..CLOSED_LOOP_ROUNDS {
         let (mut passes, mut steps) = (0, 0);
@@ -1481,20 +1481,21 @@ fn best_round(min_s: f64, mut pass: impl FnMut() -> Result<usize>) -> Result<Rou
         let timing = sw.stop();
         all_steps += steps;
         all_wall += timing.wall_s;
-        let rate = |r: &Rounds| r.steps as f64 / r.timing.wall_s;
-        let round = Rounds {
-            passes,
-            steps,
-            timing,
-            mean_steps_per_s: 0.0,
-        };
-        if best.as_ref().is_none_or(|b| rate(&round) > rate(b)) {
-            best = Some(round);
+        let rate = |steps: usize, t: &Timing| steps as f64 / t.wall_s;
+        if best
+            .as_ref()
+            .is_none_or(|(_, s, t)| rate(steps, &timing) > rate(*s, t))
+        {
+            best = Some((passes, steps, timing));
         }
     }
-    let mut best = best.expect("at least one round");
-    best.mean_steps_per_s = all_steps as f64 / all_wall;
-    Ok(best)
+    let (passes, steps, timing) = best.expect("at least one round");
+    Ok(Rounds {
+        passes,
+        steps,
+        timing,
+        mean_steps_per_s: all_steps as f64 / all_wall,
+    })
 }
 
 /// One pass over every episode with the scenario's planner (the log expert when it has
