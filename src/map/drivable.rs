@@ -265,9 +265,7 @@ impl DrivableArea {
         }
         let mut mask = self.cell_mask[k];
         for s in segs {
-            if toggles(s, p, cx) {
-                mask ^= 1u64 << s.local;
-            }
+            mask ^= (toggles(s, p, cx) as u64) << s.local;
         }
         mask != 0
     }
@@ -298,9 +296,7 @@ impl DrivableArea {
             let mut mask = [self.cell_mask[k]; N];
             for seg in self.cells.get(k) {
                 for b in 0..N {
-                    if same[b] && toggles(seg, ps[b], cx) {
-                        mask[b] ^= 1u64 << seg.local;
-                    }
+                    mask[b] ^= ((same[b] & toggles(seg, ps[b], cx)) as u64) << seg.local;
                 }
             }
             for b in 0..N {
@@ -467,6 +463,10 @@ impl DrivableArea {
                     if let Some(t) = ray_segment_culled(origin, dir, max, s.a, s.b) {
                         ts.push(t);
                     }
+                }
+                // With no hit pending there is nothing to settle (`settle` gives `None`).
+                if ts.is_empty() {
+                    return std::ops::ControlFlow::Continue(());
                 }
                 match settle(ts, exit * max - RAY_SETTLE_MARGIN_M) {
                     Some(d) => std::ops::ControlFlow::Break(d),
@@ -734,11 +734,14 @@ pub fn ray_segment_culled(
 ) -> Option<f64> {
     let [den, tn, un] = ray_products(origin, dir, a, b);
     let ad = den.abs();
+    // Bitwise `&` and `|` (every comparison evaluated): the outcome is data-dependent, so
+    // branching on each comparison mispredicts; the same truth value either way.
     let outside = |n: f64, m: f64| {
         let same = (n < 0.0) == (den < 0.0);
-        (!same && n != 0.0 && n.abs() >= ad * 1e-300) || (same && n.abs() > ad * m * (1.0 + 1e-12))
+        (!same & (n != 0.0) & (n.abs() >= ad * 1e-300))
+            | (same & (n.abs() > ad * m * (1.0 + 1e-12)))
     };
-    if outside(un, 1.0) || outside(tn, max) {
+    if outside(un, 1.0) | outside(tn, max) {
         return None;
     }
     ray_hit([den, tn, un], max)
@@ -792,21 +795,18 @@ fn toggles(s: &CellSeg, p: [f64; 2], cx: f64) -> bool {
     let t = dx * (p[1] - a[1]);
     // cross(a, b, q) with q = (cx, p.y).
     let cq = t - dy * (cx - a[0]);
-    let mut flip = false;
-    if (a[1] > p[1]) != (b[1] > p[1]) {
-        let cp = t - dy * (p[0] - a[0]);
-        let (rp, rq) = if dy > 0.0 {
-            (cp > 0.0, cq > 0.0)
-        } else {
-            (cp < 0.0, cq < 0.0)
-        };
-        flip ^= rp != rq;
-    }
-    if (a[0] > cx) != (b[0] > cx) {
-        let uq = if dx > 0.0 { cq < 0.0 } else { cq > 0.0 };
-        flip ^= uq != s.center_up;
-    }
-    flip
+    // Every test evaluated and combined with bitwise operators, not branched on (each is
+    // data-dependent): the truth value of crossing the +x ray's span (p → q) and then the
+    // +y ray's (q → c), each only where the edge spans it.
+    let cp = t - dy * (p[0] - a[0]);
+    let up = dy > 0.0;
+    let rp = (up & (cp > 0.0)) | (!up & (cp < 0.0));
+    let rq = (up & (cq > 0.0)) | (!up & (cq < 0.0));
+    let spans_y = (a[1] > p[1]) != (b[1] > p[1]);
+    let right = dx > 0.0;
+    let uq = (right & (cq < 0.0)) | (!right & (cq > 0.0));
+    let spans_x = (a[0] > cx) != (b[0] > cx);
+    (spans_y & (rp != rq)) ^ (spans_x & (uq != s.center_up))
 }
 
 /// Malformed-JSON error with file, line and column, and a hint for NaN/Infinity literals.

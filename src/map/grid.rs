@@ -3,6 +3,8 @@
 //! ([`super::drivable`]) stores polygon edges in it, the lane map ([`super::lanes`]) lane
 //! segments.
 
+use crate::util::search::pick_f64;
+
 /// Upper bound on the number of grid cells; the cell size doubles until the grid fits.
 pub const MAX_CELLS: usize = 1 << 22;
 
@@ -214,13 +216,15 @@ impl Grid {
             if last {
                 break;
             }
-            if tx < ty {
-                tx += ddx;
-                i += si;
-            } else {
-                ty += ddy;
-                j += sj;
-            }
+            // One step along x or y, as selects rather than a branch (which way is
+            // data-dependent and mispredicts): the same values as branching.
+            let step_x = tx < ty;
+            (tx, ty) = (
+                pick_f64(step_x, tx + ddx, tx),
+                pick_f64(step_x, ty, ty + ddy),
+            );
+            let mi = (step_x as i64).wrapping_neg();
+            (i, j) = (i + (si & mi), j + (sj & !mi));
         }
         None
     }

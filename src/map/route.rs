@@ -7,6 +7,7 @@
 //! behind the start has a negative arc length and one past the end more than the length.
 
 use crate::util::geometry::wrap_angle;
+use crate::util::search::{pick_f64, pick_usize};
 
 /// Consecutive points closer than this are merged, metres.
 const MERGE_EPS: f64 = 1e-6;
@@ -191,10 +192,14 @@ impl Route {
             let d2 = self.lanes[k].dist2(p);
             let base = k * BLOCK;
             let mut best = (f64::INFINITY, usize::MAX);
+            // The running minimum through selects, not a branch (which lane is nearer is
+            // data-dependent): the same first-on-a-tie result.
             for i in base.max(first)..(base + BLOCK).min(last) {
-                if d2[i - base] < best.0 {
-                    best = (d2[i - base], i);
-                }
+                let nearer = d2[i - base] < best.0;
+                best = (
+                    pick_f64(nearer, d2[i - base], best.0),
+                    pick_usize(nearer, i, best.1),
+                );
             }
             best
         };
@@ -221,9 +226,7 @@ impl Route {
             // The first block of the smallest bound, as `min_by` picks it.
             let mut nearest = b0;
             for k in b0 + 1..=b1 {
-                if bound(k).total_cmp(&bound(nearest)).is_lt() {
-                    nearest = k;
-                }
+                nearest = pick_usize(bound(k).total_cmp(&bound(nearest)).is_lt(), k, nearest);
             }
             let bounding = in_block(nearest);
             let cutoff = bounding.0 + 1e-6 * (1.0 + bounding.0);

@@ -538,7 +538,7 @@ impl BoxColumns {
 /// Whether the closed boxes `[lo, hi]` and `[min, max]` meet.
 #[inline(always)]
 fn box_meets(lo: [f64; 2], hi: [f64; 2], min: [f64; 2], max: [f64; 2]) -> bool {
-    lo[0] <= max[0] && hi[0] >= min[0] && lo[1] <= max[1] && hi[1] >= min[1]
+    (lo[0] <= max[0]) & (hi[0] >= min[0]) & (lo[1] <= max[1]) & (hi[1] >= min[1])
 }
 
 /// The squared distance from `p` to the box `[lo, hi]` (0 inside).
@@ -724,14 +724,16 @@ impl BoxIndex {
             cache.rows.clear();
             bucket.meeting_rows(cache.lo, cache.hi, &mut cache.rows);
         }
-        out.extend(
-            cache
-                .rows
-                .iter()
-                .map(|&i| i as usize)
-                .filter(|&i| bucket.meets(i, min, max))
-                .map(|i| bucket.id[i]),
-        );
+        // Every cached row's id written, the length advanced only past the kept ones: no
+        // branch on the (data-dependent) test, the same ids in the same order.
+        let n0 = out.len();
+        out.resize(n0 + cache.rows.len(), 0);
+        let mut n = n0;
+        for &i in &cache.rows {
+            out[n] = bucket.id[i as usize];
+            n += usize::from(bucket.meets(i as usize, min, max));
+        }
+        out.truncate(n);
         Some(())
     }
 }

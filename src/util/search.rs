@@ -3,6 +3,23 @@
 //! last sample suggests is within a step or two of the answer, where a binary search takes
 //! log₂ n unpredictable branches.
 
+/// `if c { a } else { b }`, bit for bit, without a branch: through the values' bits, since
+/// LLVM turns a float select (even `std::hint::select_unpredictable`) back into a branch,
+/// which mispredicts where `c` is data-dependent (a grid walk's next axis, a running
+/// minimum).
+#[inline(always)]
+pub fn pick_f64(c: bool, a: f64, b: f64) -> f64 {
+    let m = (c as u64).wrapping_neg();
+    f64::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
+}
+
+/// [`pick_f64`] for indices.
+#[inline(always)]
+pub fn pick_usize(c: bool, a: usize, b: usize) -> usize {
+    let m = (c as usize).wrapping_neg();
+    (a & m) | (b & !m)
+}
+
 /// Samples walked from the guess before falling back to a binary search.
 const WALK: usize = 4;
 
@@ -87,6 +104,34 @@ mod tests {
     use super::*;
     use rand::rngs::StdRng;
     use rand::{RngExt, SeedableRng};
+
+    #[test]
+    fn picks_equal_the_branching_select_bit_for_bit() {
+        let vals = [
+            0.0,
+            -0.0,
+            1.5,
+            -2.25,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+            -f64::NAN,
+            f64::MIN_POSITIVE / 2.0,
+            f64::MAX,
+        ];
+        for &a in &vals {
+            for &b in &vals {
+                for c in [false, true] {
+                    let want = if c { a } else { b };
+                    assert_eq!(pick_f64(c, a, b).to_bits(), want.to_bits(), "{c} {a} {b}");
+                }
+            }
+        }
+        for (a, b) in [(0, usize::MAX), (7, 3), (usize::MAX, 1)] {
+            assert_eq!(pick_usize(true, a, b), a);
+            assert_eq!(pick_usize(false, a, b), b);
+        }
+    }
 
     /// Equal to the binary search of `partition_point` on sorted times with repeats, gaps
     /// and clusters (where the guess is far off), for keys inside, on and outside the span.
