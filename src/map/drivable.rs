@@ -436,13 +436,16 @@ impl DrivableArea {
         // first; hits tested and not changing it are dropped.
         let settle = |ts: &mut Vec<f64>, limit: f64| -> Option<f64> {
             loop {
+                if ts.is_empty() {
+                    return None;
+                }
                 let mut m = 0;
                 for (i, &t) in ts.iter().enumerate().skip(1) {
                     if t.total_cmp(&ts[m]).is_lt() {
                         m = i;
                     }
                 }
-                if ts.get(m).is_none_or(|&t| t > limit) {
+                if ts[m] > limit {
                     return None;
                 }
                 let t = ts.swap_remove(m);
@@ -463,10 +466,6 @@ impl DrivableArea {
                     if let Some(t) = ray_segment_culled(origin, dir, max, s.a, s.b) {
                         ts.push(t);
                     }
-                }
-                // With no hit pending there is nothing to settle (`settle` gives `None`).
-                if ts.is_empty() {
-                    return std::ops::ControlFlow::Continue(());
                 }
                 match settle(ts, exit * max - RAY_SETTLE_MARGIN_M) {
                     Some(d) => std::ops::ControlFlow::Break(d),
@@ -800,13 +799,17 @@ fn toggles(s: &CellSeg, p: [f64; 2], cx: f64) -> bool {
     // +y ray's (q → c), each only where the edge spans it.
     let cp = t - dy * (p[0] - a[0]);
     let up = dy > 0.0;
-    let rp = (up & (cp > 0.0)) | (!up & (cp < 0.0));
-    let rq = (up & (cq > 0.0)) | (!up & (cq < 0.0));
+    let (rp, rq) = (strictly_signed(up, cp), strictly_signed(up, cq));
     let spans_y = (a[1] > p[1]) != (b[1] > p[1]);
-    let right = dx > 0.0;
-    let uq = (right & (cq < 0.0)) | (!right & (cq > 0.0));
+    let uq = strictly_signed(!(dx > 0.0), cq);
     let spans_x = (a[0] > cx) != (b[0] > cx);
     (spans_y & (rp != rq)) ^ (spans_x & (uq != s.center_up))
+}
+
+/// `v > 0` where `positive`, else `v < 0`, without a branch on either.
+#[inline(always)]
+fn strictly_signed(positive: bool, v: f64) -> bool {
+    (positive & (v > 0.0)) | (!positive & (v < 0.0))
 }
 
 /// Malformed-JSON error with file, line and column, and a hint for NaN/Infinity literals.

@@ -223,8 +223,7 @@ impl Grid {
                 pick_f64(step_x, tx + ddx, tx),
                 pick_f64(step_x, ty, ty + ddy),
             );
-            let mi = (step_x as i64).wrapping_neg();
-            (i, j) = (i + (si & mi), j + (sj & !mi));
+            (i, j) = (i + si * i64::from(step_x), j + sj * i64::from(!step_x));
         }
         None
     }
