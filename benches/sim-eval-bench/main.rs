@@ -356,10 +356,34 @@ pub struct FlopsBench {
     /// The same through burn flex (the `gemm` crate).
     pub burn_matmul_gflops_best: f64,
     pub burn_matmul_gflops_median: f64,
-    /// train_gflops ÷ matmul_gflops_best (goal [`GOAL_TRAIN_FRACTION_OF_MATMUL`]).
+    /// train_gflops ÷ matmul_gflops_best: two bests taken at different moments, so it
+    /// moves with the machine's speed between them.
     pub train_fraction_of_matmul: Option<f64>,
     /// burn_train_gflops ÷ burn_matmul_gflops_best.
     pub burn_train_fraction_of_matmul: Option<f64>,
+    /// The paired measurement ([`paired_rounds`]): per round, a chunk of fast training steps
+    /// and the sgemm timed right after it. Absent in reports written before it existed.
+    #[serde(default)]
+    pub paired: Vec<PairedRound>,
+    /// The median over [`Self::paired`] of train ÷ sgemm, each round's own (goal
+    /// [`GOAL_TRAIN_FRACTION_OF_MATMUL`]).
+    #[serde(default)]
+    pub train_fraction_paired_median: Option<f64>,
+}
+
+/// One round of the paired training-step / sgemm measurement.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PairedRound {
+    /// The fast training step's rate over the round's chunk of steps.
+    pub train_gflops: f64,
+    /// The sgemm's rate on the n×n×n matmul timed right after the chunk.
+    pub matmul_gflops: f64,
+}
+
+impl PairedRound {
+    pub fn fraction(&self) -> f64 {
+        self.train_gflops / self.matmul_gflops
+    }
 }
 
 /// One part of a closed-loop step.
@@ -1197,6 +1221,7 @@ fn flops_bench(
     let matmul_reps = fast.len();
     let (best, median) = best_and_median(fast);
     let (burn_best, burn_median) = best_and_median(burn);
+    let paired = paired_rounds(opts, &cfg, &default_model().1);
     let gflops = |t: &Throughput| flops_per_step / (t.ms_per_step * 1e-3) / 1e9;
     let train_gflops = training.map(|t| gflops(&t.fast));
     let burn_train_gflops = training.map(|t| gflops(&t.burn));
@@ -1218,7 +1243,70 @@ fn flops_bench(
         burn_matmul_gflops_median: burn_median,
         train_fraction_of_matmul: train_gflops.map(|g| g / best),
         burn_train_fraction_of_matmul: burn_train_gflops.map(|g| g / burn_best),
+        train_fraction_paired_median: (!paired.is_empty()).then(|| {
+            let fr: Vec<f64> = paired.iter().map(PairedRound::fraction).collect();
+            sim_eval::util::stats::median(&fr)
+        }),
+        paired,
     }
+}
+
+/// Rounds of [`paired_rounds`].
+pub const PAIRED_ROUNDS: usize = 7;
+
+/// The default model's fast training step and the sgemm side by side: per round, a chunk of
+/// `train_steps / rounds` steps (as section 1 times them, after its warm-up), then one
+/// `matmul_n`³ matmul on matrices made once. The two rates of a round are taken within
+/// about 50 ms of each other, so their ratio does not move with the VM's speed the way a
+/// ratio of two bests taken seconds apart does.
+pub fn paired_rounds(
+    opts: &BenchOptions,
+    cfg: &ModelConfig,
+    opt: &OptimConfig,
+) -> Vec<PairedRound> {
+    let isa = opts.kernel();
+    let n = opts.matmul_n;
+    let mut rng = StdRng::seed_from_u64(opts.seed ^ 0x6d6d);
+    let unit = Normal::new(0.0f32, 1.0).expect("valid normal");
+    let mut mat = || -> Vec<f32> { (0..n * n).map(|_| unit.sample(&mut rng)).collect() };
+    let (a, b) = (mat(), mat());
+    let mut c = vec![0.0f32; n * n];
+    let matmul_flops = 2.0 * (n as f64).powi(3);
+    let mut matmul = || {
+        sim_eval::learn::mlp_fast::sgemm(isa, n, n, n, &a, &b, &mut c);
+        black_box(&c);
+    };
+    matmul();
+    let pool = random_batches_of(opts.batch, cfg.n_in, 8, opts.seed);
+    let mut t = Trainer::from_fast(FastTrainer::with_isa(
+        cfg,
+        opt,
+        Encoding::Relative,
+        Loss::L1,
+        opts.seed,
+        isa,
+    ));
+    for i in 0..opts.warmup_steps {
+        let (x, y) = &pool[i % pool.len()];
+        black_box(t.step(x.clone(), y.clone()));
+    }
+    let chunk = (opts.train_steps / opts.rounds.max(1)).max(1);
+    let step_flops = train_step_flops(cfg, opts.batch);
+    (0..PAIRED_ROUNDS)
+        .map(|r| {
+            let s = secs(|| {
+                for j in 0..chunk {
+                    let (x, y) = &pool[(r * chunk + j) % pool.len()];
+                    black_box(t.step(x.clone(), y.clone()));
+                }
+            });
+            let m = secs(&mut matmul);
+            PairedRound {
+                train_gflops: step_flops * chunk as f64 / s / 1e9,
+                matmul_gflops: matmul_flops / m / 1e9,
+            }
+        })
+        .collect()
 }
 
 // ---------------------------------------------------------------------------------------
@@ -2781,10 +2869,28 @@ pub fn render(r: &BenchReport) -> String {
             if let Some(g) = f.train_gflops {
                 let _ = writeln!(
                     o,
-                    "   fast training step: {g:.2} GFLOP/s = {:.0} % of its sgemm's rate (goal ≥ {:.0} %), {:.0} % of burn flex's",
+                    "   fast training step (section 1's best chunk): {g:.2} GFLOP/s = {:.0} % of the sgemm's best, {:.0} % of burn flex's",
                     100.0 * f.train_fraction_of_matmul.unwrap_or(f64::NAN),
-                    100.0 * GOAL_TRAIN_FRACTION_OF_MATMUL,
                     100.0 * g / f.burn_matmul_gflops_best
+                );
+            }
+            if let Some(frac) = f.train_fraction_paired_median {
+                let fr: Vec<f64> = f.paired.iter().map(PairedRound::fraction).collect();
+                let lo = fr.iter().copied().fold(f64::INFINITY, f64::min);
+                let hi = fr.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let _ = writeln!(
+                    o,
+                    "   fast training step paired with the sgemm ({} rounds of a chunk of steps, then one matmul): median {:.0} % of the sgemm's rate in the same round (rounds {:.0}–{:.0} %) — goal ≥ {:.0} %: {}",
+                    f.paired.len(),
+                    100.0 * frac,
+                    100.0 * lo,
+                    100.0 * hi,
+                    100.0 * GOAL_TRAIN_FRACTION_OF_MATMUL,
+                    if frac >= GOAL_TRAIN_FRACTION_OF_MATMUL {
+                        "met"
+                    } else {
+                        "NOT met"
+                    }
                 );
             }
             if let Some(g) = f.burn_train_gflops {
@@ -3021,6 +3127,16 @@ mod tests {
         assert!(f.matmul_gflops_best > 0.0 && f.burn_matmul_gflops_best > 0.0);
         assert!(f.train_gflops.unwrap() > 0.0 && f.burn_train_gflops.unwrap() > 0.0);
         assert_eq!(f.matmul_reps, 2);
+        assert_eq!(f.paired.len(), PAIRED_ROUNDS);
+        assert!(
+            f.paired
+                .iter()
+                .all(|p| p.train_gflops > 0.0 && p.matmul_gflops > 0.0)
+        );
+        let frac = f.train_fraction_paired_median.expect("paired median");
+        let mut fr: Vec<f64> = f.paired.iter().map(PairedRound::fraction).collect();
+        fr.sort_by(f64::total_cmp);
+        assert_eq!(frac, fr[PAIRED_ROUNDS / 2]);
         let text = render(&r);
         assert!(text.contains("PyTorch: not available ("), "{text}");
         assert!(
