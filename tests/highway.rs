@@ -14,7 +14,8 @@ use sim_eval::observation::{Frame, Normalizer, WindowOptions, build_windows};
 use sim_eval::planner::{ConstantVelocity, LinearRegression};
 use sim_eval::sim::control::ControllerParams;
 use sim_eval::sim::highway::{
-    Bridge, EXPERT_MAX_HORIZON_S, HighwayConfig, SimFrame, bench_bridge, collect_demos, run_episode,
+    Bridge, EXPERT_MAX_HORIZON_S, HighwayConfig, SimFrame, bench_bridge, bench_bridge_paired,
+    collect_demos, run_episode,
 };
 use sim_eval::util::python::resolve_python_env;
 
@@ -237,6 +238,41 @@ fn child_missing_highway_env() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("pip install"), "{e}");
+}
+
+/// The interleaved bridge measurement: one bridge round, then the Rust side, per round, in
+/// that order; the Rust side's value is kept as given and its error stops the measurement.
+#[test]
+fn highway_bridge_paired_interleaves_the_rounds() {
+    let (_lock, env) = venv();
+    let cfg = HighwayConfig {
+        vehicles_count: 5,
+        ..HighwayConfig::default()
+    };
+    let mut calls = 0;
+    let rounds = bench_bridge_paired(&env, &cfg, 0, 20, 3, || {
+        calls += 1;
+        Ok(calls as f64)
+    })
+    .unwrap();
+    assert_eq!(calls, 3);
+    assert_eq!(rounds.len(), 3);
+    for (k, [hw, rust]) in rounds.iter().enumerate() {
+        assert!(hw.is_finite() && *hw > 0.0, "{rounds:?}");
+        assert_eq!(*rust, (k + 1) as f64);
+    }
+    let mut calls = 0;
+    let err = bench_bridge_paired(&env, &cfg, 0, 20, 3, || {
+        calls += 1;
+        anyhow::ensure!(calls < 2, "rust side failed in round {calls}");
+        Ok(0.0)
+    })
+    .unwrap_err();
+    assert!(
+        format!("{err:#}").contains("rust side failed in round 2"),
+        "{err:#}"
+    );
+    assert_eq!(calls, 2);
 }
 
 /// Bridge throughput against pure Python in one run (printed; see the report). Timings

@@ -11,7 +11,9 @@
 //!    [`BenchOptions::torch_script`]).
 //! 2. **Achieved FLOP/s** of the training steps (≈ 6·batch·Σ in·out per step: forward 2,
 //!    backward 4) against a square f32 matmul on one thread in the same run, through the fast
-//!    trainer's own sgemm and through burn flex (the `gemm` crate).
+//!    trainer's own sgemm and through burn flex (the `gemm` crate). The goal's figure comes
+//!    from [`paired_rounds`]: training chunks and sgemm matmuls interleaved round by round,
+//!    the best round of each ([`best_over_best`]), so both sides sample the same second.
 //! 3. **Closed-loop simulated steps per second**, kinematic and rapier2d, with the scenario's
 //!    learned planner replanning at 2 Hz on one thread, open-loop counterpart off, and the
 //!    kinematic backend again with a planner that reads every scene group
@@ -20,7 +22,10 @@
 //!    the bridge in the same run, and each kinematic figure as a multiple of it (goal
 //!    [`GOAL_OVER_HIGHWAY_ENV`] with the scene-aware inputs). Both sides get one estimator:
 //!    the best of 3 rounds of about a second each ([`CLOSED_LOOP_ROUNDS`]); the closed loop's
-//!    mean over its rounds is reported beside it.
+//!    mean over its rounds is reported beside it. The goal's figure comes from
+//!    [`paired_over_bridge`]: highway-env's rounds and the scene-aware lockstep's interleaved
+//!    (5 of each), the best round of each side ([`best_over_best`]), so that the machine's
+//!    speed, which drifts by a quarter over minutes on these VMs, moves both sides alike.
 //! 4. **`sim-eval run` wall time** of the scenario ([`run::run_scenario`]) with a warm planner
 //!    cache, split into its log loading, planner building and episodes.
 //! 5. **trainval loading** (with a trainval root): sim-eval's loader against the devkit.
@@ -361,14 +366,15 @@ pub struct FlopsBench {
     pub train_fraction_of_matmul: Option<f64>,
     /// burn_train_gflops ÷ burn_matmul_gflops_best.
     pub burn_train_fraction_of_matmul: Option<f64>,
-    /// The paired measurement ([`paired_rounds`]): per round, a chunk of fast training steps
-    /// and the sgemm timed right after it. Absent in reports written before it existed.
+    /// The interleaved measurement ([`paired_rounds`]): per round, a chunk of fast training
+    /// steps and the sgemm timed right after it. Absent in reports written before it existed.
     #[serde(default)]
     pub paired: Vec<PairedRound>,
-    /// The median over [`Self::paired`] of train ÷ sgemm, each round's own (goal
+    /// Over [`Self::paired`]: the best training round ÷ the best sgemm round, each side's
+    /// least disturbed round from the same span of time (goal
     /// [`GOAL_TRAIN_FRACTION_OF_MATMUL`]).
     #[serde(default)]
-    pub train_fraction_paired_median: Option<f64>,
+    pub train_fraction_interleaved: Option<f64>,
 }
 
 /// One round of the paired training-step / sgemm measurement.
@@ -1243,12 +1249,23 @@ fn flops_bench(
         burn_matmul_gflops_median: burn_median,
         train_fraction_of_matmul: train_gflops.map(|g| g / best),
         burn_train_fraction_of_matmul: burn_train_gflops.map(|g| g / burn_best),
-        train_fraction_paired_median: (!paired.is_empty()).then(|| {
-            let fr: Vec<f64> = paired.iter().map(PairedRound::fraction).collect();
-            sim_eval::util::stats::median(&fr)
-        }),
+        train_fraction_interleaved: best_over_best(
+            paired.iter().map(|p| [p.train_gflops, p.matmul_gflops]),
+        ),
         paired,
     }
+}
+
+/// The best first value ÷ the best second value over interleaved rounds `[a, b]` (each side
+/// timed the same way, round after round): each side's least disturbed round, both drawn
+/// from the same span of time. `None` without rounds.
+pub fn best_over_best(rounds: impl IntoIterator<Item = [f64; 2]>) -> Option<f64> {
+    let (mut a, mut b) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+    let mut any = false;
+    for [x, y] in rounds {
+        (a, b, any) = (a.max(x), b.max(y), true);
+    }
+    any.then(|| a / b)
 }
 
 /// Rounds of [`paired_rounds`].
@@ -1256,9 +1273,9 @@ pub const PAIRED_ROUNDS: usize = 7;
 
 /// The default model's fast training step and the sgemm side by side: per round, a chunk of
 /// `train_steps / rounds` steps (as section 1 times them, after its warm-up), then one
-/// `matmul_n`³ matmul on matrices made once. The two rates of a round are taken within
-/// about 50 ms of each other, so their ratio does not move with the VM's speed the way a
-/// ratio of two bests taken seconds apart does.
+/// `matmul_n`³ matmul on matrices made once. Both sides' rounds then span the same
+/// second, so the ratio of their bests does not move with the VM's speed the way a ratio of
+/// two bests taken seconds apart does.
 pub fn paired_rounds(
     opts: &BenchOptions,
     cfg: &ModelConfig,
@@ -1365,15 +1382,22 @@ fn loop_config(horizon_s: f64, dynamics: DynamicsKind) -> LoopConfig {
     LoopConfig::unperturbed(horizon_s, dynamics)
 }
 
-fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench> {
+/// The scenario's logs (with maps), their version and every episode start `(log, t0)`, as
+/// section 3 drives them.
+#[allow(clippy::type_complexity)]
+fn bench_episodes(
+    opts: &BenchOptions,
+    root: &Path,
+) -> Result<(
+    scenario::LoadedScenario,
+    Vec<DrivingLog>,
+    String,
+    Vec<(usize, i64)>,
+)> {
     let sc = scenario::load(&opts.scenario)?;
     let s = &sc.scenario;
     let ctx = run_context(opts, root, 1);
     let (logs, version) = scenario_logs(&ctx, &sc)?;
-    let scenes: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
-    let t = Instant::now();
-    let planner = scenario_planner(&ctx, &sc, &logs, &version)?;
-    let planner_prep_s = t.elapsed().as_secs_f64();
     let episodes: Vec<(usize, i64)> = logs
         .iter()
         .enumerate()
@@ -1391,6 +1415,17 @@ fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench
     if episodes.is_empty() {
         bail!("scenario {}: no episode start", sc.name);
     }
+    Ok((sc, logs, version, episodes))
+}
+
+fn closed_loop_bench(opts: &BenchOptions, root: &Path) -> Result<ClosedLoopBench> {
+    let (sc, logs, version, episodes) = bench_episodes(opts, root)?;
+    let s = &sc.scenario;
+    let ctx = run_context(opts, root, 1);
+    let scenes: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
+    let t = Instant::now();
+    let planner = scenario_planner(&ctx, &sc, &logs, &version)?;
+    let planner_prep_s = t.elapsed().as_secs_f64();
     let steps_per_episode = (s.horizon_s / SIM_DT).round() as usize;
     let agent_counts: Vec<usize> = episodes
         .iter()
@@ -1560,13 +1595,7 @@ fn best_round(min_s: f64, mut pass: impl FnMut() -> Result<usize>) -> Result<Rou
     let mut best: Option<(usize, usize, Timing)> = None;
     let (mut all_steps, mut all_wall) = (0, 0.0);
     for _ in 0..CLOSED_LOOP_ROUNDS {
-        let (mut passes, mut steps) = (0, 0);
-        let sw = Stopwatch::start();
-        while passes == 0 || sw.wall.elapsed().as_secs_f64() < min_s {
-            steps += pass()?;
-            passes += 1;
-        }
-        let timing = sw.stop();
+        let (passes, steps, timing) = one_round(min_s, &mut pass)?;
         all_steps += steps;
         all_wall += timing.wall_s;
         let rate = |steps: usize, t: &Timing| steps as f64 / t.wall_s;
@@ -1584,6 +1613,56 @@ fn best_round(min_s: f64, mut pass: impl FnMut() -> Result<usize>) -> Result<Rou
         timing,
         mean_steps_per_s: all_steps as f64 / all_wall,
     })
+}
+
+/// One round: `pass` repeated for at least `min_s` of wall time (at least once); its passes,
+/// steps and timing.
+fn one_round(
+    min_s: f64,
+    mut pass: impl FnMut() -> Result<usize>,
+) -> Result<(usize, usize, Timing)> {
+    let (mut passes, mut steps) = (0, 0);
+    let sw = Stopwatch::start();
+    while passes == 0 || sw.wall.elapsed().as_secs_f64() < min_s {
+        steps += pass()?;
+        passes += 1;
+    }
+    Ok((passes, steps, sw.stop()))
+}
+
+/// Rounds of [`paired_over_bridge`] (more than [`CLOSED_LOOP_ROUNDS`]: highway-env's rounds
+/// vary by a third from one to the next).
+pub const PAIRED_CLOSED_LOOP_ROUNDS: usize = 5;
+
+/// The scene-aware lockstep closed loop (section 3's run) interleaved with highway-env round
+/// by round ([`sim_eval::sim::highway::bench_bridge_paired`]): per round, `frames` bridge
+/// frames, then one round of at least `closed_loop_min_s` of passes. `[bridge frames/s,
+/// sim steps/s]` per round.
+fn paired_over_bridge(
+    opts: &BenchOptions,
+    root: &Path,
+    env: &sim_eval::util::python::PythonEnv,
+    cfg: &sim_eval::sim::highway::HighwayConfig,
+    frames: usize,
+) -> Result<Vec<[f64; 2]>> {
+    let (sc, logs, _, episodes) = bench_episodes(opts, root)?;
+    let scenes: Vec<LogScene> = logs.iter().map(LogScene::new).collect();
+    let aware = scene_aware_planner(opts.seed)?;
+    let lc = loop_config(sc.scenario.horizon_s, DynamicsKind::Kinematic);
+    let mut pass = || drive_pass(&scenes, &episodes, Some(&aware), &lc, true, None);
+    // One untimed pass warms the caches.
+    black_box(pass()?);
+    sim_eval::sim::highway::bench_bridge_paired(
+        env,
+        cfg,
+        0,
+        frames,
+        PAIRED_CLOSED_LOOP_ROUNDS,
+        || {
+            let (_, steps, timing) = one_round(opts.closed_loop_min_s, &mut pass)?;
+            Ok(steps as f64 / timing.wall_s)
+        },
+    )
 }
 
 /// One pass over every episode with the scenario's planner (the log expert when it has
@@ -2874,14 +2953,19 @@ pub fn render(r: &BenchReport) -> String {
                     100.0 * g / f.burn_matmul_gflops_best
                 );
             }
-            if let Some(frac) = f.train_fraction_paired_median {
+            if let Some(frac) = f.train_fraction_interleaved {
                 let fr: Vec<f64> = f.paired.iter().map(PairedRound::fraction).collect();
                 let lo = fr.iter().copied().fold(f64::INFINITY, f64::min);
                 let hi = fr.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let best = |k: fn(&PairedRound) -> f64| {
+                    f.paired.iter().map(k).fold(f64::NEG_INFINITY, f64::max)
+                };
                 let _ = writeln!(
                     o,
-                    "   fast training step paired with the sgemm ({} rounds of a chunk of steps, then one matmul): median {:.0} % of the sgemm's rate in the same round (rounds {:.0}–{:.0} %) — goal ≥ {:.0} %: {}",
+                    "   fast training step interleaved with the sgemm ({} rounds of a chunk of steps, then one matmul): best round {:.1} GFLOP/s ÷ the sgemm's best round {:.1} = {:.0} % (per-round ratios {:.0}–{:.0} %) — goal ≥ {:.0} %: {}",
                     f.paired.len(),
+                    best(|p| p.train_gflops),
+                    best(|p| p.matmul_gflops),
                     100.0 * frac,
                     100.0 * lo,
                     100.0 * hi,
@@ -3113,6 +3197,16 @@ mod tests {
     }
 
     #[test]
+    fn best_over_best_takes_each_sides_best_round() {
+        assert_eq!(
+            best_over_best([[1.0, 4.0], [3.0, 2.0], [2.0, 1.0]]),
+            Some(0.75)
+        );
+        assert_eq!(best_over_best([[5.0, 2.0]]), Some(2.5));
+        assert_eq!(best_over_best(std::iter::empty()), None);
+    }
+
+    #[test]
     fn quick_bench_without_data_reports_both_trainers_and_renders() {
         let r = run_bench(&quick()).unwrap();
         let t = r.training.measured().expect("training measured");
@@ -3133,10 +3227,9 @@ mod tests {
                 .iter()
                 .all(|p| p.train_gflops > 0.0 && p.matmul_gflops > 0.0)
         );
-        let frac = f.train_fraction_paired_median.expect("paired median");
-        let mut fr: Vec<f64> = f.paired.iter().map(PairedRound::fraction).collect();
-        fr.sort_by(f64::total_cmp);
-        assert_eq!(frac, fr[PAIRED_ROUNDS / 2]);
+        let frac = f.train_fraction_interleaved.expect("interleaved ratio");
+        let best = |k: fn(&PairedRound) -> f64| f.paired.iter().map(k).fold(0.0, f64::max);
+        assert_eq!(frac, best(|p| p.train_gflops) / best(|p| p.matmul_gflops));
         let text = render(&r);
         assert!(text.contains("PyTorch: not available ("), "{text}");
         assert!(
@@ -3457,13 +3550,18 @@ struct BenchArgs {
 }
 
 /// highway-env through the bridge next to the Rust kinematic backend, in the same run.
-fn highway_section(a: &BenchArgs, report: &BenchReport) -> Result<serde_json::Value> {
+fn highway_section(
+    a: &BenchArgs,
+    opts: &BenchOptions,
+    report: &BenchReport,
+) -> Result<serde_json::Value> {
     let env = match sim_eval::util::python::resolve_python_env(a.python_env.as_deref()) {
         Ok(env) => env,
         Err(e) => return Ok(serde_json::Value::String(format!("not available: {e:#}"))),
     };
     let cfg = sim_eval::sim::highway::HighwayConfig::default();
-    let b = sim_eval::sim::highway::bench_bridge(&env, &cfg, 0, 400)?;
+    let frames = 400;
+    let b = sim_eval::sim::highway::bench_bridge(&env, &cfg, 0, frames)?;
     let kinematic: Vec<&BackendBench> = report.closed_loop.measured().map_or(Vec::new(), |c| {
         c.backends
             .iter()
@@ -3484,11 +3582,11 @@ fn highway_section(a: &BenchArgs, report: &BenchReport) -> Result<serde_json::Va
         // The goal is for the scene-aware inputs; the ego-only row is shown beside it.
         let goal = if k.inputs.contains("drivable") {
             format!(
-                "goal ≥ {GOAL_OVER_HIGHWAY_ENV:.0}×: {}",
+                "best ÷ best {}",
                 if x >= GOAL_OVER_HIGHWAY_ENV {
-                    "met"
+                    "≥ the goal"
                 } else {
-                    "NOT met"
+                    "below the goal"
                 }
             )
         } else {
@@ -3513,6 +3611,41 @@ fn highway_section(a: &BenchArgs, report: &BenchReport) -> Result<serde_json::Va
     let mut v = serde_json::to_value(&b)?;
     v["kinematic_over_bridge"] = serde_json::Value::Array(ratios);
     v["goal_over_bridge"] = serde_json::json!(GOAL_OVER_HIGHWAY_ENV);
+    if let (Some(root), Some(cl)) = (&opts.dataroot, report.closed_loop.measured()) {
+        let rounds = paired_over_bridge(opts, root, &env, &cfg, frames)?;
+        let x = best_over_best(rounds.iter().map(|[hw, ours]| [*ours, *hw])).unwrap_or(f64::NAN);
+        let best = |k: usize| {
+            rounds
+                .iter()
+                .map(|r| r[k])
+                .fold(f64::NEG_INFINITY, f64::max)
+        };
+        println!(
+            "Interleaved ({} rounds: {frames} highway-env frames through the bridge, then ≥ {:.0} s of the scene-aware lockstep closed loop on {}): best round {:.0} sim steps/s ÷ highway-env's best round {:.0} frames/s = {x:.0}× — goal ≥ {GOAL_OVER_HIGHWAY_ENV:.0}×: {}",
+            rounds.len(),
+            opts.closed_loop_min_s,
+            cl.scenario,
+            best(1),
+            best(0),
+            if x >= GOAL_OVER_HIGHWAY_ENV {
+                "met"
+            } else {
+                "NOT met"
+            }
+        );
+        v["interleaved_scene_aware_lockstep"] = serde_json::json!({
+            "rounds": rounds
+                .iter()
+                .map(|[hw, ours]| serde_json::json!({
+                    "bridge_frames_per_s": hw,
+                    "sim_steps_per_s": ours,
+                    "over_highway_env_bridge": ours / hw,
+                }))
+                .collect::<Vec<_>>(),
+            "best_over_best": x,
+            "goal_over_bridge": GOAL_OVER_HIGHWAY_ENV,
+        });
+    }
     Ok(v)
 }
 
@@ -3551,7 +3684,7 @@ fn run_main(a: BenchArgs) -> Result<()> {
     let report = run_bench(&opts)?;
     print!("{}", render(&report));
     let mut json = serde_json::to_value(&report)?;
-    json["highway_bridge"] = highway_section(&a, &report)?;
+    json["highway_bridge"] = highway_section(&a, &opts, &report)?;
     if a.closed_loop_only {
         sim_eval::util::io::write_json(&a.out, &json)?;
         eprintln!("wrote {}", a.out.display());

@@ -394,15 +394,7 @@ pub fn bench_bridge(
         let policy_steps = ((frames as f64 / ratio).round() as usize).max(1);
         let (mut bridge_rate, mut py_rate, mut py_policy_rate) = (0.0_f64, 0.0_f64, 0.0_f64);
         for _ in 0..BENCH_ROUNDS {
-            bridge.reset(seed)?;
-            let start = Instant::now();
-            for k in 1..=frames {
-                let f = bridge.step(0.0, 0.0, cfg.frame_time_us(k))?;
-                if f.crashed {
-                    bridge.reset(seed)?;
-                }
-            }
-            bridge_rate = bridge_rate.max(frames as f64 / start.elapsed().as_secs_f64());
+            bridge_rate = bridge_rate.max(bridge_frames_per_s(&bridge, cfg, seed, frames)?);
             py_rate = py_rate.max(py_bench(None, frames)?);
             py_policy_rate =
                 py_policy_rate.max(py_bench(Some(cfg.policy_frequency), policy_steps)?);
@@ -416,6 +408,52 @@ pub fn bench_bridge(
             python_policy_steps_per_s: py_policy_rate,
             bridge_policy_steps_per_s: bridge_rate / ratio,
         })
+    })
+}
+
+/// One timed round of [`bench_bridge`]'s bridge loop: `frames` frames from a reset, in
+/// frames per second.
+fn bridge_frames_per_s(
+    bridge: &Bridge,
+    cfg: &HighwayConfig,
+    seed: u64,
+    frames: usize,
+) -> Result<f64> {
+    bridge.reset(seed)?;
+    let start = Instant::now();
+    for k in 1..=frames {
+        let f = bridge.step(0.0, 0.0, cfg.frame_time_us(k))?;
+        if f.crashed {
+            bridge.reset(seed)?;
+        }
+    }
+    Ok(frames as f64 / start.elapsed().as_secs_f64())
+}
+
+/// highway-env's bridge rate paired with a Rust rate, round by round: per round, one timed
+/// round of [`bench_bridge`]'s bridge loop (`frames` frames), then `rust()` (which returns
+/// its own rate). The two rates of a round are taken within a few seconds of each other, so
+/// their ratio does not move with the machine's speed the way a ratio of two bests taken
+/// minutes apart does. Returns `[bridge frames/s, rust's rate]` per round.
+pub fn bench_bridge_paired(
+    py_env: &PythonEnv,
+    cfg: &HighwayConfig,
+    seed: u64,
+    frames: usize,
+    rounds: usize,
+    mut rust: impl FnMut() -> Result<f64>,
+) -> Result<Vec<[f64; 2]>> {
+    cfg.validate()?;
+    let frames = frames.max(1);
+    Python::attach(|py| {
+        let bridge = Bridge::make(py, py_env, cfg, seed)?;
+        // One untimed round warms the env.
+        bridge_frames_per_s(&bridge, cfg, seed, frames)?;
+        let out = (0..rounds)
+            .map(|_| Ok([bridge_frames_per_s(&bridge, cfg, seed, frames)?, rust()?]))
+            .collect::<Result<Vec<_>>>();
+        bridge.close();
+        out
     })
 }
 

@@ -96,6 +96,7 @@ use crate::sim::dynamics::Actuation;
 
 pub use bridge::{
     Bridge, BridgeBench, EXPERT_MAX_HORIZON_S, ExpertSample, Neighbour, SimFrame, bench_bridge,
+    bench_bridge_paired,
 };
 pub use demos::collect_demos;
 pub use episode::{HighwayEnv, HighwayEpisode, rollout_trace, run_episode, run_episode_mixed};
