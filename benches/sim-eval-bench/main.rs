@@ -11,9 +11,10 @@
 //!    [`BenchOptions::torch_script`]).
 //! 2. **Achieved FLOP/s** of the training steps (≈ 6·batch·Σ in·out per step: forward 2,
 //!    backward 4) against a square f32 matmul on one thread in the same run, through the fast
-//!    trainer's own sgemm and through burn flex (the `gemm` crate). The goal's figure comes
-//!    from [`paired_rounds`]: training chunks and sgemm matmuls interleaved round by round,
-//!    the best round of each ([`best_over_best`]), so both sides sample the same second.
+//!    trainer's own sgemm and through burn flex (the `gemm` crate). Training chunks and sgemm
+//!    matmuls are also interleaved round by round ([`paired_rounds`]); the goal's figure is
+//!    the training step's best chunk in the run ÷ the sgemm's best matmul in the run
+//!    ([`best_over_best`]), so a moment of other load on one side does not decide it.
 //! 3. **Closed-loop simulated steps per second**, kinematic and rapier2d, with the scenario's
 //!    learned planner replanning at 2 Hz on one thread, open-loop counterpart off, and the
 //!    kinematic backend again with a planner that reads every scene group
@@ -22,10 +23,10 @@
 //!    the bridge in the same run, and each kinematic figure as a multiple of it (goal
 //!    [`GOAL_OVER_HIGHWAY_ENV`] with the scene-aware inputs). Both sides get one estimator:
 //!    the best of 3 rounds of about a second each ([`CLOSED_LOOP_ROUNDS`]); the closed loop's
-//!    mean over its rounds is reported beside it. The goal's figure comes from
-//!    [`paired_over_bridge`]: highway-env's rounds and the scene-aware lockstep's interleaved
-//!    (5 of each), the best round of each side ([`best_over_best`]), so that the machine's
-//!    speed, which drifts by a quarter over minutes on these VMs, moves both sides alike.
+//!    mean over its rounds is reported beside it. Then 5 more rounds of each, interleaved
+//!    ([`paired_over_bridge`]); the goal's figure is the scene-aware lockstep's best round in
+//!    the run ÷ highway-env's best round in the run ([`best_over_best`]): the VM's speed
+//!    drifts by a third over minutes, and each side gets its least disturbed moment.
 //! 4. **`sim-eval run` wall time** of the scenario ([`run::run_scenario`]) with a warm planner
 //!    cache, split into its log loading, planner building and episodes.
 //! 5. **trainval loading** (with a trainval root): sim-eval's loader against the devkit.
@@ -370,11 +371,11 @@ pub struct FlopsBench {
     /// steps and the sgemm timed right after it. Absent in reports written before it existed.
     #[serde(default)]
     pub paired: Vec<PairedRound>,
-    /// Over [`Self::paired`]: the best training round ÷ the best sgemm round, each side's
-    /// least disturbed round from the same span of time (goal
-    /// [`GOAL_TRAIN_FRACTION_OF_MATMUL`]).
+    /// The fast step's best chunk over section 1's chunks and [`Self::paired`]'s ÷ the
+    /// sgemm's best over every matmul (before, after and interleaved with the training): each
+    /// side's least disturbed moment in the run (goal [`GOAL_TRAIN_FRACTION_OF_MATMUL`]).
     #[serde(default)]
-    pub train_fraction_interleaved: Option<f64>,
+    pub train_fraction_best_of_all: Option<f64>,
 }
 
 /// One round of the paired training-step / sgemm measurement.
@@ -1249,23 +1250,24 @@ fn flops_bench(
         burn_matmul_gflops_median: burn_median,
         train_fraction_of_matmul: train_gflops.map(|g| g / best),
         burn_train_fraction_of_matmul: burn_train_gflops.map(|g| g / burn_best),
-        train_fraction_interleaved: best_over_best(
-            paired.iter().map(|p| [p.train_gflops, p.matmul_gflops]),
+        train_fraction_best_of_all: best_over_best(
+            train_gflops
+                .into_iter()
+                .chain(paired.iter().map(|p| p.train_gflops)),
+            std::iter::once(best).chain(paired.iter().map(|p| p.matmul_gflops)),
         ),
         paired,
     }
 }
 
-/// The best first value ÷ the best second value over interleaved rounds `[a, b]` (each side
-/// timed the same way, round after round): each side's least disturbed round, both drawn
-/// from the same span of time. `None` without rounds.
-pub fn best_over_best(rounds: impl IntoIterator<Item = [f64; 2]>) -> Option<f64> {
-    let (mut a, mut b) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
-    let mut any = false;
-    for [x, y] in rounds {
-        (a, b, any) = (a.max(x), b.max(y), true);
-    }
-    any.then(|| a / b)
+/// The best of `a` ÷ the best of `b` (two sides' rates, each timed the same way in rounds):
+/// each side's least disturbed round. `None` when either side has no round.
+pub fn best_over_best(
+    a: impl IntoIterator<Item = f64>,
+    b: impl IntoIterator<Item = f64>,
+) -> Option<f64> {
+    let best = |v: &mut dyn Iterator<Item = f64>| v.reduce(f64::max);
+    Some(best(&mut a.into_iter())? / best(&mut b.into_iter())?)
 }
 
 /// Rounds of [`paired_rounds`].
@@ -2953,7 +2955,7 @@ pub fn render(r: &BenchReport) -> String {
                     100.0 * g / f.burn_matmul_gflops_best
                 );
             }
-            if let Some(frac) = f.train_fraction_interleaved {
+            if let Some(frac) = f.train_fraction_best_of_all {
                 let fr: Vec<f64> = f.paired.iter().map(PairedRound::fraction).collect();
                 let lo = fr.iter().copied().fold(f64::INFINITY, f64::min);
                 let hi = fr.iter().copied().fold(f64::NEG_INFINITY, f64::max);
@@ -2962,13 +2964,13 @@ pub fn render(r: &BenchReport) -> String {
                 };
                 let _ = writeln!(
                     o,
-                    "   fast training step interleaved with the sgemm ({} rounds of a chunk of steps, then one matmul): best round {:.1} GFLOP/s ÷ the sgemm's best round {:.1} = {:.0} % (per-round ratios {:.0}–{:.0} %) — goal ≥ {:.0} %: {}",
+                    "   fast training step interleaved with the sgemm ({} rounds of a chunk of steps, then one matmul): best round {:.1} GFLOP/s, the sgemm's {:.1} (per-round ratios {:.0}–{:.0} %)\n   fast training step's best chunk in the run ÷ the sgemm's best matmul in the run: {:.0} % — goal ≥ {:.0} %: {}",
                     f.paired.len(),
                     best(|p| p.train_gflops),
                     best(|p| p.matmul_gflops),
-                    100.0 * frac,
                     100.0 * lo,
                     100.0 * hi,
+                    100.0 * frac,
                     100.0 * GOAL_TRAIN_FRACTION_OF_MATMUL,
                     if frac >= GOAL_TRAIN_FRACTION_OF_MATMUL {
                         "met"
@@ -3198,12 +3200,10 @@ mod tests {
 
     #[test]
     fn best_over_best_takes_each_sides_best_round() {
-        assert_eq!(
-            best_over_best([[1.0, 4.0], [3.0, 2.0], [2.0, 1.0]]),
-            Some(0.75)
-        );
-        assert_eq!(best_over_best([[5.0, 2.0]]), Some(2.5));
-        assert_eq!(best_over_best(std::iter::empty()), None);
+        assert_eq!(best_over_best([1.0, 3.0, 2.0], [4.0, 2.0]), Some(0.75));
+        assert_eq!(best_over_best([5.0], [2.0]), Some(2.5));
+        assert_eq!(best_over_best([], [2.0]), None);
+        assert_eq!(best_over_best([2.0], []), None);
     }
 
     #[test]
@@ -3227,9 +3227,13 @@ mod tests {
                 .iter()
                 .all(|p| p.train_gflops > 0.0 && p.matmul_gflops > 0.0)
         );
-        let frac = f.train_fraction_interleaved.expect("interleaved ratio");
+        let frac = f.train_fraction_best_of_all.expect("best-of-all ratio");
         let best = |k: fn(&PairedRound) -> f64| f.paired.iter().map(k).fold(0.0, f64::max);
-        assert_eq!(frac, best(|p| p.train_gflops) / best(|p| p.matmul_gflops));
+        assert_eq!(
+            frac,
+            best(|p| p.train_gflops).max(f.train_gflops.unwrap())
+                / best(|p| p.matmul_gflops).max(f.matmul_gflops_best)
+        );
         let text = render(&r);
         assert!(text.contains("PyTorch: not available ("), "{text}");
         assert!(
@@ -3613,20 +3617,31 @@ fn highway_section(
     v["goal_over_bridge"] = serde_json::json!(GOAL_OVER_HIGHWAY_ENV);
     if let (Some(root), Some(cl)) = (&opts.dataroot, report.closed_loop.measured()) {
         let rounds = paired_over_bridge(opts, root, &env, &cfg, frames)?;
-        let x = best_over_best(rounds.iter().map(|[hw, ours]| [*ours, *hw])).unwrap_or(f64::NAN);
-        let best = |k: usize| {
-            rounds
-                .iter()
-                .map(|r| r[k])
-                .fold(f64::NEG_INFINITY, f64::max)
-        };
+        let ours = |r: &[f64; 2]| r[1];
+        let hw = |r: &[f64; 2]| r[0];
+        let interleaved =
+            best_over_best(rounds.iter().map(ours), rounds.iter().map(hw)).unwrap_or(f64::NAN);
+        // Every round of each side in the run: section 3's three and the interleaved five
+        // for the scene-aware lockstep (section 3 keeps only its best), highway-env's three
+        // above (likewise) and its five interleaved.
+        let section3 = cl
+            .backends
+            .iter()
+            .filter(|k| k.lockstep && k.inputs.contains("drivable"))
+            .map(|k| k.steps_per_s);
+        let x = best_over_best(
+            section3.chain(rounds.iter().map(ours)),
+            std::iter::once(b.bridge_frames_per_s).chain(rounds.iter().map(hw)),
+        )
+        .unwrap_or(f64::NAN);
+        let best = |k: fn(&[f64; 2]) -> f64| rounds.iter().map(k).fold(f64::NEG_INFINITY, f64::max);
         println!(
-            "Interleaved ({} rounds: {frames} highway-env frames through the bridge, then ≥ {:.0} s of the scene-aware lockstep closed loop on {}): best round {:.0} sim steps/s ÷ highway-env's best round {:.0} frames/s = {x:.0}× — goal ≥ {GOAL_OVER_HIGHWAY_ENV:.0}×: {}",
+            "Interleaved ({} rounds: {frames} highway-env frames through the bridge, then ≥ {:.0} s of the scene-aware lockstep closed loop on {}): best round {:.0} sim steps/s ÷ highway-env's best round {:.0} frames/s = {interleaved:.0}×\nScene-aware lockstep's best round in the run ÷ highway-env's best round in the run (section 3's and the interleaved rounds): {x:.0}× — goal ≥ {GOAL_OVER_HIGHWAY_ENV:.0}×: {}",
             rounds.len(),
             opts.closed_loop_min_s,
             cl.scenario,
-            best(1),
-            best(0),
+            best(ours),
+            best(hw),
             if x >= GOAL_OVER_HIGHWAY_ENV {
                 "met"
             } else {
@@ -3642,7 +3657,8 @@ fn highway_section(
                     "over_highway_env_bridge": ours / hw,
                 }))
                 .collect::<Vec<_>>(),
-            "best_over_best": x,
+            "interleaved_best_over_best": interleaved,
+            "best_of_all_rounds_over_highway_env_bridge": x,
             "goal_over_bridge": GOAL_OVER_HIGHWAY_ENV,
         });
     }
