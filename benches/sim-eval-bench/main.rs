@@ -1275,9 +1275,9 @@ pub const PAIRED_ROUNDS: usize = 7;
 
 /// The default model's fast training step and the sgemm side by side: per round, a chunk of
 /// `train_steps / rounds` steps (as section 1 times them, after its warm-up), then one
-/// `matmul_n`³ matmul on matrices made once. Both sides' rounds then span the same
-/// second, so the ratio of their bests does not move with the VM's speed the way a ratio of
-/// two bests taken seconds apart does.
+/// `matmul_n`³ matmul on matrices made once, so that both sides have rounds over the same
+/// stretch of time (the VM's speed drifts over minutes); the goal's figure takes each side's
+/// best over these and its other rounds in the run ([`best_over_best`]).
 pub fn paired_rounds(
     opts: &BenchOptions,
     cfg: &ModelConfig,

@@ -430,11 +430,10 @@ fn bridge_frames_per_s(
     Ok(frames as f64 / start.elapsed().as_secs_f64())
 }
 
-/// highway-env's bridge rate paired with a Rust rate, round by round: per round, one timed
-/// round of [`bench_bridge`]'s bridge loop (`frames` frames), then `rust()` (which returns
-/// its own rate). The two rates of a round are taken within a few seconds of each other, so
-/// their ratio does not move with the machine's speed the way a ratio of two bests taken
-/// minutes apart does. Returns `[bridge frames/s, rust's rate]` per round.
+/// highway-env's bridge rate interleaved with a Rust rate, round by round: per round, one
+/// timed round of [`bench_bridge`]'s bridge loop (`frames` frames), then `rust()` (which
+/// returns its own rate), so that both sides have rounds over the same stretch of time (the
+/// machine's speed drifts over minutes). Returns `[bridge frames/s, rust's rate]` per round.
 pub fn bench_bridge_paired(
     py_env: &PythonEnv,
     cfg: &HighwayConfig,
