@@ -756,26 +756,8 @@ fn trainer_throughputs(
     opt: &OptimConfig,
 ) -> [Throughput; 2] {
     let pool = random_batches_of(opts.batch, cfg.n_in, 8, opts.seed);
-    let mut trainers = [TrainBackend::Fast, TrainBackend::Burn].map(|b| {
-        let mut t = match b {
-            TrainBackend::Fast => Trainer::from_fast(FastTrainer::with_isa(
-                cfg,
-                opt,
-                Encoding::Relative,
-                Loss::L1,
-                opts.seed,
-                opts.kernel(),
-            )),
-            TrainBackend::Burn => {
-                Trainer::with_backend(cfg, opt, Encoding::Relative, Loss::L1, opts.seed, b)
-            }
-        };
-        for i in 0..opts.warmup_steps {
-            let (x, y) = &pool[i % pool.len()];
-            black_box(t.step(x.clone(), y.clone()));
-        }
-        t
-    });
+    let mut trainers =
+        [TrainBackend::Fast, TrainBackend::Burn].map(|b| warmed_trainer(opts, cfg, opt, b, &pool));
     let mut first = [f64::NAN; 2];
     let mut last = [f64::NAN; 2];
     let mut chunks: [Vec<(usize, f64)>; 2] = [Vec::new(), Vec::new()];
@@ -804,6 +786,40 @@ fn trainer_throughputs(
         };
         throughput(opts.batch, &chunks[k], timing, first[k], last[k])
     })
+}
+
+/// The benchmarked fast trainer: relative encoding, L1, [`BenchOptions::kernel`].
+fn fast_trainer(opts: &BenchOptions, cfg: &ModelConfig, opt: &OptimConfig) -> FastTrainer {
+    FastTrainer::with_isa(
+        cfg,
+        opt,
+        Encoding::Relative,
+        Loss::L1,
+        opts.seed,
+        opts.kernel(),
+    )
+}
+
+/// A trainer of `backend` (the fast one with [`BenchOptions::kernel`]) after
+/// `opts.warmup_steps` untimed steps on `pool`.
+fn warmed_trainer(
+    opts: &BenchOptions,
+    cfg: &ModelConfig,
+    opt: &OptimConfig,
+    backend: TrainBackend,
+    pool: &[(Vec<f32>, Vec<f32>)],
+) -> Trainer {
+    let mut t = match backend {
+        TrainBackend::Fast => Trainer::from_fast(fast_trainer(opts, cfg, opt)),
+        TrainBackend::Burn => {
+            Trainer::with_backend(cfg, opt, Encoding::Relative, Loss::L1, opts.seed, backend)
+        }
+    };
+    for i in 0..opts.warmup_steps {
+        let (x, y) = &pool[i % pool.len()];
+        black_box(t.step(x.clone(), y.clone()));
+    }
+    t
 }
 
 /// `steps` split into `rounds` chunks as evenly as possible (as `bench_torch.py` does).
@@ -848,14 +864,7 @@ fn throughput(
 fn fast_breakdown(opts: &BenchOptions, cfg: &ModelConfig, opt: &OptimConfig) -> FastBreakdown {
     let steps = opts.train_steps.div_ceil(3).max(1);
     let pool = random_batches(opts.batch, 8, opts.seed);
-    let mut t = FastTrainer::with_isa(
-        cfg,
-        opt,
-        Encoding::Relative,
-        Loss::L1,
-        opts.seed,
-        opts.kernel(),
-    );
+    let mut t = fast_trainer(opts, cfg, opt);
     let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
     for i in 0..opts.warmup_steps.min(5) + steps {
         let (x, y) = &pool[i % pool.len()];
@@ -1174,18 +1183,47 @@ fn best_and_median(mut rates: Vec<f64>) -> (f64, f64) {
 /// GFLOP/s of each of `reps` timed n×n×n f32 matmuls (after one untimed) through the fast
 /// trainer's sgemm ([`sim_eval::learn::mlp_fast::sgemm`]) with kernel `isa`.
 pub fn fast_matmul_rates(n: usize, reps: usize, seed: u64, isa: Isa) -> Vec<f64> {
-    let mut rng = StdRng::seed_from_u64(seed ^ 0x6d6d);
-    let unit = Normal::new(0.0f32, 1.0).expect("valid normal");
-    let mut mat = || -> Vec<f32> { (0..n * n).map(|_| unit.sample(&mut rng)).collect() };
-    let (a, b) = (mat(), mat());
-    let mut c = vec![0.0f32; n * n];
-    let flops = 2.0 * (n as f64).powi(3);
-    let mut run = || {
-        sim_eval::learn::mlp_fast::sgemm(isa, n, n, n, &a, &b, &mut c);
-        black_box(&c);
-    };
-    run();
-    (0..reps).map(|_| flops / secs(&mut run) / 1e9).collect()
+    let mut m = FastMatmul::new(n, seed, isa);
+    (0..reps).map(|_| m.gflops()).collect()
+}
+
+/// A seeded n×n×n f32 matmul through the fast trainer's sgemm, its matrices made once.
+struct FastMatmul {
+    n: usize,
+    isa: Isa,
+    a: Vec<f32>,
+    b: Vec<f32>,
+    c: Vec<f32>,
+}
+
+impl FastMatmul {
+    /// The matrices, and one untimed matmul.
+    fn new(n: usize, seed: u64, isa: Isa) -> Self {
+        let mut rng = StdRng::seed_from_u64(seed ^ 0x6d6d);
+        let unit = Normal::new(0.0f32, 1.0).expect("valid normal");
+        let mut mat = || -> Vec<f32> { (0..n * n).map(|_| unit.sample(&mut rng)).collect() };
+        let (a, b) = (mat(), mat());
+        let mut m = FastMatmul {
+            n,
+            isa,
+            a,
+            b,
+            c: vec![0.0f32; n * n],
+        };
+        m.run();
+        m
+    }
+
+    fn run(&mut self) {
+        let n = self.n;
+        sim_eval::learn::mlp_fast::sgemm(self.isa, n, n, n, &self.a, &self.b, &mut self.c);
+        black_box(&self.c);
+    }
+
+    /// GFLOP/s of one timed matmul (2·n³ per matmul).
+    fn gflops(&mut self) -> f64 {
+        2.0 * (self.n as f64).powi(3) / secs(|| self.run()) / 1e9
+    }
 }
 
 /// GFLOP/s of each of `reps` timed n×n×n f32 matmuls (after one untimed) through burn flex.
@@ -1283,32 +1321,9 @@ pub fn paired_rounds(
     cfg: &ModelConfig,
     opt: &OptimConfig,
 ) -> Vec<PairedRound> {
-    let isa = opts.kernel();
-    let n = opts.matmul_n;
-    let mut rng = StdRng::seed_from_u64(opts.seed ^ 0x6d6d);
-    let unit = Normal::new(0.0f32, 1.0).expect("valid normal");
-    let mut mat = || -> Vec<f32> { (0..n * n).map(|_| unit.sample(&mut rng)).collect() };
-    let (a, b) = (mat(), mat());
-    let mut c = vec![0.0f32; n * n];
-    let matmul_flops = 2.0 * (n as f64).powi(3);
-    let mut matmul = || {
-        sim_eval::learn::mlp_fast::sgemm(isa, n, n, n, &a, &b, &mut c);
-        black_box(&c);
-    };
-    matmul();
+    let mut matmul = FastMatmul::new(opts.matmul_n, opts.seed, opts.kernel());
     let pool = random_batches_of(opts.batch, cfg.n_in, 8, opts.seed);
-    let mut t = Trainer::from_fast(FastTrainer::with_isa(
-        cfg,
-        opt,
-        Encoding::Relative,
-        Loss::L1,
-        opts.seed,
-        isa,
-    ));
-    for i in 0..opts.warmup_steps {
-        let (x, y) = &pool[i % pool.len()];
-        black_box(t.step(x.clone(), y.clone()));
-    }
+    let mut t = warmed_trainer(opts, cfg, opt, TrainBackend::Fast, &pool);
     let chunk = (opts.train_steps / opts.rounds.max(1)).max(1);
     let step_flops = train_step_flops(cfg, opts.batch);
     (0..PAIRED_ROUNDS)
@@ -1319,10 +1334,9 @@ pub fn paired_rounds(
                     black_box(t.step(x.clone(), y.clone()));
                 }
             });
-            let m = secs(&mut matmul);
             PairedRound {
                 train_gflops: step_flops * chunk as f64 / s / 1e9,
-                matmul_gflops: matmul_flops / m / 1e9,
+                matmul_gflops: matmul.gflops(),
             }
         })
         .collect()
