@@ -226,6 +226,16 @@ impl<T> Outcome<T> {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MachineInfo {
     pub cpu_model: Option<String>,
+    /// `/proc/cpuinfo`'s "cpu family", "model" and "stepping": what tells CPU generations
+    /// apart where the model name does not (a VM's "AMD EPYC" is more than one kind).
+    #[serde(default)]
+    pub cpu_id: Option<CpuId>,
+    /// The vector instruction set the kernels use here ([`Isa::best`]).
+    #[serde(default)]
+    pub simd: Option<String>,
+    /// Level-2 cache per core, KiB (sysfs, CPU 0).
+    #[serde(default)]
+    pub l2_kib: Option<u64>,
     pub logical_cpus: usize,
     /// 1-minute load average when the bench started and when it ended.
     pub load_avg_start: Option<f64>,
@@ -611,6 +621,11 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
         format: BENCH_FORMAT.into(),
         machine: MachineInfo {
             cpu_model: cpu_model(),
+            cpu_id: std::fs::read_to_string("/proc/cpuinfo")
+                .ok()
+                .and_then(|t| cpu_id(&t)),
+            simd: Some(Isa::best().name().to_string()),
+            l2_kib: l2_kib(),
             logical_cpus: std::thread::available_parallelism().map_or(1, |n| n.get()),
             load_avg_start,
             load_avg_end: load_avg(),
@@ -682,6 +697,51 @@ fn cpu_model() -> Option<String> {
         .find(|l| l.starts_with("model name"))
         .and_then(|l| l.split(':').nth(1))
         .map(|s| s.trim().to_string())
+}
+
+/// Family, model and stepping of a CPU (`/proc/cpuinfo`'s decimal fields).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CpuId {
+    pub family: u32,
+    pub model: u32,
+    pub stepping: u32,
+}
+
+/// The first processor's [`CpuId`] in a `/proc/cpuinfo` text; `None` when a field is
+/// missing or not a number (e.g. on a CPU that has no such fields).
+fn cpu_id(cpuinfo: &str) -> Option<CpuId> {
+    let field = |name: &str| -> Option<u32> {
+        cpuinfo
+            .lines()
+            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
+            .and_then(|l| l.split(':').nth(1))
+            .and_then(|v| v.trim().parse().ok())
+    };
+    Some(CpuId {
+        family: field("cpu family")?,
+        model: field("model")?,
+        stepping: field("stepping")?,
+    })
+}
+
+/// The level-2 cache of CPU 0, KiB (sysfs "512K", "1024K" or "1M").
+fn l2_kib() -> Option<u64> {
+    let dir = std::path::Path::new("/sys/devices/system/cpu/cpu0/cache");
+    std::fs::read_dir(dir).ok()?.flatten().find_map(|e| {
+        let read = |f: &str| std::fs::read_to_string(e.path().join(f)).ok();
+        (read("level")?.trim() == "2").then_some(())?;
+        parse_cache_size(read("size")?.trim())
+    })
+}
+
+/// A sysfs cache size ("512K", "1M", "32768") in KiB.
+fn parse_cache_size(s: &str) -> Option<u64> {
+    let (num, mult) = match s.chars().last()? {
+        'K' => (&s[..s.len() - 1], 1),
+        'M' => (&s[..s.len() - 1], 1024),
+        _ => return s.parse::<u64>().ok().map(|b| b / 1024),
+    };
+    num.parse::<u64>().ok().map(|v| v * mult)
 }
 
 fn secs(f: impl FnOnce()) -> f64 {
@@ -2929,11 +2989,29 @@ pub fn render(r: &BenchReport) -> String {
     let mut o = String::new();
     let m = &r.machine;
     let la = |v: Option<f64>| v.map_or("?".to_string(), |v| format!("{v:.2}"));
+    let mut kind = Vec::new();
+    if let Some(c) = m.cpu_id {
+        kind.push(format!(
+            "family {} model {} stepping {}",
+            c.family, c.model, c.stepping
+        ));
+    }
+    if let Some(s) = &m.simd {
+        kind.push(format!("kernels {s}"));
+    }
+    if let Some(k) = m.l2_kib {
+        kind.push(format!("L2 {k} KiB per core"));
+    }
     let _ = writeln!(
         o,
-        "sim-eval bench — {} build, {} ({} logical CPUs), load average {} → {}",
+        "sim-eval bench — {} build, {}{} ({} logical CPUs), load average {} → {}",
         m.build,
         m.cpu_model.as_deref().unwrap_or("unknown CPU"),
+        if kind.is_empty() {
+            String::new()
+        } else {
+            format!(" [{}]", kind.join(", "))
+        },
         m.logical_cpus,
         la(m.load_avg_start),
         la(m.load_avg_end)
@@ -3263,6 +3341,30 @@ mod tests {
         let json = serde_json::to_string(&r).unwrap();
         let back: BenchReport = serde_json::from_str(&json).unwrap();
         assert_eq!(back.format, BENCH_FORMAT);
+    }
+
+    #[test]
+    fn the_cpu_kind_is_read_from_cpuinfo_and_sysfs() {
+        let zen3 = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC\nstepping\t: 1\n\nprocessor\t: 1\ncpu family\t: 25\nmodel\t\t: 17\nstepping\t: 0\n";
+        assert_eq!(
+            cpu_id(zen3),
+            Some(CpuId {
+                family: 25,
+                model: 1,
+                stepping: 1
+            })
+        );
+        // "model name" is not "model"; a missing or non-numeric field gives None.
+        assert_eq!(
+            cpu_id("model name\t: X\ncpu family\t: 6\nstepping\t: 2\n"),
+            None
+        );
+        assert_eq!(cpu_id("cpu family\t: 6\nmodel\t: x\nstepping\t: 2\n"), None);
+        assert_eq!(parse_cache_size("512K"), Some(512));
+        assert_eq!(parse_cache_size("1M"), Some(1024));
+        assert_eq!(parse_cache_size("2097152"), Some(2048));
+        assert_eq!(parse_cache_size("lots"), None);
+        assert_eq!(parse_cache_size(""), None);
     }
 
     #[test]
