@@ -617,13 +617,15 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
         (None, true) => no_data(),
         (Some(root), true) => Outcome::Measured(verdict_bench(opts, root)?),
     };
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").ok();
     Ok(BenchReport {
         format: BENCH_FORMAT.into(),
         machine: MachineInfo {
-            cpu_model: cpu_model(),
-            cpu_id: std::fs::read_to_string("/proc/cpuinfo")
-                .ok()
-                .and_then(|t| cpu_id(&t)),
+            cpu_model: cpuinfo
+                .as_deref()
+                .and_then(|t| cpuinfo_field(t, "model name"))
+                .map(str::to_string),
+            cpu_id: cpuinfo.as_deref().and_then(cpu_id),
             simd: Some(Isa::best().name().to_string()),
             l2_kib: l2_kib(),
             logical_cpus: std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -691,12 +693,12 @@ fn load_avg() -> Option<f64> {
         .ok()
 }
 
-fn cpu_model() -> Option<String> {
-    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
-    info.lines()
-        .find(|l| l.starts_with("model name"))
-        .and_then(|l| l.split(':').nth(1))
-        .map(|s| s.trim().to_string())
+/// The first processor's value of field `name` in a `/proc/cpuinfo` text, trimmed.
+fn cpuinfo_field<'a>(cpuinfo: &'a str, name: &str) -> Option<&'a str> {
+    cpuinfo
+        .lines()
+        .find_map(|l| l.split_once(':').filter(|(k, _)| k.trim() == name))
+        .map(|(_, v)| v.trim())
 }
 
 /// Family, model and stepping of a CPU (`/proc/cpuinfo`'s decimal fields).
@@ -710,13 +712,7 @@ pub struct CpuId {
 /// The first processor's [`CpuId`] in a `/proc/cpuinfo` text; `None` when a field is
 /// missing or not a number (e.g. on a CPU that has no such fields).
 fn cpu_id(cpuinfo: &str) -> Option<CpuId> {
-    let field = |name: &str| -> Option<u32> {
-        cpuinfo
-            .lines()
-            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
-            .and_then(|l| l.split(':').nth(1))
-            .and_then(|v| v.trim().parse().ok())
-    };
+    let field = |name: &str| -> Option<u32> { cpuinfo_field(cpuinfo, name)?.parse().ok() };
     Some(CpuId {
         family: field("cpu family")?,
         model: field("model")?,
