@@ -190,52 +190,84 @@ fn perturbed_start_begins_offset_from_the_log() {
     let body = "description = \"x\"\nhorizon_s = 3.0\n[source]\nsplit = \"mini_val\"\nmax_starts_per_scene = 2\n[planner]\nexpert = true\n[perturbation]\nlateral_m = 1.0\nheading_deg = 5.0\n";
     let path = write_scenario(dir.path(), "p", body);
     let out = run_scenario(&ctx(cache.path()), &scenario::load(&path).unwrap()).unwrap();
-    for tr in &out.traces[0] {
+    // Every start twice (perturbation.both_sides): offset as given, then mirrored.
+    assert_eq!(out.traces[0].len(), 8, "2 scenes × 2 starts × 2 sides");
+    for (k, tr) in out.traces[0].iter().enumerate() {
+        assert_eq!(tr.mirrored, k % 2 == 1);
+        let side = if tr.mirrored { -1.0 } else { 1.0 };
         let s = &tr.steps[0];
         let d = (s.sim.pose.x - s.log.x).hypot(s.sim.pose.y - s.log.y);
         assert!((d - 1.0).abs() < 1e-9, "initial offset {d}");
+        // Left of the log (y left in its frame), or right of it when mirrored.
+        let left = -(s.sim.pose.x - s.log.x) * s.log.yaw.sin() + (s.sim.pose.y - s.log.y) * s.log.yaw.cos();
+        assert!((left - side).abs() < 1e-9, "{left}");
         let dyaw = sim_eval::data::types::wrap_angle(s.sim.pose.yaw - s.log.yaw);
-        assert!((dyaw - 5f64.to_radians()).abs() < 1e-9);
+        assert!((dyaw - side * 5f64.to_radians()).abs() < 1e-9);
     }
 }
 
 #[test]
-fn disjoint_seed_lists_never_flip_a_verdict() {
-    // The shipped comparison scenario, run with training seeds 0–4 and again with 5–9: no
-    // paired difference may "hold" in one direction with one list and in the other with the
-    // other (with one seed per row, verdicts flipped with the seed).
+fn two_scenes_give_numbers_but_no_verdict() {
+    // mini_val has 2 scenes: with 2 clusters no interval is trustworthy, so every paired
+    // difference keeps its numbers and says so instead of holding (docs/metrics.md).
+    let cache = tempfile::tempdir().unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let text = std::fs::read_to_string("scenarios/nuscenes-mini-val.toml").unwrap();
-    assert!(text.contains("seeds = [0, 1, 2, 3, 4]"), "{text}");
-    let mut verdicts = Vec::new();
-    for (name, seeds) in [("lo", "[0, 1, 2, 3, 4]"), ("hi", "[5, 6, 7, 8, 9]")] {
-        let body = text.replace("seeds = [0, 1, 2, 3, 4]", &format!("seeds = {seeds}"));
-        let path = write_scenario(dir.path(), name, &body);
-        let out = run_scenario(
-            &ctx(&dir.path().join("cache")),
-            &scenario::load(&path).unwrap(),
-        )
-        .unwrap();
-        assert_eq!(out.report.planners[0].seeds.len(), 5);
-        verdicts.push(
-            out.report
-                .paired
-                .iter()
-                .map(|p| ((p.planner.clone(), p.metric), p.verdict))
-                .collect::<Vec<_>>(),
-        );
+    let body = format!(
+        "description = \"x\"\nhorizon_s = 4.0\n[source]\nsplit = \"mini_val\"\nmax_starts_per_scene = 4\n[planner]\n{SMALL_TRAIN}"
+    );
+    let path = write_scenario(dir.path(), "two", &body);
+    let out = run_scenario(&ctx(cache.path()), &scenario::load(&path).unwrap()).unwrap();
+    assert!(!out.report.paired.is_empty());
+    for p in &out.report.paired {
+        assert_eq!(p.test.scenes, 2);
+        assert_eq!(p.test.verdict, sim_eval::util::stats::Verdict::TooFewScenes, "{p:?}");
+        assert!(p.test.mean_diff.is_finite());
     }
-    assert_eq!(verdicts[0].len(), verdicts[1].len());
-    assert!(!verdicts[0].is_empty());
-    use sim_eval::util::stats::Verdict::{HoldsHigher, HoldsLower};
-    for ((key, a), (key2, b)) in verdicts[0].iter().zip(&verdicts[1]) {
-        assert_eq!(key, key2);
-        assert!(
-            !matches!(
-                (a, b),
-                (HoldsHigher, HoldsLower) | (HoldsLower, HoldsHigher)
-            ),
-            "{key:?}: {a:?} with seeds 0–4, {b:?} with seeds 5–9"
-        );
+    let table = sim_eval::output::report::render_table(&out.report);
+    assert!(table.contains("too few scenes (2) for a verdict"), "{table}");
+}
+
+/// The compounding factor (docs/metrics.md): closed-loop d(T) over d(T) of the same start
+/// driven with the first plan kept; `planner(k)` drives start k alone.
+fn factors<'a>(planner: impl Fn() -> Box<dyn sim_eval::planner::Planner + 'a>, lateral_m: f64) -> Vec<f64> {
+    use sim_eval::data::types::DrivingLog;
+    use sim_eval::observation::LogScene;
+    use sim_eval::sim::dynamics::DynamicsKind;
+    use sim_eval::sim::log_replay::{LoopConfig, drive_logs, episode_starts};
+    let root = common::dataroot();
+    let logs: Vec<DrivingLog> =
+        sim_eval::eval::train::load_split(&root, "v1.0-mini", "val").unwrap();
+    let scene = LogScene::new(&logs[0]);
+    let cfg = LoopConfig {
+        lateral_m,
+        open_loop: true,
+        ..LoopConfig::unperturbed(8.0, DynamicsKind::Kinematic)
+    };
+    let metrics: Vec<_> = episode_starts(&logs[0], 8.0, 0.5, Some(4))
+        .into_iter()
+        .map(|t0| {
+            let p = planner();
+            let tr = drive_logs(&[(&scene, t0)], p.as_ref(), &cfg).unwrap();
+            sim_eval::metrics::episode_metrics(&tr[0])
+        })
+        .collect();
+    sim_eval::metrics::aggregate(&metrics).compounding.factor
+}
+
+#[test]
+fn a_planner_that_keeps_its_first_plan_compounds_by_exactly_one_and_an_offset_is_not_growth() {
+    use sim_eval::observation::Frame;
+    use sim_eval::planner::{ConstantVelocity, KeepFirstPlan};
+    static CV: ConstantVelocity = ConstantVelocity { frame: Frame::Ego };
+    // Started 1 m beside the log, kept to its first plan: whatever it drifts, replanning
+    // added nothing, so the factor is 1 at 1, 2 and 3 s, exactly.
+    for lateral in [0.0, 1.0] {
+        let f = factors(|| Box::new(KeepFirstPlan::new(&CV)), lateral);
+        assert_eq!(f.len(), 3, "{f:?}");
+        assert!(f.iter().all(|x| *x == 1.0), "lateral {lateral}: {f:?}");
     }
+    // Replanning constant velocity differs from keeping its first plan; the factor is
+    // finite and not 1 (it is measured, not assumed).
+    let f = factors(|| Box::new(CV), 1.0);
+    assert!(f.iter().all(|x| x.is_finite()) && f.iter().any(|x| *x != 1.0), "{f:?}");
 }

@@ -296,6 +296,8 @@ fn several_planner_rows_get_a_planner_level_and_a_fair_share() {
         traces: vec![out.traces[0].clone(), out.traces[0].clone()],
         logs: out.logs.clone(),
         episode_logs: Vec::new(),
+        metrics: vec![out.metrics[0].clone(), out.metrics[0].clone()],
+        episode_scenes: out.episode_scenes.clone(),
     };
     let opts = RecordOptions { max_episodes: 3 };
     assert_eq!(selected_episodes(&two, &opts), vec![(0, 0), (0, 1), (1, 0)]);

@@ -38,6 +38,10 @@ pub enum Command {
     /// Run a named scenario closed loop (scenarios/NAME.toml, or a path to a .toml file):
     /// prints the metrics table, writes reports/NAME.json and reports/NAME.png.
     Run(RunArgs),
+    /// The A/A test of the verdicts: train every learned row of each scenario under disjoint
+    /// seed sets, compare each with itself, and report the share of false "holds" (writes
+    /// reports/calibration.json).
+    Calibrate(CalibrateArgs),
     /// List the shipped scenarios with their descriptions.
     List,
     /// Regenerate the rerun recording of every shipped scenario (or the named ones) into
@@ -121,6 +125,22 @@ pub struct RunArgs {
     /// Also write a rerun recording (default path: artifacts/NAME.rrd).
     #[arg(long, num_args = 0..=1, value_name = "PATH")]
     pub rrd: Option<Option<PathBuf>>,
+}
+
+#[derive(Args, Debug)]
+pub struct CalibrateArgs {
+    /// Scenario names or .toml paths [default: nuscenes-mini-cv, nuscenes-mini-cv-inputs,
+    /// nuscenes-mini-cv-dagger-perturbed, the cross-validated ones behind the README headline].
+    pub scenarios: Vec<String>,
+    /// Disjoint training-seed sets (the scenario's seeds shifted by their span: 0–4, 5–9, …);
+    /// every pair of sets is compared.
+    #[arg(long, default_value_t = 3)]
+    pub seed_sets: usize,
+    /// The JSON report.
+    #[arg(long, default_value = "reports/calibration.json")]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub common: RunCommon,
 }
 
 #[derive(Args, Debug)]
@@ -332,9 +352,10 @@ pub struct CompareArgs {
     pub inputs: Vec<InputSet>,
     #[command(flatten)]
     pub spec: SpecArgs,
-    /// Bootstrap resamples for the paired 95% intervals.
-    #[arg(long, default_value_t = 2000)]
-    pub bootstrap: usize,
+    /// Re-train every learned row with this many more seeds (the next ones after `--seeds`)
+    /// and say for every comparison whether its verdict replicated; 0: no replication.
+    #[arg(long, default_value_t = 5)]
+    pub replicate_seeds: usize,
     /// Worker threads (each trains one model at a time).
     #[arg(long, default_value_t = default_threads())]
     pub threads: usize,

@@ -5,7 +5,7 @@ use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 
 use super::args::{
-    BenchArgs, CheckArgs, CheckFormat, CompareArgs, EvalArgs, RecordArtifactsArgs, RunArgs,
+    BenchArgs, CalibrateArgs, CheckArgs, CheckFormat, CompareArgs, EvalArgs, RecordArtifactsArgs, RunArgs,
     SourceArg, TrainArgs,
 };
 use crate::data::resolve_dataroot;
@@ -67,6 +67,15 @@ pub fn compare(a: CompareArgs) -> Result<()> {
     if a.cv == 1 {
         bail!("--cv needs at least 2 folds (or 0 to turn it off)");
     }
+    let last_seed = a
+        .seed
+        .checked_add((a.seeds as u64).saturating_add(a.replicate_seeds as u64))
+        .with_context(|| {
+            format!(
+                "--seed {} with {} seeds and {} replicate seeds runs past the largest seed",
+                a.seed, a.seeds, a.replicate_seeds
+            )
+        })?;
     let base = TrainSpec {
         inputs: a.inputs[0],
         ..a.spec.spec(Encoding::Relative, Loss::L1, a.seed)
@@ -95,8 +104,8 @@ pub fn compare(a: CompareArgs) -> Result<()> {
         encodings: a.encodings.clone(),
         losses: a.losses.clone(),
         seeds: (a.seed..a.seed + a.seeds as u64).collect(),
+        replicate_seeds: (a.seed + a.seeds as u64..last_seed).collect(),
         cv_folds: a.cv,
-        bootstrap: a.bootstrap,
         threads: a.threads,
         data_label: format!(
             "nuScenes {} ({} train scenes: {}; {} val scenes: {})",
@@ -125,6 +134,33 @@ pub fn compare(a: CompareArgs) -> Result<()> {
         started.elapsed().as_secs_f64(),
         a.report.display(),
         json_path.display()
+    );
+    Ok(())
+}
+
+pub fn calibrate(a: CalibrateArgs, python_env: Option<PathBuf>) -> Result<()> {
+    let names: Vec<String> = if a.scenarios.is_empty() {
+        crate::eval::calibrate::DEFAULT_SCENARIOS
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    } else {
+        a.scenarios.clone()
+    };
+    let scenarios: Vec<LoadedScenario> = names
+        .iter()
+        .map(|n| scenario::load(n))
+        .collect::<Result<_>>()?;
+    let mut ctx = a.common.context(python_env);
+    ctx.progress = false;
+    let started = std::time::Instant::now();
+    let report = crate::eval::calibrate::run_calibration(&ctx, &scenarios, a.seed_sets)?;
+    write_json(&a.out, &report).with_context(|| format!("writing {}", a.out.display()))?;
+    print!("{}", crate::eval::calibrate::render_calibration(&report));
+    eprintln!(
+        "calibrate took {:.1} s; wrote {}",
+        started.elapsed().as_secs_f64(),
+        a.out.display()
     );
     Ok(())
 }

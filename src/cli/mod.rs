@@ -41,6 +41,7 @@ pub fn main(cli: Cli) -> ExitCode {
         Command::Eval(a) => commands::eval(a),
         Command::Compare(a) => commands::compare(a),
         Command::Run(a) => commands::run(a, py),
+        Command::Calibrate(a) => commands::calibrate(a, py),
         Command::List => commands::list(),
         Command::RecordArtifacts(a) => commands::record_artifacts(a, py),
         Command::Bench(a) => commands::bench(a, py),

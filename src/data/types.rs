@@ -197,6 +197,20 @@ impl DrivingLog {
             .unwrap_or_default()
     }
 
+    /// Ego pose at `t_us`; past the log's end, the last pose carried on along its heading at
+    /// the last speed (constant velocity), before its start the first pose.
+    pub fn pose_extrapolated(&self, t_us: i64) -> Pose2 {
+        let Some(last) = self.ego.last() else {
+            return Pose2::default();
+        };
+        if t_us <= last.t_us {
+            return self.pose_clamped(t_us);
+        }
+        let d = last.speed.max(0.0) * (t_us - last.t_us) as f64 / US_PER_S;
+        let p = last.pose;
+        Pose2::new(p.x + d * p.yaw.cos(), p.y + d * p.yaw.sin(), p.yaw)
+    }
+
     /// Time of the first and last ego sample, µs.
     pub fn time_span(&self) -> (i64, i64) {
         (
@@ -270,6 +284,31 @@ pub fn quaternion_yaw(q: [f64; 4]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn past_its_end_a_log_carries_on_at_its_last_velocity() {
+        // 5 m/s heading 90° (north), samples at 0 … 1 s.
+        let samples: Vec<(i64, Pose2)> = (0..=10)
+            .map(|k| (k * 100_000, Pose2::new(0.0, 0.5 * k as f64, std::f64::consts::FRAC_PI_2)))
+            .collect();
+        let log = DrivingLog {
+            name: "t".into(),
+            token: String::new(),
+            location: String::new(),
+            ego: derive_ego_states(&samples),
+            keyframes: Vec::new(),
+            agents: Vec::new(),
+            map: None,
+            lanes: None,
+            source: LogSource::Nuscenes,
+        };
+        let p = log.pose_extrapolated(3_000_000);
+        assert!(p.x.abs() < 1e-9 && (p.y - 15.0).abs() < 1e-9, "{p:?}");
+        assert_eq!(log.pose_extrapolated(500_000), log.pose_clamped(500_000));
+        assert_eq!(log.pose_extrapolated(-1), log.pose_clamped(0));
+        // Clamping would have stopped it at the last pose.
+        assert!((log.pose_clamped(3_000_000).y - 5.0).abs() < 1e-9);
+    }
 
     #[test]
     fn ego_reach_is_half_the_diagonal_bit_for_bit() {

@@ -3,13 +3,17 @@
 //! linear-regression baselines, with paired comparisons against `relative` (same inputs and
 //! loss) and, with several input sets, against the first input set (same encoding and loss).
 //!
-//! Statistics (the project's standard):
-//! - each window's figure for a row is its mean over the seeds;
-//! - a paired difference is computed per window (row − relative, seed means) and
-//!   bootstrapped **by scene** (all of a scene's overlapping windows resampled together);
-//! - the same mean difference is also reported seed by seed, and a difference "holds" only if
-//!   its 95% interval excludes 0 and at least 4 of 5 seeds agree in sign
-//!   ([`Verdict::judge`]); otherwise it is "not distinguishable on this data".
+//! Statistics (the project's standard, docs/metrics.md):
+//! - a paired difference is computed per window and seed (row − reference), averaged into
+//!   seed × cluster cells (clusters: folds in cross-validation, whose scenes share one
+//!   network per seed; scenes on the val split), and tested with the two-way random-effects
+//!   t-interval ([`pair_test`]), which carries both the scene and the training-seed noise;
+//! - the primary family is each encoding against `relative` on the loss it was trained
+//!   with (the paper's claim), Holm-adjusted; every other comparison is exploratory;
+//! - a difference holds only with 6 scenes or more, p < 0.05 and at least 4 of 5 seeds
+//!   agreeing in sign ([`Verdict::of_test`]); the val split's 2 mini scenes give none;
+//! - with replicate seeds, every comparison is re-run on them and says whether it
+//!   replicated.
 
 use anyhow::Result;
 use rand::SeedableRng;
@@ -27,7 +31,8 @@ use crate::learn::train::{DataSpec, TrainSpec, train, training_windows};
 use crate::observation::{InputSet, WindowOptions, build_windows};
 use crate::planner::encoding::{Encoding, Loss};
 use crate::planner::{ConstantVelocity, LinearRegression, Planner};
-use crate::util::stats::{Verdict, cluster_bootstrap_mean_ci, mean, std};
+use crate::output::report::{Family, seeds_text};
+use crate::util::stats::{PairTest, Verdict, decide_family, mean, pair_test, std};
 
 /// Scene folds for cross-validation: scene names sorted, shuffled with a fixed seed, dealt
 /// round-robin into `k` folds. Fixed across training seeds, so comparisons stay paired.
@@ -56,23 +61,24 @@ pub struct CompareOptions {
     pub losses: Vec<Loss>,
     /// Training seeds.
     pub seeds: Vec<u64>,
+    /// A second, disjoint seed set every learned row is re-trained with (empty: none).
+    pub replicate_seeds: Vec<u64>,
     /// Folds of the scene-level cross-validation; 0 turns it off.
     pub cv_folds: usize,
-    pub bootstrap: usize,
     pub threads: usize,
     /// Data description for the report header.
     pub data_label: String,
     pub version: String,
 }
 
-/// Metrics compared pairwise (the trained loss first).
-pub const PAIRED_METRICS: [Option<OlMetric>; 6] = [
+/// Metrics compared pairwise (the trained loss first). L2@3s (ST-P3's mean over the 6
+/// steps) is ADE itself, so it is not tested twice.
+pub const PAIRED_METRICS: [Option<OlMetric>; 5] = [
     None, // the row's own trained loss
     Some(OlMetric::Ade),
     Some(OlMetric::Fde),
     Some(OlMetric::L2At1s),
     Some(OlMetric::L2At2s),
-    Some(OlMetric::L2At3s),
 ];
 
 /// One row of a table: mean ± std over seeds of each metric.
@@ -97,17 +103,25 @@ pub struct Paired {
     /// trained with it).
     pub loss: String,
     pub metric: OlMetric,
-    pub windows: usize,
-    pub scenes: usize,
-    pub mean_diff: f64,
-    /// Scene-bootstrap 95% interval.
-    pub ci95: [f64; 2],
-    /// mean_diff relative to relative's mean, %.
+    pub family: Family,
+    #[serde(flatten)]
+    pub test: PairTest,
+    /// mean_diff relative to the reference's mean, %, and its interval.
     pub change_pct: f64,
     pub change_pct_ci95: [f64; 2],
-    /// The mean difference seed by seed.
-    pub per_seed: Vec<f64>,
-    pub verdict: Verdict,
+    /// The same comparison on the replicate seeds.
+    pub replication: Option<OlReplication>,
+}
+
+/// A comparison re-run on the replicate seeds.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct OlReplication {
+    pub seeds: Vec<u64>,
+    #[serde(flatten)]
+    pub test: PairTest,
+    pub change_pct: f64,
+    /// Its verdict equals the first seed set's.
+    pub replicated: bool,
 }
 
 /// One test set: the official val split, or all scenes by cross-validation.
@@ -125,6 +139,11 @@ pub struct CompareReport {
     pub attribution: String,
     pub data: String,
     pub seeds: Vec<u64>,
+    pub replicate_seeds: Vec<u64>,
+    /// The verdicts' method, in words.
+    pub method: String,
+    /// Inputs that read what a deployed planner would not have.
+    pub privileged: Vec<crate::output::report::Privileged>,
     pub spec: TrainSpec,
     pub inputs: Vec<InputSet>,
     pub val: SplitReport,
@@ -166,6 +185,7 @@ impl CompareOptions {
 /// score it.
 fn learned_scores(
     o: &CompareOptions,
+    seeds: &[u64],
     parts: &Parts,
     bar: &indicatif::ProgressBar,
 ) -> Result<BTreeMap<Variant, SeedScores>> {
@@ -173,7 +193,7 @@ fn learned_scores(
     for &inputs in &o.inputs {
         for &e in &o.encodings {
             for &l in &o.losses {
-                for &seed in &o.seeds {
+                for &seed in seeds {
                     for part in 0..parts.len() {
                         jobs.push(((inputs, e, l), seed, part));
                     }
@@ -226,8 +246,7 @@ fn learned_scores(
     {
         let scores = r.expect("every job ran")?;
         let per_seed = out.entry(variant).or_default();
-        let k = o
-            .seeds
+        let k = seeds
             .iter()
             .position(|s| *s == seed)
             .expect("a listed seed");
@@ -275,104 +294,143 @@ fn row(planner: &str, loss: &str, per_seed: &SeedScores) -> Row {
     r
 }
 
-/// Each window's value of `m`, averaged over the seeds.
-fn window_means(per_seed: &SeedScores, m: OlMetric) -> Vec<f64> {
-    let n = per_seed.first().map_or(0, Vec::len);
-    (0..n)
-        .map(|w| {
-            let v: Vec<f64> = per_seed.iter().filter_map(|s| m.of_window(&s[w])).collect();
-            mean(&v)
-        })
+/// Each seed's value of `m` for every window.
+fn seed_values(per_seed: &SeedScores, m: OlMetric) -> Vec<Vec<Option<f64>>> {
+    per_seed
+        .iter()
+        .map(|s| s.iter().map(|w| m.of_window(w)).collect())
         .collect()
 }
 
-/// The paired comparison of `row` (per seed) against relative (per seed) for `m`.
-fn paired(
-    o: &CompareOptions,
-    planner: &str,
-    against: &str,
-    loss: Loss,
-    m: OlMetric,
-    row: &SeedScores,
-    rel: &SeedScores,
-) -> Paired {
-    let (a, b) = (window_means(row, m), window_means(rel, m));
-    let diffs: Vec<f64> = a.iter().zip(&b).map(|(x, y)| x - y).collect();
-    let scenes: Vec<&str> = rel[0].iter().map(|w| w.scene.as_str()).collect();
-    let (md, lo, hi) = cluster_bootstrap_mean_ci(&diffs, &scenes, o.bootstrap, 0xb007, 0.95);
-    let seed_mean =
-        |s: &Vec<WindowScore>| mean(&s.iter().filter_map(|w| m.of_window(w)).collect::<Vec<_>>());
-    let per_seed: Vec<f64> = if row.len() == rel.len() {
-        row.iter()
-            .zip(rel)
-            .map(|(x, y)| seed_mean(x) - seed_mean(y))
-            .collect()
-    } else {
-        // A deterministic baseline against each seed of relative.
-        rel.iter()
-            .map(|y| seed_mean(&row[0]) - seed_mean(y))
-            .collect()
-    };
-    let base = mean(&b);
-    let mut distinct = scenes.clone();
-    distinct.sort_unstable();
-    distinct.dedup();
-    Paired {
-        planner: planner.into(),
-        against: against.into(),
-        loss: loss.name().into(),
-        metric: m,
-        windows: diffs.len(),
-        scenes: distinct.len(),
-        mean_diff: md,
-        ci95: [lo, hi],
-        change_pct: 100.0 * md / base,
-        change_pct_ci95: [100.0 * lo / base, 100.0 * hi / base],
-        verdict: Verdict::judge([lo, hi], &per_seed),
-        per_seed,
+/// Where a split's windows cluster: their scene's fold in cross-validation, else the scene.
+struct WindowClusters {
+    clusters: Vec<String>,
+    scenes: Vec<String>,
+}
+
+impl WindowClusters {
+    fn new(windows: &[WindowScore], folds: &[Vec<String>]) -> Self {
+        let scenes: Vec<String> = windows.iter().map(|w| w.scene.clone()).collect();
+        let clusters = scenes
+            .iter()
+            .map(|n| match folds.iter().position(|f| f.contains(n)) {
+                Some(k) => format!("fold {}", k + 1),
+                None => n.clone(),
+            })
+            .collect();
+        WindowClusters { clusters, scenes }
     }
 }
 
-/// Rows and paired differences of one test set.
+/// The paired test of `row` (per seed) against `rel` (per seed) for `m`, with the change
+/// in % of the reference's mean.
+fn test_pair(
+    c: &WindowClusters,
+    m: OlMetric,
+    row: &SeedScores,
+    rel: &SeedScores,
+    seeded: bool,
+) -> (PairTest, f64, [f64; 2]) {
+    let t = pair_test(
+        &seed_values(row, m),
+        &seed_values(rel, m),
+        &c.clusters,
+        &c.scenes,
+        seeded,
+    );
+    let base = mean(
+        &seed_values(rel, m)
+            .iter()
+            .flatten()
+            .filter_map(|v| *v)
+            .collect::<Vec<_>>(),
+    );
+    let pct = 100.0 * t.mean_diff / base;
+    let ci = [100.0 * t.ci95[0] / base, 100.0 * t.ci95[1] / base];
+    (t, pct, ci)
+}
+
+/// The learned scores of one seed set (main or replicate).
+struct SeedSet<'a> {
+    learned: &'a BTreeMap<Variant, SeedScores>,
+    baselines: &'a [(&'static str, SeedScores); 2],
+}
+
+/// Rows and paired differences of one test set; `folds` are the cross-validation folds
+/// (empty for the val split).
 fn split_report(
     o: &CompareOptions,
     parts: &Parts,
+    folds: &[Vec<String>],
     bar: &indicatif::ProgressBar,
 ) -> Result<SplitReport> {
-    let learned = learned_scores(o, parts, bar)?;
+    let learned = learned_scores(o, &o.seeds, parts, bar)?;
+    let replicate = if o.replicate_seeds.is_empty() {
+        None
+    } else {
+        Some(learned_scores(o, &o.replicate_seeds, parts, bar)?)
+    };
     let [cv, lr] = baseline_scores(o, parts)?;
-    let mut rows = Vec::new();
-    let mut pairs = Vec::new();
-    let mut push_pairs =
-        |name: &str, against: &str, l: Loss, row: &SeedScores, rel: &SeedScores| {
-            for m in PAIRED_METRICS {
-                let m = m.unwrap_or(OlMetric::loss(l));
-                pairs.push(paired(o, name, against, l, m, row, rel));
-            }
-        };
     let baselines = [
         ("constant-velocity", vec![cv.clone()]),
         ("linear-regression", vec![lr.clone()]),
     ];
+    let clusters = WindowClusters::new(&cv, folds);
+    // (planner, against, loss, metric, row, reference, primary), resolved per seed set.
+    type Key = (String, String, Loss, OlMetric, Ref, Ref, bool);
+    #[derive(Clone, Copy)]
+    enum Ref {
+        Learned(Variant),
+        Baseline(usize),
+    }
+    let mut keys: Vec<Key> = Vec::new();
+    let mut rows = Vec::new();
     for &l in &o.losses {
+        let mut push = |name: String, against: String, row: Ref, rel: Ref, primary_pair: bool| {
+            for m in PAIRED_METRICS {
+                let trained = m.is_none();
+                let m = m.unwrap_or(OlMetric::loss(l));
+                keys.push((
+                    name.clone(),
+                    against.clone(),
+                    l,
+                    m,
+                    row,
+                    rel,
+                    primary_pair && trained,
+                ));
+            }
+        };
         for (k, &inputs) in o.inputs.iter().enumerate() {
             for &e in &o.encodings {
                 let v = (inputs, e, l);
                 rows.push(row(&o.row_name(v), l.name(), &learned[&v]));
             }
             let rel_v = (inputs, Encoding::Relative, l);
-            let Some(rel) = learned.get(&rel_v) else {
+            if !learned.contains_key(&rel_v) {
                 continue;
-            };
+            }
             let rel_name = o.row_name(rel_v);
             for &e in o.encodings.iter().filter(|e| **e != Encoding::Relative) {
                 let v = (inputs, e, l);
-                push_pairs(&o.row_name(v), &rel_name, l, &learned[&v], rel);
+                push(
+                    o.row_name(v),
+                    rel_name.clone(),
+                    Ref::Learned(v),
+                    Ref::Learned(rel_v),
+                    true,
+                );
             }
             // The baselines against relative with the first (reference) input set.
             if k == 0 {
-                for (name, scores) in &baselines {
-                    push_pairs(name, &rel_name, l, scores, rel);
+                for (b, (name, _)) in baselines.iter().enumerate() {
+                    push(
+                        name.to_string(),
+                        rel_name.clone(),
+                        Ref::Baseline(b),
+                        Ref::Learned(rel_v),
+                        false,
+                    );
                 }
             }
         }
@@ -380,16 +438,76 @@ fn split_report(
         for &inputs in o.inputs.iter().skip(1) {
             for &e in &o.encodings {
                 let (v, r) = ((inputs, e, l), (o.inputs[0], e, l));
-                push_pairs(
-                    &o.row_name(v),
-                    &o.row_name(r),
-                    l,
-                    &learned[&v],
-                    &learned[&r],
+                push(
+                    o.row_name(v),
+                    o.row_name(r),
+                    Ref::Learned(v),
+                    Ref::Learned(r),
+                    false,
                 );
             }
         }
     }
+    let run_set = |set: &SeedSet| -> Vec<(PairTest, f64, [f64; 2])> {
+        let get = |r: Ref| match r {
+            Ref::Learned(v) => &set.learned[&v],
+            Ref::Baseline(b) => &set.baselines[b].1,
+        };
+        let mut tests: Vec<(PairTest, f64, [f64; 2])> = keys
+            .iter()
+            .map(|(_, _, _, m, row, rel, _)| {
+                let seeded = matches!(row, Ref::Learned(_)) || matches!(rel, Ref::Learned(_));
+                test_pair(&clusters, *m, get(*row), get(*rel), seeded)
+            })
+            .collect();
+        let primary: Vec<bool> = keys.iter().map(|k| k.6).collect();
+        decide_family(
+            &mut tests.iter_mut().map(|t| &mut t.0).collect::<Vec<_>>(),
+            &primary,
+        );
+        tests
+    };
+    let main = run_set(&SeedSet {
+        learned: &learned,
+        baselines: &baselines,
+    });
+    let rep = replicate.as_ref().map(|r| {
+        run_set(&SeedSet {
+            learned: r,
+            baselines: &baselines,
+        })
+    });
+    let pairs = keys
+        .iter()
+        .enumerate()
+        .map(|(i, (name, against, l, m, _, _, primary))| {
+            let (test, change_pct, change_pct_ci95) = main[i].clone();
+            let replication = rep.as_ref().map(|r| {
+                let (t, pct, _) = r[i].clone();
+                OlReplication {
+                    seeds: o.replicate_seeds.clone(),
+                    replicated: t.verdict == test.verdict,
+                    test: t,
+                    change_pct: pct,
+                }
+            });
+            Paired {
+                planner: name.clone(),
+                against: against.clone(),
+                loss: l.name().into(),
+                metric: *m,
+                family: if *primary {
+                    Family::Primary
+                } else {
+                    Family::Exploratory
+                },
+                test,
+                change_pct,
+                change_pct_ci95,
+                replication,
+            }
+        })
+        .collect();
     rows.push(row("constant-velocity", "-", &vec![cv.clone()]));
     rows.push(row("linear-regression", "-", &vec![lr]));
     let mut scenes: Vec<&str> = cv.iter().map(|w| w.scene.as_str()).collect();
@@ -402,6 +520,9 @@ fn split_report(
         paired: pairs,
     })
 }
+
+/// The method of every open-loop verdict, as the report states it.
+pub const METHOD: &str = "paired on the same windows; 95% t-intervals over clusters (folds in cross-validation, scenes on the val split) × training seeds, two-way random effects with Satterthwaite df; a verdict needs 6 scenes, p < 0.05 (Holm-adjusted in the primary family: each encoding against relative on its trained loss) and 4 of 5 seeds agreeing";
 
 /// Run the comparison. `train_logs`/`val_logs` are the official splits; CV uses both.
 pub fn run_compare(
@@ -419,7 +540,7 @@ pub fn run_compare(
     let trainings = opts.inputs.len()
         * opts.encodings.len()
         * opts.losses.len()
-        * opts.seeds.len()
+        * (opts.seeds.len() + opts.replicate_seeds.len())
         * (1 + folds.len());
     let bar = crate::util::progress::bar(
         (trainings * opts.base.epochs) as u64,
@@ -427,7 +548,12 @@ pub fn run_compare(
         "epochs",
         true,
     );
-    let val = split_report(opts, &vec![(train_logs.to_vec(), val_logs.to_vec())], &bar)?;
+    let val = split_report(
+        opts,
+        &vec![(train_logs.to_vec(), val_logs.to_vec())],
+        &[],
+        &bar,
+    )?;
     let cv = if folds.is_empty() {
         None
     } else {
@@ -439,13 +565,28 @@ pub fn run_compare(
                 (tr, te)
             })
             .collect();
-        Some(split_report(opts, &parts, &bar)?)
+        Some(split_report(opts, &parts, &folds, &bar)?)
     };
     bar.finish_and_clear();
+    let route_readers: Vec<String> = opts
+        .inputs
+        .iter()
+        .filter(|i| i.has(crate::observation::InputGroup::Route))
+        .map(|i| format!("the rows with inputs [{i}]"))
+        .collect();
+    let privileged = crate::output::report::Privileged::route(
+        crate::data::types::LogSource::Nuscenes,
+        route_readers,
+    )
+    .into_iter()
+    .collect();
     Ok(CompareReport {
         attribution: NUSCENES_ATTRIBUTION.into(),
         data: opts.data_label.clone(),
         seeds: opts.seeds.clone(),
+        replicate_seeds: opts.replicate_seeds.clone(),
+        method: METHOD.into(),
+        privileged,
         spec: opts.base.clone(),
         inputs: opts.inputs.clone(),
         val,
@@ -485,36 +626,87 @@ fn table(out: &mut String, rows: &[Row]) {
     }
 }
 
+fn ci_pct(ci: [f64; 2]) -> String {
+    if ci.iter().any(|v| v.is_nan()) {
+        "[-, -]".into()
+    } else {
+        format!("[{:+.1}%, {:+.1}%]", ci[0], ci[1])
+    }
+}
+
+fn p_cell(t: &PairTest) -> String {
+    let f = |p: f64| {
+        if p.is_nan() {
+            "-".to_string()
+        } else if p < 0.001 {
+            "<0.001".to_string()
+        } else {
+            format!("{p:.3}")
+        }
+    };
+    match t.p_holm {
+        Some(h) => format!("{} (Holm {})", f(t.p_value), f(h)),
+        None => f(t.p_value),
+    }
+}
+
+fn replication_cell(q: &OlReplication) -> String {
+    format!(
+        "seeds {}: {:+.1}%, {} ({})",
+        seeds_text(&q.seeds),
+        q.change_pct,
+        q.test.verdict.text(q.test.scenes),
+        if q.replicated {
+            "replicated"
+        } else {
+            "not replicated"
+        }
+    )
+}
+
 fn paired_table(out: &mut String, rows: &[Paired]) {
     let _ = writeln!(
         out,
-        "| row | vs | trained loss | metric | windows / scenes | mean diff | scene-bootstrap 95% CI | change | 95% CI | per-seed diffs | verdict |"
+        "| row | vs | trained loss | metric | family | windows / scenes / clusters | mean diff | 95% CI | change | 95% CI | p | per-seed diffs | verdict | replication |"
     );
-    let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for p in rows {
-        let seeds: Vec<String> = p.per_seed.iter().map(|v| format!("{v:+.3}")).collect();
+        let t = &p.test;
+        let seeds: Vec<String> = t.per_seed.iter().map(|v| format!("{v:+.3}")).collect();
+        let rep = p
+            .replication
+            .as_ref()
+            .map_or("-".to_string(), replication_cell);
+        let ci = if t.ci95.iter().any(|v| v.is_nan()) {
+            "[-, -]".to_string()
+        } else {
+            format!("[{:+.4}, {:+.4}]", t.ci95[0], t.ci95[1])
+        };
         let _ = writeln!(
             out,
-            "| {} | {} | {} | {} | {} / {} | {:+.4} | [{:+.4}, {:+.4}] | {:+.1}% | [{:+.1}%, {:+.1}%] | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} / {} / {} | {:+.4} | {} | {:+.1}% | {} | {} | {} | {} | {} |",
             p.planner,
             p.against,
             p.loss,
             p.metric.name(),
-            p.windows,
-            p.scenes,
-            p.mean_diff,
-            p.ci95[0],
-            p.ci95[1],
+            p.family.as_str(),
+            t.n,
+            t.scenes,
+            t.clusters,
+            t.mean_diff,
+            ci,
             p.change_pct,
-            p.change_pct_ci95[0],
-            p.change_pct_ci95[1],
+            ci_pct(p.change_pct_ci95),
+            p_cell(t),
             seeds.join(" "),
-            p.verdict.as_str()
+            t.verdict.text(t.scenes),
+            rep
         );
     }
 }
 
-/// The paper's claim (15% lower loss than relative) against the paired results.
+/// The paper's claim (15% lower loss than relative) against the paired results (the
+/// primary family).
 pub fn claim_verdict(paired: &[Paired]) -> String {
     let mut out = String::new();
     for p in paired.iter().filter(|p| {
@@ -522,27 +714,35 @@ pub fn claim_verdict(paired: &[Paired]) -> String {
             && p.against.starts_with("relative")
             && matches!(p.metric, OlMetric::LossL1 | OlMetric::LossL2)
     }) {
-        let claim = if p.verdict == Verdict::HoldsLower && p.change_pct_ci95[1] <= -15.0 {
-            "the claim holds: 15% or more lower, with 95% confidence and the seeds agreeing"
-        } else if p.verdict == Verdict::HoldsLower {
-            "lower, but by less than the claimed 15%"
-        } else if p.verdict == Verdict::HoldsHigher {
-            "the claim does not hold: the loss is higher than relative's"
-        } else {
-            "the claim does not hold: residual-chain and relative are not distinguishable on this data"
+        let t = &p.test;
+        let claim = match t.verdict {
+            Verdict::HoldsLower if p.change_pct_ci95[1] <= -15.0 => {
+                "the claim holds: 15% or more lower, with 95% confidence and the seeds agreeing"
+            }
+            Verdict::HoldsLower => "lower, but by less than the claimed 15%",
+            Verdict::HoldsHigher => "the claim does not hold: the loss is higher than relative's",
+            Verdict::TooFewScenes => "too few scenes for a verdict",
+            Verdict::NotDistinguishable => {
+                "the claim does not hold: residual-chain and relative are not distinguishable on this data"
+            }
         };
-        let seeds: Vec<String> = p.per_seed.iter().map(|v| format!("{v:+.4}")).collect();
+        let seeds: Vec<String> = t.per_seed.iter().map(|v| format!("{v:+.4}")).collect();
+        let rep = p
+            .replication
+            .as_ref()
+            .map_or(String::new(), |q| format!(" Replicate {}.", replication_cell(q)));
         let _ = writeln!(
             out,
-            "- {} loss: {} vs {} {:+.1}% (scene-bootstrap 95% CI [{:+.1}%, {:+.1}%]; {} windows from {} scenes; per-seed differences {}). The paper claims −15%: {claim}.",
+            "- {} loss: {} vs {} {:+.1}% (95% CI {}; {} windows from {} scenes in {} clusters; p {}; per-seed differences {}). The paper claims −15%: {claim}.{rep}",
             p.loss.to_uppercase(),
             p.planner,
             p.against,
             p.change_pct,
-            p.change_pct_ci95[0],
-            p.change_pct_ci95[1],
-            p.windows,
-            p.scenes,
+            ci_pct(p.change_pct_ci95),
+            t.n,
+            t.scenes,
+            t.clusters,
+            p_cell(t),
             seeds.join(", ")
         );
     }
@@ -591,10 +791,17 @@ pub fn render_markdown(r: &CompareReport, command: &str) -> String {
             .join(", "),
         s.inputs
     );
-    let _ = writeln!(
-        out,
-        "Statistics: each window's figure is its mean over the seeds; paired differences are bootstrapped by scene (a scene's overlapping windows are resampled together); a difference holds only if its 95% interval excludes 0 and at least 4 of 5 seeds agree in sign.\n"
-    );
+    let _ = writeln!(out, "Statistics: {}.\n", r.method);
+    if !r.replicate_seeds.is_empty() {
+        let _ = writeln!(
+            out,
+            "Every comparison was re-run with the replicate seeds {}; the replication column says whether its verdict was the same.\n",
+            seeds_text(&r.replicate_seeds)
+        );
+    }
+    for p in &r.privileged {
+        let _ = writeln!(out, "Privileged input: {}.\n", p.line());
+    }
     let _ = writeln!(out, "## The paper's claim\n");
     let source = r.cv.as_ref().unwrap_or(&r.val);
     let _ = writeln!(out, "{}", claim_verdict(&source.paired));

@@ -3,12 +3,14 @@
 //! commands.
 
 pub mod check;
+pub mod calibrate;
 pub mod compare;
 pub mod planners;
 pub mod run;
 pub mod scenario;
 pub mod sources;
 pub mod train;
+pub mod verdicts;
 
 use std::path::PathBuf;
 

@@ -24,7 +24,7 @@ use super::scenario::{HIGHWAY_ENV, LoadedScenario};
 use super::sources::{SCENARIONET_VERSION, load_logs, training_logs};
 use crate::data::types::DrivingLog;
 use crate::learn::checkpoint::{
-    TRAINING_KEY_FILE, load_planner, load_planner_files, write_checkpoint_files,
+    TRAINING_KEY_FILE, TrainingAmount, load_planner, load_planner_files, write_checkpoint_files,
 };
 use crate::learn::onpolicy::{DaggerWorlds, HighwayWorlds};
 use crate::learn::train::{DataSpec, TrainMode, TrainSpec, train_with_worlds, training_windows};
@@ -57,21 +57,36 @@ pub struct PlannerRow {
     pub name: String,
     pub kind: RowKind,
     pub encoding: Option<Encoding>,
+    /// The input groups the row's planners read (`None`: the expert).
+    pub inputs: Option<crate::observation::InputSet>,
     /// How the planners were obtained, for the report.
     pub origin: String,
+    /// The scenario's seeds, then the replicate seeds (`planner.replicate_seeds`).
     pub seeds: Vec<SeedDrivers>,
+    /// How many of `seeds` (at the end) are replicate seeds.
+    pub replicate: usize,
+    /// How much training the row's planners had (the scenario's seeds; `None` for untrained
+    /// rows).
+    pub training: Option<crate::output::report::TrainingSummary>,
 }
 
 impl PlannerRow {
-    /// The training seeds of the row (empty for baselines and the expert).
+    /// The scenario's training seeds of the row (empty for baselines and the expert).
     pub fn seed_list(&self) -> Vec<u64> {
-        self.seeds.iter().filter_map(|s| s.seed).collect()
+        self.seeds[..self.main_seeds()]
+            .iter()
+            .filter_map(|s| s.seed)
+            .collect()
+    }
+    /// How many of `seeds` are the scenario's own (the rest replicate them).
+    pub fn main_seeds(&self) -> usize {
+        self.seeds.len() - self.replicate
     }
 }
 
 /// Version of the training code in the planner cache key: bump it whenever training or
 /// its inputs change, so that old cache entries are never taken for new ones.
-pub const TRAINING_CODE_VERSION: &str = "training-v3 (scene-aware inputs)";
+pub const TRAINING_CODE_VERSION: &str = "training-v4 (checkpoints record their training amount)";
 
 /// Version of the features of a scene group, hashed into the keys of planners that read it
 /// (`None`: unchanged since the first version). Bump it whenever the group's features change.
@@ -169,7 +184,7 @@ pub fn cached_planner(
     version: &str,
     logs: &[DrivingLog],
 ) -> Result<crate::planner::LearnedPlanner> {
-    cached_planner_with(ctx, spec, version, logs, None)
+    Ok(cached_planner_with(ctx, spec, version, logs, None)?.0)
 }
 
 /// [`cached_planner`] with DAgger's rollouts in `worlds` (used by mode `dagger` only; its
@@ -180,7 +195,7 @@ pub fn cached_planner_with(
     version: &str,
     logs: &[DrivingLog],
     worlds: Option<&dyn DaggerWorlds>,
-) -> Result<crate::planner::LearnedPlanner> {
+) -> Result<(crate::planner::LearnedPlanner, Option<TrainingAmount>)> {
     let worlds = worlds.filter(|_| spec.mode == TrainMode::Dagger);
     let key = training_key_with(
         spec,
@@ -208,7 +223,7 @@ pub fn cached_planner_with(
                 } else if cfg.data.train_scenes != names {
                     "was trained on other scenes".to_string()
                 } else {
-                    return Ok(p);
+                    return Ok((p, cfg.training));
                 }
             }
             Err(e) => format!("is unreadable ({e:#})"),
@@ -224,7 +239,7 @@ pub fn cached_planner_with(
     let key_line = format!("{key}\n");
     write_checkpoint_files(&dir, &trained, &[(TRAINING_KEY_FILE, key_line.as_bytes())])
         .with_context(|| format!("caching the trained planner in {}", dir.display()))?;
-    Ok(trained.planner)
+    Ok((trained.planner, trained.config.training))
 }
 
 /// One training job: a spec on some training logs.
@@ -236,10 +251,13 @@ struct Job<'a> {
     worlds: Option<&'a dyn DaggerWorlds>,
 }
 
+/// A trained planner and how much training it had.
+type Trained = (SharedPlanner, Option<TrainingAmount>);
+
 /// Train (or fetch) every job on the context's threads; results in job order.
-fn train_all(ctx: &RunContext, jobs: &[Job<'_>]) -> Result<Vec<SharedPlanner>> {
+fn train_all(ctx: &RunContext, jobs: &[Job<'_>]) -> Result<Vec<Trained>> {
     let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<SharedPlanner>>>> =
+    let results: Mutex<Vec<Option<Result<Trained>>>> =
         Mutex::new((0..jobs.len()).map(|_| None).collect());
     let bar = crate::util::progress::bar(jobs.len() as u64, "train", "planners", ctx.progress);
     std::thread::scope(|scope| {
@@ -252,7 +270,7 @@ fn train_all(ctx: &RunContext, jobs: &[Job<'_>]) -> Result<Vec<SharedPlanner>> {
                     }
                     let job = &jobs[j];
                     let r = cached_planner_with(ctx, &job.spec, job.version, job.logs, job.worlds)
-                        .map(|p| Arc::new(p) as SharedPlanner);
+                        .map(|(p, t)| (Arc::new(p) as SharedPlanner, t));
                     results.lock().expect("no worker panics holding the lock")[j] = Some(r);
                     bar.inc(1);
                 }
@@ -388,12 +406,30 @@ fn variants(sc: &LoadedScenario, base: &TrainSpec) -> Result<Vec<(String, TrainS
         .collect())
 }
 
-/// How a variant was trained, for the report.
-fn describe_spec(s: &TrainSpec) -> String {
+/// The source a scenario's data version drives: the nuScenes tables, a ScenarioNet
+/// conversion, or highway-env.
+pub fn driven_source(version: &str) -> crate::data::types::LogSource {
+    use crate::data::types::LogSource;
+    match version {
+        HIGHWAY_ENV => LogSource::HighwayEnv,
+        SCENARIONET_VERSION => LogSource::ScenarioNet,
+        _ => LogSource::Nuscenes,
+    }
+}
+
+/// How a variant was trained, for the report; a route input is named privileged, with what
+/// the route is on the driven data (`version`).
+fn describe_spec(s: &TrainSpec, version: &str) -> String {
     let mut d = format!(
-        "{} {} {} epochs, inputs {}",
-        s.encoding, s.loss, s.epochs, s.inputs
+        "{} {} {} epochs, mode {}, inputs {}",
+        s.encoding, s.loss, s.epochs, s.mode, s.inputs
     );
+    if s.inputs.has(crate::observation::InputGroup::Route) {
+        d.push_str(&format!(
+            " ({})",
+            crate::observation::scene::route_privilege(driven_source(version))
+        ));
+    }
     if s.state_dropout > 0.0 {
         d.push_str(&format!(", state dropout {}", s.state_dropout));
     }
@@ -415,7 +451,9 @@ fn inline_rows(
         .clone()
         .context("planner needs `checkpoint`, `train` or `expert`")?;
     let variants = variants(sc, &base)?;
-    let seeds = p.seeds.clone().unwrap_or_else(|| vec![base.seed]);
+    let main_seeds = p.seeds.clone().unwrap_or_else(|| vec![base.seed]);
+    let replicate = p.replicate_seeds.clone().unwrap_or_default();
+    let seeds: Vec<u64> = main_seeds.iter().chain(&replicate).copied().collect();
     let f = folds(ctx, sc, scenes, logs, version)?;
     // highway-env DAgger: one rollout world per dagger job (it carries the job's spec).
     let mut worlds: Vec<Option<HighwayWorlds>> = Vec::new();
@@ -467,11 +505,15 @@ fn inline_rows(
     let mut k = 0;
     for (name, spec) in &variants {
         let mut per_seed = Vec::new();
-        for &seed in &seeds {
+        let mut amounts = Vec::new();
+        for (si, &seed) in seeds.iter().enumerate() {
             let mut by_scene = BTreeMap::new();
             for (_, driven) in &f.parts {
                 for n in driven {
-                    by_scene.insert(n.clone(), Driver::Planner(trained[k].clone()));
+                    by_scene.insert(n.clone(), Driver::Planner(trained[k].0.clone()));
+                }
+                if si < main_seeds.len() {
+                    amounts.push(trained[k].1);
                 }
                 k += 1;
             }
@@ -484,12 +526,20 @@ fn inline_rows(
             name: name.clone(),
             kind: RowKind::Learned,
             encoding: Some(spec.encoding),
+            inputs: Some(spec.inputs),
             origin: format!(
-                "inline spec ({}, seeds {seeds:?}) {}{transfer}",
-                describe_spec(spec),
+                "inline spec ({}, seeds {main_seeds:?}{}) {}{transfer}",
+                describe_spec(spec, version),
+                if replicate.is_empty() {
+                    String::new()
+                } else {
+                    format!(", replicated with seeds {replicate:?}")
+                },
                 f.describe
             ),
             seeds: per_seed,
+            replicate: replicate.len(),
+            training: crate::output::report::TrainingSummary::of(&amounts),
         });
     }
     if p.baselines {
@@ -529,11 +579,14 @@ fn baseline_rows(
         name: name.into(),
         kind: RowKind::Baseline,
         encoding: None,
+        inputs: Some(crate::observation::InputSet::ego()),
         origin,
         seeds: vec![SeedDrivers {
             seed: None,
             by_scene,
         }],
+        replicate: 0,
+        training: None,
     };
     Ok(vec![
         row(
@@ -579,10 +632,9 @@ fn checkpoint_rows(
         .filter(|n| cfg.data.train_scenes.contains(n))
         .count();
     let origin = format!(
-        "checkpoint {} ({} {} seed {}; trained on {} {} scenes{}{})",
+        "checkpoint {} ({}, seed {}; trained on {} {} scenes{}{})",
         ck.display(),
-        cfg.train.encoding,
-        cfg.train.loss,
+        describe_spec(&cfg.train, version),
         cfg.train.seed,
         cfg.data.train_scenes.len(),
         cfg.data.version,
@@ -602,11 +654,14 @@ fn checkpoint_rows(
         name: cfg.train.encoding.to_string(),
         kind: RowKind::Learned,
         encoding: Some(cfg.train.encoding),
+        inputs: Some(cfg.train.inputs),
         origin,
         seeds: vec![SeedDrivers {
             seed: Some(cfg.train.seed),
             by_scene: scenes.iter().map(|n| (n.clone(), driver.clone())).collect(),
         }],
+        replicate: 0,
+        training: cfg.training.and_then(|t| crate::output::report::TrainingSummary::of(&[Some(t)])),
     }];
     if sc.scenario.planner.baselines && cfg.data.version != HIGHWAY_ENV {
         let train_logs = load_logs(ctx, &cfg.data.version, &cfg.data.train_scenes, true)?;
@@ -634,12 +689,13 @@ pub fn build_planners(
     version: &str,
 ) -> Result<Vec<PlannerRow>> {
     let p = &sc.scenario.planner;
-    // In highway-env `expert = true` adds the IDM expert's row beside the planners (run.rs).
-    if p.expert && version != HIGHWAY_ENV {
-        return Ok(vec![PlannerRow {
-            name: crate::planner::expert::EXPERT_NAME.into(),
+    // In highway-env `expert = true` adds the IDM expert's row beside the planners (run.rs);
+    // on logs it adds the log expert's row after them (or is the only row).
+    let expert_row = || PlannerRow {
+        name: crate::planner::expert::EXPERT_NAME.into(),
             kind: RowKind::Expert,
             encoding: None,
+            inputs: None,
             origin: "the log itself replayed through the controller and dynamics".into(),
             seeds: vec![SeedDrivers {
                 seed: None,
@@ -648,10 +704,19 @@ pub fn build_planners(
                     .map(|n| (n.clone(), Driver::LogExpert))
                     .collect(),
             }],
-        }]);
+            replicate: 0,
+            training: None,
+    };
+    let log_expert = p.expert && version != HIGHWAY_ENV;
+    let mut rows = if p.checkpoint.is_some() {
+        checkpoint_rows(ctx, sc, scenes, version)?
+    } else if p.train.is_some() {
+        inline_rows(ctx, sc, scenes, logs, version)?
+    } else {
+        Vec::new()
+    };
+    if log_expert {
+        rows.push(expert_row());
     }
-    if p.checkpoint.is_some() {
-        return checkpoint_rows(ctx, sc, scenes, version);
-    }
-    inline_rows(ctx, sc, scenes, logs, version)
+    Ok(rows)
 }

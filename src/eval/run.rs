@@ -1,7 +1,7 @@
 //! `sim-eval run NAME`: resolve the scenario, build its planner rows, drive every episode of
 //! every row and training seed closed loop next to its open-loop counterpart, and aggregate:
-//! per row, pooled over seeds; per episode, averaged over seeds; paired differences of every
-//! row against the first with scene-bootstrap intervals and per-seed signs.
+//! per row, pooled over seeds; per episode, averaged over seeds; and the scenario's paired
+//! comparisons ([`super::verdicts`]), on the scenario's seeds and on its replicate seeds.
 //!
 //! Episodes run on the context's worker threads and are collected in a fixed order, so the
 //! thread count cannot change a number.
@@ -12,16 +12,17 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::RunContext;
-use super::planners::{Driver, PlannerRow, SeedDrivers, build_planners};
+use super::compare::scene_folds;
+use super::planners::{Driver, PlannerRow, SeedDrivers, build_planners, driven_source};
 use super::scenario::{HIGHWAY_ENV, LoadedScenario};
 use super::sources::{SCENARIONET_VERSION, source_logs};
-use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
-use crate::metrics::{
-    EpisodeMean, EpisodeMetrics, Metric, aggregate, episode_means, episode_metrics,
-};
-use crate::observation::LogScene;
+use super::verdicts::{RowEpisodes, paired_episodes};
+use crate::data::types::{DrivingLog, LogSource, NUSCENES_ATTRIBUTION};
+use crate::metrics::{EpisodeMetrics, Metric, aggregate, episode_means, episode_metrics};
+use crate::observation::{InputGroup, LogScene};
 use crate::output::report::{
-    PairedEpisodes, PlannerResult, REPORT_FORMAT, RowKind, RunOutput, RunReport, SeedValues,
+    PairedEpisodes, PlannerResult, Privileged, REPORT_FORMAT, RowKind, RunOutput, RunReport,
+    SeedValues, VerdictRules,
 };
 use crate::planner::{LogExpert, Planner};
 use crate::sim::dynamics::{DynamicsKind, Limits};
@@ -30,34 +31,25 @@ use crate::sim::log_replay::{LoopConfig, drive_logs, episode_starts};
 use crate::sim::rollout::NoiseConfig;
 use crate::sim::trace::EpisodeTrace;
 use crate::util::progress;
-use crate::util::stats::{Verdict, cluster_bootstrap_mean_ci};
 
-/// Metrics compared pairwise between rows.
-pub const PAIRED_RUN_METRICS: [Metric; 9] = [
-    Metric::DMean,
-    Metric::DFinal,
-    Metric::DLatMean,
-    Metric::DLatFinal,
-    Metric::DLonMean,
-    Metric::TimeToDivergence,
-    Metric::GapFinal,
-    Metric::CollisionRate,
-    Metric::StallRate,
-];
-/// Bootstrap resamples of the paired intervals.
-pub const BOOTSTRAP_RESAMPLES: usize = 2000;
-/// Seed of the bootstrap resampling.
-pub const BOOTSTRAP_SEED: u64 = 0xc105ed;
-
-/// One row's results: per seed (in the row's seed order), per episode, the metrics; and the
-/// traces of the first seed (for recordings).
-struct RowRun {
-    metrics: Vec<Vec<EpisodeMetrics>>,
-    traces: Vec<EpisodeTrace>,
+/// One row's results: per seed (in the row's seed order, replicate seeds last), per episode,
+/// the metrics; and the traces of the first seed (for recordings).
+pub struct RowRun {
+    pub metrics: Vec<Vec<EpisodeMetrics>>,
+    pub traces: Vec<EpisodeTrace>,
 }
 
-/// The episode starts of every log; scenes without one are named on stderr.
-fn list_episodes(sc: &LoadedScenario, logs: &[DrivingLog]) -> Result<Vec<(usize, i64)>> {
+/// One closed-loop episode: the log, the start, and whether the start offset is mirrored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Episode {
+    log: usize,
+    t0: i64,
+    mirrored: bool,
+}
+
+/// The episode starts of every log (each twice, as given and mirrored, when the scenario
+/// perturbs its starts on both sides); scenes without one are named on stderr.
+fn list_episodes(sc: &LoadedScenario, logs: &[DrivingLog]) -> Result<Vec<Episode>> {
     let s = &sc.scenario;
     let mut episodes = Vec::new();
     let mut skipped = Vec::new();
@@ -76,7 +68,19 @@ fn list_episodes(sc: &LoadedScenario, logs: &[DrivingLog]) -> Result<Vec<(usize,
                 (b - a) as f64 * 1e-6
             ));
         }
-        episodes.extend(starts.into_iter().map(|t0| (i, t0)));
+        let q = &s.perturbation;
+        let sides: &[bool] = if q.both_sides && (q.lateral_m != 0.0 || q.heading_deg != 0.0) {
+            &[false, true]
+        } else {
+            &[false]
+        };
+        for t0 in starts {
+            episodes.extend(sides.iter().map(|&mirrored| Episode {
+                log: i,
+                t0,
+                mirrored,
+            }));
+        }
     }
     if episodes.is_empty() {
         bail!(
@@ -134,22 +138,19 @@ struct Batch {
 
 /// Split every (row, seed) into [`Batch`]es of episodes with the same driver (in episode
 /// order; a batch of a cross-validated row is one fold's held-out scenes).
-fn batches(
-    rows: &[PlannerRow],
-    logs: &[DrivingLog],
-    episodes: &[(usize, i64)],
-) -> Result<Vec<Batch>> {
+fn batches(rows: &[PlannerRow], logs: &[DrivingLog], episodes: &[Episode]) -> Result<Vec<Batch>> {
     let mut out = Vec::new();
     for (r, row) in rows.iter().enumerate() {
         for (s, drivers) in row.seeds.iter().enumerate() {
-            // Key: the planner's address, or the scene of a log expert.
-            let mut groups: Vec<((usize, usize), Vec<usize>)> = Vec::new();
-            for (e, &(li, _)) in episodes.iter().enumerate() {
+            // Key: the planner's address, or the scene of a log expert; and the side.
+            let mut groups: Vec<((usize, usize, bool), Vec<usize>)> = Vec::new();
+            for (e, ep) in episodes.iter().enumerate() {
+                let li = ep.log;
                 let key = match drivers.by_scene.get(&logs[li].name) {
                     Some(Driver::Planner(p)) => {
-                        (0, std::sync::Arc::as_ptr(p) as *const () as usize)
+                        (0, std::sync::Arc::as_ptr(p) as *const () as usize, ep.mirrored)
                     }
-                    Some(Driver::LogExpert) => (1, li),
+                    Some(Driver::LogExpert) => (1, li, ep.mirrored),
                     None => bail!("row {}: no planner for scene {}", row.name, logs[li].name),
                 };
                 match groups.iter_mut().find(|(k, _)| *k == key) {
@@ -167,19 +168,32 @@ fn batches(
     Ok(out)
 }
 
-/// The episodes of one batch with their shared driver, in lockstep ([`drive_logs`]).
+/// The episodes of one batch with their shared driver and side, in lockstep
+/// ([`drive_logs`]).
 fn drive_batch(
     rows: &[PlannerRow],
     batch: &Batch,
     scenes: &[LogScene<'_>],
-    episodes: &[(usize, i64)],
+    episodes: &[Episode],
     cfg: &LoopConfig,
 ) -> Result<Vec<EpisodeTrace>> {
     let eps: Vec<(&LogScene, i64)> = batch
         .episodes
         .iter()
-        .map(|&e| (&scenes[episodes[e].0], episodes[e].1))
+        .map(|&e| (&scenes[episodes[e].log], episodes[e].t0))
         .collect();
+    let mirrored = episodes[batch.episodes[0]].mirrored;
+    let mirror_cfg;
+    let cfg = if mirrored {
+        mirror_cfg = LoopConfig {
+            lateral_m: -cfg.lateral_m,
+            heading_rad: -cfg.heading_rad,
+            ..cfg.clone()
+        };
+        &mirror_cfg
+    } else {
+        cfg
+    };
     let log = eps[0].0.log;
     let expert = LogExpert { log };
     let planner: &dyn Planner = match rows[batch.row].seeds[batch.seed].by_scene.get(&log.name) {
@@ -191,7 +205,11 @@ fn drive_batch(
             log.name
         ),
     };
-    drive_logs(&eps, planner, cfg)
+    let mut traces = drive_logs(&eps, planner, cfg)?;
+    for t in &mut traces {
+        t.mirrored = mirrored;
+    }
+    Ok(traces)
 }
 
 /// Drive every (row, seed, episode) on the context's threads, a batch of episodes with the
@@ -201,7 +219,7 @@ fn drive_all(
     sc: &LoadedScenario,
     rows: &[PlannerRow],
     logs: &[DrivingLog],
-    episodes: &[(usize, i64)],
+    episodes: &[Episode],
     cfg: &LoopConfig,
 ) -> Result<Vec<RowRun>> {
     let jobs = batches(rows, logs, episodes)?;
@@ -307,81 +325,87 @@ fn row_result(row: &PlannerRow, metrics: &[Vec<EpisodeMetrics>]) -> PlannerResul
         encoding: row.encoding,
         origin: row.origin.clone(),
         seeds,
+        training: row.training,
         aggregate: aggregate(&pooled),
         per_seed,
         episodes: episode_means(metrics),
     }
 }
 
-/// Per-seed mean differences of `row` against `base` for `m`: seed by seed when both have
-/// seeds, against the other's only value when one has none, empty when neither has.
-fn per_seed_diffs(row: &PlannerResult, base: &PlannerResult, m: Metric) -> Vec<f64> {
-    let mean = |r: &PlannerResult| Metric::of_aggregate(m, &r.aggregate);
-    let at =
-        |r: &PlannerResult, k: usize| r.per_seed.get(k).and_then(|s| s.values.get(&m).copied());
-    match (row.per_seed.is_empty(), base.per_seed.is_empty()) {
-        (true, true) => Vec::new(),
-        (false, true) => (0..row.per_seed.len())
-            .filter_map(|k| Some(at(row, k)? - mean(base)?))
-            .collect(),
-        (true, false) => (0..base.per_seed.len())
-            .filter_map(|k| Some(mean(row)? - at(base, k)?))
-            .collect(),
-        (false, false) => (0..row.per_seed.len().min(base.per_seed.len()))
-            .filter_map(|k| Some(at(row, k)? - at(base, k)?))
-            .collect(),
+/// Each scene's cluster for the verdicts' intervals: its fold in cross-validation (the scenes
+/// of a fold are driven by one network per seed), else the scene itself.
+pub fn scene_clusters(sc: &LoadedScenario, scenes: &[String]) -> BTreeMap<String, String> {
+    let k = sc.scenario.planner.cv_folds;
+    if k == 0 || scenes.len() < k {
+        return scenes.iter().map(|n| (n.clone(), n.clone())).collect();
     }
+    let mut out = BTreeMap::new();
+    for (i, fold) in scene_folds(scenes, k).iter().enumerate() {
+        for n in fold {
+            out.insert(n.clone(), format!("fold {}", i + 1));
+        }
+    }
+    out
 }
 
-/// The paired difference of two rows' episodes for `m`.
-fn paired(row: &PlannerResult, base: &PlannerResult, m: Metric) -> PairedEpisodes {
-    let pairs: Vec<(f64, &str)> = row
-        .episodes
+/// The privileged inputs of a run's rows (the route, wherever a row reads it).
+fn privileged(rows: &[PlannerRow], source: LogSource) -> Vec<Privileged> {
+    let readers: Vec<String> = rows
         .iter()
-        .zip(&base.episodes)
-        .filter_map(|(a, b): (&EpisodeMean, &EpisodeMean)| {
-            Some((a.values.get(&m)? - b.values.get(&m)?, a.scene.as_str()))
+        .filter(|r| r.inputs.is_some_and(|i| i.has(InputGroup::Route)))
+        .map(|r| r.name.clone())
+        .collect();
+    Privileged::route(source, readers).into_iter().collect()
+}
+
+/// The report rows (over the scenario's seeds), their comparisons and the rules, from every
+/// row's per-seed episode metrics; `scenes[e]` is episode `e`'s scene.
+fn score(
+    sc: &LoadedScenario,
+    rows: &[PlannerRow],
+    runs: &[RowRun],
+    scenes: &[String],
+) -> Result<(Vec<PlannerResult>, Vec<PairedEpisodes>, VerdictRules)> {
+    let planners: Vec<PlannerResult> = rows
+        .iter()
+        .zip(runs)
+        .map(|(row, run)| row_result(row, &run.metrics[..row.main_seeds()]))
+        .collect();
+    let episodes: Vec<RowEpisodes> = rows
+        .iter()
+        .zip(runs)
+        .map(|(row, run)| RowEpisodes {
+            name: &row.name,
+            seeded: !row.seed_list().is_empty(),
+            main: &run.metrics[..row.main_seeds()],
+            replicate: &run.metrics[row.main_seeds()..],
         })
         .collect();
-    let diffs: Vec<f64> = pairs.iter().map(|p| p.0).collect();
-    let scenes: Vec<&str> = pairs.iter().map(|p| p.1).collect();
-    let (mean, lo, hi) =
-        cluster_bootstrap_mean_ci(&diffs, &scenes, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, 0.95);
-    let mut distinct = scenes.clone();
-    distinct.sort_unstable();
+    let mut distinct = scenes.to_vec();
+    distinct.sort();
     distinct.dedup();
-    let per_seed = per_seed_diffs(row, base, m);
-    PairedEpisodes {
-        planner: row.name.clone(),
-        baseline: base.name.clone(),
-        metric: m,
-        n: diffs.len(),
-        scenes: distinct.len(),
-        mean_diff: mean,
-        ci95: [lo, hi],
-        verdict: Verdict::judge([lo, hi], &per_seed),
-        per_seed,
-    }
-}
-
-/// Paired differences of every row against the first.
-pub fn paired_vs_first(rows: &[PlannerResult]) -> Vec<PairedEpisodes> {
-    let Some(base) = rows.first() else {
-        return Vec::new();
-    };
-    rows.iter()
-        .skip(1)
-        .flat_map(|r| PAIRED_RUN_METRICS.iter().map(move |&m| paired(r, base, m)))
-        .filter(|p| p.n > 0)
-        .collect()
+    let of = scene_clusters(sc, &distinct);
+    let clusters: Vec<String> = scenes.iter().map(|n| of[n].clone()).collect();
+    let replicate = sc
+        .scenario
+        .planner
+        .replicate_seeds
+        .clone()
+        .unwrap_or_default();
+    let (paired, rules) = paired_episodes(
+        &episodes,
+        &clusters,
+        scenes,
+        &sc.scenario.verdicts,
+        &replicate,
+    )
+    .with_context(|| sc.path.display().to_string())?;
+    Ok((planners, paired, rules))
 }
 
 /// Distinct scenes of the episodes.
-fn scene_count(rows: &[PlannerResult]) -> usize {
-    let mut s: Vec<&str> = rows
-        .first()
-        .map(|r| r.episodes.iter().map(|e| e.scene.as_str()).collect())
-        .unwrap_or_default();
+fn scene_count(scenes: &[String]) -> usize {
+    let mut s: Vec<&str> = scenes.iter().map(String::as_str).collect();
     s.sort_unstable();
     s.dedup();
     s.len()
@@ -410,11 +434,9 @@ pub fn run_scenario(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> 
     let rows = build_planners(ctx, sc, &scenes, &logs, &version)?;
     let cfg = loop_config(sc, dynamics);
     let runs = drive_all(ctx, sc, &rows, &logs, &episodes, &cfg)?;
-    let planners: Vec<PlannerResult> = rows
-        .iter()
-        .zip(&runs)
-        .map(|(row, run)| row_result(row, &run.metrics))
-        .collect();
+    let episode_scenes: Vec<String> = episodes.iter().map(|e| logs[e.log].name.clone()).collect();
+    let (planners, paired, verdicts) = score(sc, &rows, &runs, &episode_scenes)?;
+    let source_kind = driven_source(&version);
     let report = RunReport {
         format: REPORT_FORMAT.into(),
         scenario: sc.name.clone(),
@@ -424,16 +446,33 @@ pub fn run_scenario(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> 
         dynamics: dynamics.to_string(),
         horizon_s: s.horizon_s,
         episodes_per_planner: episodes.len(),
-        scenes: scene_count(&planners),
-        paired: paired_vs_first(&planners),
+        scenes: scene_count(&episode_scenes),
+        privileged: privileged(&rows, source_kind),
         planners,
+        verdicts,
+        paired,
     };
-    Ok(RunOutput {
+    Ok(finish(report, runs, logs, Vec::new(), episode_scenes))
+}
+
+/// The run's output, keeping every row's per-seed episode metrics (replicate seeds
+/// included) beside the report.
+fn finish(
+    report: RunReport,
+    runs: Vec<RowRun>,
+    logs: Vec<DrivingLog>,
+    episode_logs: Vec<Vec<DrivingLog>>,
+    episode_scenes: Vec<String>,
+) -> RunOutput {
+    let (metrics, traces) = runs.into_iter().map(|r| (r.metrics, r.traces)).unzip();
+    RunOutput {
         report,
-        traces: runs.into_iter().map(|r| r.traces).collect(),
+        traces,
         logs,
-        episode_logs: Vec::new(),
-    })
+        episode_logs,
+        metrics,
+        episode_scenes,
+    }
 }
 
 /// A highway-env scenario's `[highway]` table, checked.
@@ -465,17 +504,20 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
             name: crate::planner::expert::EXPERT_NAME.into(),
             kind: RowKind::Expert,
             encoding: None,
+            inputs: None,
             origin: "the IDM/MOBIL expert's plan, queried from every visited state (on a copy of the environment) at every replan, tracked by the same controller".into(),
             seeds: vec![SeedDrivers {
                 seed: None,
                 by_scene: names.iter().map(|n| (n.clone(), Driver::LogExpert)).collect(),
             }],
+            replicate: 0,
+            training: None,
         });
     }
     let total: usize = rows.iter().map(|r| r.seeds.len() * names.len()).sum();
     let bar = progress::bar(total as u64, &sc.name, "highway-env episodes", ctx.progress);
-    let (mut planners, mut traces, mut logs, mut episode_logs) =
-        (Vec::new(), Vec::new(), Vec::<DrivingLog>::new(), Vec::new());
+    let (mut runs, mut logs, mut episode_logs) =
+        (Vec::new(), Vec::<DrivingLog>::new(), Vec::new());
     for row in &rows {
         let mut metrics = vec![Vec::new(); row.seeds.len()];
         let (mut row_traces, mut row_logs) = (Vec::new(), Vec::new());
@@ -526,11 +568,14 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
                 bar.inc(1);
             }
         }
-        planners.push(row_result(row, &metrics));
-        traces.push(row_traces);
+        runs.push(RowRun {
+            metrics,
+            traces: row_traces,
+        });
         episode_logs.push(row_logs);
     }
     bar.finish_and_clear();
+    let (planners, paired, verdicts) = score(sc, &rows, &runs, &names)?;
     let transfer = planners.iter().any(|p| p.origin.contains("nuScenes"));
     let report = RunReport {
         format: REPORT_FORMAT.into(),
@@ -549,13 +594,10 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
         horizon_s: cfg.duration_s,
         episodes_per_planner: names.len(),
         scenes: names.len(),
-        paired: paired_vs_first(&planners),
+        privileged: privileged(&rows, LogSource::HighwayEnv),
         planners,
+        verdicts,
+        paired,
     };
-    Ok(RunOutput {
-        report,
-        traces,
-        logs,
-        episode_logs,
-    })
+    Ok(finish(report, runs, logs, episode_logs, names))
 }

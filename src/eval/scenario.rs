@@ -40,6 +40,20 @@ pub struct Scenario {
     /// highway-env settings (with `dynamics.model = "highway-env"`).
     #[serde(default)]
     pub highway: Option<crate::sim::highway::HighwayConfig>,
+    /// Which comparisons and metrics carry the verdicts that may be headlined.
+    #[serde(default)]
+    pub verdicts: VerdictSpec,
+}
+
+/// The scenario's declared tests (docs/metrics.md, "Verdicts").
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VerdictSpec {
+    /// The primary metrics: their verdicts on the compared pairs form one family,
+    /// Holm-adjusted, and only they may be headlined; every other verdict is exploratory.
+    pub primary: Vec<crate::metrics::Metric>,
+    /// The compared `[row, reference]` pairs; default: every row against the first.
+    pub comparisons: Option<Vec<[String; 2]>>,
 }
 
 fn default_horizon() -> f64 {
@@ -127,9 +141,10 @@ pub struct PlannerSpec {
     /// on the other folds' scenes (one planner per fold and encoding). 0: off.
     #[serde(default)]
     pub cv_folds: usize,
-    /// Drive the log itself (the expert as the planner): validates the loop. In highway-env
-    /// (beside `train` or `checkpoint`): add the IDM/MOBIL expert's row, its plan queried
-    /// from every visited state and tracked by the same controller.
+    /// Drive the log itself (the expert as the planner): validates the loop, and beside
+    /// `train` or `checkpoint` adds its row as the table's floor (what the loop itself costs
+    /// a perfect planner). In highway-env: the IDM/MOBIL expert's row, its plan queried from
+    /// every visited state and tracked by the same controller.
     #[serde(default)]
     pub expert: bool,
     /// Training seeds of every learned row (with an inline `train` spec): each episode's
@@ -140,6 +155,10 @@ pub struct PlannerSpec {
     /// dynamics (default true; fitted on the same training scenes as the learned rows).
     #[serde(default = "default_true")]
     pub baselines: bool,
+    /// A second, disjoint set of training seeds: every learned row is trained and driven again
+    /// with them, and every comparison says whether its verdict replicated there.
+    #[serde(default)]
+    pub replicate_seeds: Option<Vec<u64>>,
 }
 
 /// One named variant of the inline training spec.
@@ -232,6 +251,9 @@ pub struct Perturbation {
     pub steer_noise_std: f64,
     /// Seed of the actuation noise.
     pub seed: u64,
+    /// Drive every offset start twice: as given, and mirrored (−lateral_m, −heading_deg),
+    /// so a planner is not judged on one side only (ignored without an offset).
+    pub both_sides: bool,
 }
 
 impl Default for Perturbation {
@@ -243,6 +265,7 @@ impl Default for Perturbation {
             accel_noise_std: 0.0,
             steer_noise_std: 0.0,
             seed: 0,
+            both_sides: true,
         }
     }
 }
@@ -440,9 +463,9 @@ fn validate(s: &Scenario) -> Result<()> {
                 "planner needs exactly one of `checkpoint` or `train` (an inline spec) in highway-env; `expert = true` adds the IDM expert's row beside them"
             );
         }
-    } else if planners + p.expert as u8 != 1 {
+    } else if planners > 1 || planners + p.expert as u8 == 0 {
         bail!(
-            "planner needs exactly one of `checkpoint`, `train` (an inline spec) or `expert = true`"
+            "planner needs one of `checkpoint` or `train` (an inline spec), or `expert = true` alone; `expert = true` beside them adds the log expert's row"
         );
     }
     if p.cv_folds == 1 {
@@ -480,7 +503,63 @@ fn validate(s: &Scenario) -> Result<()> {
     if let Some(t) = &p.train {
         t.validate()?;
     }
+    validate_replicate_seeds(p)?;
+    validate_verdicts(&s.verdicts)?;
     validate_perturbation_and_thresholds(s)
+}
+
+/// `planner.replicate_seeds`: with an inline spec, non-empty, no seed twice, disjoint from
+/// `planner.seeds`.
+fn validate_replicate_seeds(p: &PlannerSpec) -> Result<()> {
+    let Some(rep) = &p.replicate_seeds else {
+        return Ok(());
+    };
+    let Some(train) = &p.train else {
+        bail!("planner.replicate_seeds needs an inline `train` spec (its rows are retrained)");
+    };
+    if rep.is_empty() {
+        bail!("planner.replicate_seeds is empty: list a second seed set, or leave it out");
+    }
+    let mut sorted = rep.clone();
+    sorted.sort_unstable();
+    sorted.dedup();
+    if sorted.len() != rep.len() {
+        bail!("planner.replicate_seeds {rep:?} lists a seed twice");
+    }
+    let seeds = p.seeds.clone().unwrap_or_else(|| vec![train.seed]);
+    if let Some(s) = rep.iter().find(|s| seeds.contains(s)) {
+        bail!(
+            "planner.replicate_seeds must be disjoint from planner.seeds {seeds:?}, but both list {s}"
+        );
+    }
+    Ok(())
+}
+
+/// `[verdicts]`: primary metrics among the compared ones, each once; comparisons of two
+/// different rows.
+fn validate_verdicts(v: &VerdictSpec) -> Result<()> {
+    let allowed = super::verdicts::PAIRED_RUN_METRICS;
+    for (i, m) in v.primary.iter().enumerate() {
+        if !allowed.contains(m) {
+            bail!(
+                "verdicts.primary: {} is not a compared metric (choose from {})",
+                m.name(),
+                allowed.iter().map(|m| m.name()).collect::<Vec<_>>().join(", ")
+            );
+        }
+        if v.primary[..i].contains(m) {
+            bail!("verdicts.primary lists {} twice", m.name());
+        }
+    }
+    if let Some(c) = &v.comparisons {
+        if c.is_empty() {
+            bail!("verdicts.comparisons is empty: list [row, reference] pairs, or leave it out");
+        }
+        if let Some([a, _]) = c.iter().find(|[a, b]| a == b) {
+            bail!("verdicts.comparisons compares the row {a:?} with itself");
+        }
+    }
+    Ok(())
 }
 
 /// `[perturbation]` and `[thresholds]`: finite, in range.

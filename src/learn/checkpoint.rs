@@ -39,6 +39,26 @@ pub struct CheckpointConfig {
     /// Epoch (1-based) whose weights were kept.
     pub best_epoch: usize,
     pub attribution: String,
+    /// How much optimisation the kept network had (absent in checkpoints written before it
+    /// was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training: Option<TrainingAmount>,
+}
+
+/// How much training a checkpoint's network had, so that the amount of data or of
+/// optimisation is not mistaken for the method (a DAgger network fits a larger data set).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TrainingAmount {
+    /// Training samples of the final fit (mirrored copies included).
+    pub dataset_size: usize,
+    /// Epochs the final fit ran.
+    pub epochs: usize,
+    /// Optimiser steps of the final fit, whose network is kept: epochs × batches.
+    pub optimizer_steps: u64,
+    /// Samples the final fit's optimiser saw: epochs × the data set.
+    pub samples_seen: u64,
+    /// Optimiser steps over every fit of the run (DAgger's earlier iterations included).
+    pub total_optimizer_steps: u64,
 }
 
 /// Attribution of outputs derived from a data version.
@@ -401,6 +421,7 @@ mod tests {
                 normalizer,
                 best_epoch: 1,
                 attribution: NUSCENES_ATTRIBUTION.into(),
+                training: None,
             },
             weights: crate::learn::mlp_fast::dense_safetensors(&inf.layers),
             planner,

@@ -641,6 +641,8 @@ pub(crate) fn train_dagger(
     let mut model = fit(spec, &windows, normalizer, holdout, data.clone(), progress)?;
     let mut report = OnPolicyReport::single(TrainMode::Dagger, windows.len());
     report.fits[0].fit_s = t.elapsed().as_secs_f64();
+    let steps = |m: &TrainedModel| m.config.training.map_or(0, |t| t.optimizer_steps);
+    let mut total_steps = steps(&model);
     for i in 1..=spec.dagger_iterations {
         let t = Instant::now();
         let (new, episodes) = dagger_samples_in(spec, worlds, &model.planner, i)?;
@@ -650,6 +652,7 @@ pub(crate) fn train_dagger(
         let (windows, normalizer) = augmented(spec, raw.clone());
         let t = Instant::now();
         model = fit(spec, &windows, normalizer, holdout, data.clone(), progress)?;
+        total_steps += steps(&model);
         report.fits.push(FitReport {
             iteration: i,
             beta: Some(dagger_beta(spec, i)),
@@ -659,6 +662,9 @@ pub(crate) fn train_dagger(
             rollout_s,
             fit_s: t.elapsed().as_secs_f64(),
         });
+    }
+    if let Some(t) = model.config.training.as_mut() {
+        t.total_optimizer_steps = total_steps;
     }
     Ok((model, report))
 }

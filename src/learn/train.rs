@@ -626,6 +626,8 @@ pub(crate) fn fit(
             trainer.model().to_safetensors()?,
         ),
     };
+    let epochs = history.len();
+    let steps = (epochs * windows.len().div_ceil(spec.batch_size)) as u64;
     let config = CheckpointConfig {
         format: CHECKPOINT_FORMAT.into(),
         train: spec.clone(),
@@ -635,6 +637,13 @@ pub(crate) fn fit(
         normalizer: normalizer.clone(),
         best_epoch,
         attribution: data_attribution(&data_version).into(),
+        training: Some(super::checkpoint::TrainingAmount {
+            dataset_size: windows.len(),
+            epochs,
+            optimizer_steps: steps,
+            samples_seen: (epochs * windows.len()) as u64,
+            total_optimizer_steps: steps,
+        }),
     };
     let planner =
         LearnedPlanner::new(label, spec.encoding, spec.obs_spec(), normalizer, inference)?;

@@ -1,17 +1,24 @@
-//! Comfort and kinematic feasibility of the simulated motion, from the simulated **poses** at
-//! 10 Hz (never from the actuator state).
+//! Comfort and kinematic feasibility of the simulated motion, from the simulated ego
+//! **state** at 10 Hz: its speed and its heading (never from the actuator command).
 //!
-//! Signals follow nuPlan's comfort metrics, which smooth with Savitzky–Golay filters
-//! (least-squares polynomials over a sliding window; the first and last full window is fitted
-//! at the edges, as scipy's `mode="interp"`) before and while differencing:
-//! - velocity (vx, vy): first derivative of x, y (window 5, degree 2);
-//! - acceleration (ax, ay): first derivative of the velocity (window 5, degree 2), then
-//!   smoothed (window 7, degree 2; nuPlan uses 8 on its own acceleration);
-//! - longitudinal / lateral acceleration: (ax, ay) projected on the heading and its normal;
-//! - jerk: first derivative of the smoothed longitudinal acceleration and of the acceleration
-//!   magnitude (window 15, degree 2, as nuPlan);
-//! - yaw rate: first derivative of the unwrapped heading (window 5, degree 2); yaw
-//!   acceleration: its second derivative (window 7, degree 3).
+//! As nuPlan's comfort metrics (`nuplan/planning/metrics/utils/state_extractors.py`), the
+//! signals come from the ego state's own dynamics rather than from positions differenced
+//! twice or three times, and are smoothed with Savitzky–Golay filters (least-squares
+//! polynomials over a sliding window; the first and last full window is fitted at the
+//! edges, as scipy's `mode="interp"`):
+//! - longitudinal acceleration: the first derivative of the speed (window 5, degree 2),
+//!   smoothed (window 7, degree 2; nuPlan smooths its state acceleration with window 8,
+//!   which an odd-window filter cannot take);
+//! - lateral acceleration: the centripetal speed × yaw rate, smoothed the same way;
+//! - jerk: the first derivative of the smoothed longitudinal acceleration and of the
+//!   acceleration magnitude (window 15, degree 2, as nuPlan);
+//! - yaw rate: the first derivative of the unwrapped heading (window 5, degree 2); yaw
+//!   acceleration: its second derivative (window 5, degree 3), as nuPlan.
+//!
+//! Positions are not differentiated: at 10 Hz a pose jitter of a few centimetres becomes
+//! metres per second squared after two differences and tens of m/s³ after three (the
+//! nuScenes mini ego poses, rebuilt from the CAN bus, jump by up to ±40 m/s² implied between
+//! samples), so a pose-based filter fails even the log itself.
 //!
 //! Bounds (nuPlan), at every step: longitudinal accel in [−4.05, 2.40] m/s², |lateral accel|
 //! ≤ 4.89 m/s², |yaw rate| ≤ 0.95 rad/s, |yaw accel| ≤ 1.93 rad/s², |longitudinal jerk| ≤
@@ -144,30 +151,21 @@ pub struct ComfortSignals {
 
 /// The comfort signals of a trace's simulated poses.
 pub fn signals(tr: &EpisodeTrace) -> ComfortSignals {
-    let xs: Vec<f64> = tr.steps.iter().map(|s| s.sim.pose.x).collect();
-    let ys: Vec<f64> = tr.steps.iter().map(|s| s.sim.pose.y).collect();
+    let speed: Vec<f64> = tr.steps.iter().map(|s| s.sim.speed).collect();
     let yaw = unwrap(&tr.steps.iter().map(|s| s.sim.pose.yaw).collect::<Vec<_>>());
     let dt = SIM_DT;
-    let (vx, vy) = (savgol(&xs, dt, 5, 2, 1), savgol(&ys, dt, 5, 2, 1));
-    let ax = savgol(&savgol(&vx, dt, 5, 2, 1), dt, 7, 2, 0);
-    let ay = savgol(&savgol(&vy, dt, 5, 2, 1), dt, 7, 2, 0);
-    let (lon, lat): (Vec<f64>, Vec<f64>) = ax
-        .iter()
-        .zip(&ay)
-        .zip(&yaw)
-        .map(|((a, b), h)| {
-            let (s, c) = h.sin_cos();
-            (a * c + b * s, -a * s + b * c)
-        })
-        .unzip();
-    let mag: Vec<f64> = ax.iter().zip(&ay).map(|(a, b)| a.hypot(*b)).collect();
+    let yaw_rate = savgol(&yaw, dt, 5, 2, 1);
+    let lon = savgol(&savgol(&speed, dt, 5, 2, 1), dt, 7, 2, 0);
+    let centripetal: Vec<f64> = speed.iter().zip(&yaw_rate).map(|(v, w)| v * w).collect();
+    let lat = savgol(&centripetal, dt, 7, 2, 0);
+    let mag: Vec<f64> = lon.iter().zip(&lat).map(|(a, b)| a.hypot(*b)).collect();
     ComfortSignals {
         lon_jerk: savgol(&lon, dt, 15, 2, 1),
         jerk: savgol(&mag, dt, 15, 2, 1),
         lon_accel: lon,
         lat_accel: lat,
-        yaw_rate: savgol(&yaw, dt, 5, 2, 1),
-        yaw_accel: savgol(&yaw, dt, 7, 3, 2),
+        yaw_accel: savgol(&yaw, dt, 5, 3, 2),
+        yaw_rate,
     }
 }
 
@@ -267,7 +265,27 @@ mod tests {
     }
 
     #[test]
-    fn a_hard_brake_is_flagged_from_the_poses_not_the_actuator() {
+    fn a_steady_turn_reads_its_centripetal_acceleration() {
+        // 10 m/s on circles of radius 50 m (2 m/s², 0.2 rad/s) and 15 m (6.7 m/s²).
+        for (r, ok) in [(50.0, true), (15.0, false)] {
+            let tr = drive(10.0, 6.0, |t, _| {
+                let a = 10.0 * t / r;
+                VehicleState::new(Pose2::new(r * a.sin(), r * (1.0 - a.cos()), a), 10.0)
+            });
+            let s = signals(&tr);
+            let mid = s.lat_accel.len() / 2;
+            assert!((s.lat_accel[mid] - 100.0 / r).abs() < 1e-6, "{}", s.lat_accel[mid]);
+            assert!((s.yaw_rate[mid] - 10.0 / r).abs() < 1e-9);
+            let c = comfort(&tr);
+            assert_eq!(c.comfortable, ok, "{c:?}");
+            if !ok {
+                assert_eq!(c.comfort_violations, vec!["lat_accel".to_string()]);
+            }
+        }
+    }
+
+    #[test]
+    fn a_hard_brake_is_flagged_from_the_motion_not_the_actuator() {
         // 10 m/s, braking at 6 m/s² from t = 1 s to a stop: the poses show it.
         let tr = drive(10.0, 4.0, |t, _| {
             let (x, v) = if t < 1.0 {
@@ -282,8 +300,11 @@ mod tests {
         assert!(!c.comfortable);
         assert_eq!(c.comfort_violations[0], "lon_accel");
         // The actuator field alone changes nothing: a steady drive with a wild `accel`.
+        // Neither does a pose jitter of 5 cm, which differencing positions would turn into
+        // tens of m/s³.
         let mut tr = straight_drive(5.0, 4.0);
         tr.steps[10].sim.accel = -9.0;
+        tr.steps[20].sim.pose.x += 0.05;
         assert!(comfort(&tr).comfortable);
         // A 3 m sideways jump in one step: |κ| far beyond 0.3 1/m.
         let mut tr = stopped_drive(5.0, 4.0);

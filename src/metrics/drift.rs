@@ -6,8 +6,13 @@
 //! - time-to-divergence: the first τ with d(τ) > 2 m, or H if never.
 //! - `ol_*`: the same d(τ) for the open-loop counterpart; `gap_at_s` = d − d_ol per second.
 //! - `ol_plan_err_at_s[k]`: the open-loop error at T = k + 1 s (1, 2, 3) of the plan made from
-//!   the log state at t0 (the counterpart's first plan): ‖plan(T) − log(t0 + T)‖. Beside
-//!   d(T) from the same start it gives the matched-horizon compounding factor d(T) / e_OL(T).
+//!   the log state at t0 (the counterpart's first plan): ‖plan(T) − log(t0 + T)‖, the
+//!   planner's offline error on the episode's start.
+//! - `kept_plan_d_at_s[k]`: d at T = 1, 2, 3 s of the same start driven by the planner kept
+//!   to its first plan ([`crate::planner::KeepFirstPlan`]: same controller, dynamics and
+//!   noise, no replanning). The compounding factor d(T) / d_kept(T) is exactly 1 for a
+//!   planner whose replans continue its first plan, and the start offset sits in both
+//!   terms, so an injected offset that is merely kept is not counted as growth.
 //! - `ol_ade`: the open-loop ADE of that same first plan, the mean of ‖plan(T) − log(t0 + T)‖
 //!   over its 6 waypoints (0.5 … 3 s): the planner's offline score on the episode's start.
 //! - `d_profile`: d at every 0.5 s (for the growth exponent α of d(t) ≈ c·t^α).
@@ -45,6 +50,8 @@ pub struct Drift {
     pub ol_d_final: f64,
     pub gap_at_s: Vec<f64>,
     pub ol_plan_err_at_s: Vec<f64>,
+    #[serde(default)]
+    pub kept_plan_d_at_s: Vec<f64>,
     #[serde(default)]
     pub ol_ade: Option<f64>,
     pub d_profile: Vec<f64>,
@@ -175,6 +182,12 @@ pub fn drift(tr: &EpisodeTrace) -> Drift {
         ol_d_mean: mean_after0(&d_ol),
         ol_d_final: d_ol[n],
         ol_plan_err_at_s: first_plan_errors(tr),
+        kept_plan_d_at_s: tr
+            .kept_first_plan_d
+            .iter()
+            .copied()
+            .take(MATCHED_HORIZONS_S.len())
+            .collect(),
         ol_ade: first_plan_ade(tr),
         d_profile: every(&d, 0.5),
         d_at_s,

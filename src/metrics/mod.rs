@@ -28,6 +28,9 @@ pub use safety::Safety;
 pub struct EpisodeMetrics {
     pub scene: String,
     pub t0_us: i64,
+    /// The mirrored start of a `both_sides` perturbation.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub mirrored: bool,
     #[serde(flatten)]
     pub drift: Drift,
     #[serde(flatten)]
@@ -49,6 +52,7 @@ pub fn episode_metrics(tr: &EpisodeTrace) -> EpisodeMetrics {
     EpisodeMetrics {
         scene: tr.scene.clone(),
         t0_us: tr.t0_us,
+        mirrored: tr.mirrored,
         drift: drift::drift(tr),
         safety: safety::safety(tr),
         progress: progress::progress(tr),
@@ -118,8 +122,8 @@ metrics! {
     GapFinal => "gap_final", "m", LowerIsBetter, Relative, "closed-loop minus open-loop distance at the horizon";
     CollisionRate => "collision_rate", "fraction of episodes", LowerIsBetter, Absolute, "episodes with an ego-agent overlap";
     OffroadRate => "offroad_rate", "fraction of episodes", LowerIsBetter, Absolute, "episodes with a box corner more than 0.3 m off the drivable area";
-    StallRate => "stall_rate", "fraction of episodes", LowerIsBetter, Absolute, "episodes ending below 0.5 m/s while the log averages over 2 m/s";
-    ProgressRatio => "progress_ratio", "ratio", TowardsOne, Relative, "distance driven over the log's distance";
+    StallRate => "stall_rate", "fraction of episodes", LowerIsBetter, Absolute, "episodes ending below 0.5 m/s while the log still moves over 2 m/s in the final second";
+    ProgressRatio => "progress_ratio", "ratio", TowardsOne, Relative, "distance driven over the log's distance, each floored at nuPlan's 2 m";
     RouteProgress => "route_progress", "ratio", TowardsOne, Relative, "progress along the log path";
     ComfortRate => "comfortable_rate", "fraction of episodes", HigherIsBetter, Absolute, "episodes within every nuPlan comfort bound";
 }
@@ -173,6 +177,9 @@ impl Metric {
 pub struct EpisodeMean {
     pub scene: String,
     pub t0_us: i64,
+    /// The mirrored start of a `both_sides` perturbation.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub mirrored: bool,
     /// Seeds averaged.
     pub seeds: usize,
     /// Every [`Metric`] the episode has, as the mean over seeds (rates: the fraction of seeds).
@@ -204,6 +211,7 @@ pub fn episode_means(per_seed: &[Vec<EpisodeMetrics>]) -> Vec<EpisodeMean> {
             EpisodeMean {
                 scene: first[e].scene.clone(),
                 t0_us: first[e].t0_us,
+                mirrored: first[e].mirrored,
                 seeds: eps.len(),
                 values,
                 d_at_s,
@@ -221,7 +229,12 @@ pub struct Compounding {
     pub closed_loop_d: Vec<f64>,
     /// Mean open-loop error at T of the plan made from the log state at t0, m.
     pub open_loop_err: Vec<f64>,
-    /// closed_loop_d / open_loop_err: how much the closed loop compounds.
+    /// Mean d(T) of the same starts driven with the first plan kept (no replanning), m.
+    #[serde(default)]
+    pub kept_plan_d: Vec<f64>,
+    /// closed_loop_d / kept_plan_d: how much replanning compounds (> 1) or corrects (< 1)
+    /// the drift of the first plan; exactly 1 for a planner whose replans continue its
+    /// first plan, and a start offset that is kept is not growth.
     pub factor: Vec<f64>,
     /// Least-squares fit of the mean d(t) ≈ c·t^α over (0, H] (every 0.5 s, log-log).
     #[serde(deserialize_with = "nan_from_null")]
@@ -316,21 +329,24 @@ fn curve(eps: &[EpisodeMetrics], f: impl Fn(&EpisodeMetrics) -> &Vec<f64>) -> Ve
 fn compounding(eps: &[EpisodeMetrics]) -> Compounding {
     let cl = curve(eps, |e| &e.drift.d_at_s);
     let ol = curve(eps, |e| &e.drift.ol_plan_err_at_s);
+    let first = curve(eps, |e| &e.drift.kept_plan_d_at_s);
     let horizons: Vec<usize> = drift::MATCHED_HORIZONS_S
         .iter()
         .copied()
-        .take(ol.len().min(cl.len()))
+        .take(ol.len().min(cl.len()).min(first.len()))
         .collect();
     let closed: Vec<f64> = horizons.iter().map(|&t| cl[t - 1]).collect();
     let open: Vec<f64> = ol[..horizons.len()].to_vec();
+    let first: Vec<f64> = first[..horizons.len()].to_vec();
     let profile = curve(eps, |e| &e.drift.d_profile);
     let times: Vec<f64> = (1..=profile.len()).map(|k| 0.5 * k as f64).collect();
     let (alpha, c) = power_fit(&times, &profile);
     Compounding {
-        factor: closed.iter().zip(&open).map(|(a, b)| a / b).collect(),
+        factor: closed.iter().zip(&first).map(|(a, b)| a / b).collect(),
         horizons_s: horizons,
         closed_loop_d: closed,
         open_loop_err: open,
+        kept_plan_d: first,
         alpha,
         c,
     }
@@ -461,6 +477,8 @@ pub(crate) mod testing {
         EpisodeTrace {
             scene: "synthetic".into(),
             t0_us: 0,
+            mirrored: false,
+            kept_first_plan_d: Vec::new(),
             steps,
             replans: Vec::new(),
         }

@@ -1,13 +1,18 @@
 //! Progress along the reference, stalls, and speed tracking.
 //!
-//! - progress ratio: the arc length the simulated ego drove over the horizon divided by the
-//!   log's own arc length over the same horizon (1 for a log that barely moves, < 0.5 m);
+//! - progress ratio: the arc length the simulated ego drove over the horizon over the log's
+//!   own arc length over the same horizon, each floored at nuPlan's minimum progress of 2 m
+//!   (`score_progress_threshold` of `ego_progress_along_expert_route`), so a log that barely
+//!   moves cannot blow the ratio up: an ego that drives 40 m beside a log that creeps 0.3 m
+//!   reads 20, not 133; both standing reads 1. Unlike nuPlan's score it is not capped at 1:
+//!   driving farther than the log is reported as such;
 //! - route progress: how far the ego got *along the log path* — the projection of its final
 //!   position minus that of its start (extended past the path's end along the last segment),
-//!   over the path's length. Leaving the path at a turn reads as low route progress even when
-//!   the ego drove on, so stalls are counted separately:
-//! - stall: the final simulated speed is below 0.5 m/s while the log's mean speed over the
-//!   horizon is above 2 m/s;
+//!   over the path's length floored at the same 2 m. Leaving the path at a turn reads as low
+//!   route progress even when the ego drove on, so stalls are counted separately:
+//! - stall: at the end of the horizon the simulated ego is below 0.5 m/s while the log is
+//!   still moving: its mean speed over the final second is above 2 m/s (the same on every
+//!   source; a log that stops at the end is not stalled behind);
 //! - speed error: mean |v_sim − v_log| over the steps after the first.
 
 use serde::{Deserialize, Serialize};
@@ -18,10 +23,13 @@ use crate::util::geometry::{arc_length, project_on_polyline};
 
 /// Final speed below this counts as stopped, m/s.
 pub const STALL_SPEED: f64 = 0.5;
-/// ... when the log's mean speed over the horizon is above this, m/s.
+/// ... when the log's mean speed over the final second is above this, m/s.
 pub const STALL_LOG_SPEED: f64 = 2.0;
-/// Logs shorter than this over the horizon count as not moving, m.
-pub const MIN_LOG_LENGTH: f64 = 0.5;
+/// The final stretch of the log whose mean speed decides a stall, s.
+pub const STALL_WINDOW_S: f64 = 1.0;
+/// nuPlan's minimum progress (`score_progress_threshold`), m: the progress ratios floor
+/// both the ego's and the log's distance at it.
+pub const MIN_PROGRESS_M: f64 = 2.0;
 
 /// The progress family of one episode.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -57,31 +65,20 @@ pub fn progress(tr: &EpisodeTrace) -> Progress {
     let path: Vec<[f64; 2]> = steps.iter().map(|s| s.log.xy()).collect();
     let driven: Vec<[f64; 2]> = steps.iter().map(|s| s.sim.pose.xy()).collect();
     let log_len = arc_length(&path);
-    let moving = log_len > MIN_LOG_LENGTH;
     let s_start = along_extended(&path, log_len, driven[0]);
     let s_end = along_extended(&path, log_len, driven[n]);
-    let horizon = n as f64 * SIM_DT;
-    let log_speed = if horizon > 0.0 {
-        log_len / horizon
-    } else {
-        0.0
-    };
+    let window = ((STALL_WINDOW_S / SIM_DT).round() as usize).clamp(1, n.max(1));
+    let tail = &steps[n + 1 - window.min(n + 1)..];
+    let log_final_speed = tail.iter().map(|s| s.log_speed).sum::<f64>() / tail.len() as f64;
     let speed_err: Vec<f64> = steps
         .iter()
         .map(|s| (s.sim.speed - s.log_speed).abs())
         .collect();
+    let floor = log_len.max(MIN_PROGRESS_M);
     Progress {
-        progress_ratio: if moving {
-            arc_length(&driven) / log_len
-        } else {
-            1.0
-        },
-        route_progress: if moving {
-            (s_end - s_start) / log_len
-        } else {
-            1.0
-        },
-        stalled: steps[n].sim.speed < STALL_SPEED && log_speed > STALL_LOG_SPEED,
+        progress_ratio: arc_length(&driven).max(MIN_PROGRESS_M) / floor,
+        route_progress: (s_end - s_start) / floor,
+        stalled: steps[n].sim.speed < STALL_SPEED && log_final_speed > STALL_LOG_SPEED,
         speed_err_mean: mean_after0(&speed_err),
     }
 }
@@ -109,9 +106,36 @@ mod tests {
     #[test]
     fn a_stopped_ego_makes_no_progress_and_stalls() {
         let p = progress(&stopped_drive(5.0, 8.0));
-        assert!(p.progress_ratio.abs() < 1e-9 && p.route_progress.abs() < 1e-9);
+        // The 40 m log against nuPlan's 2 m floor of the ego's distance: 2 / 40.
+        assert!((p.progress_ratio - 0.05).abs() < 1e-9 && p.route_progress.abs() < 1e-9);
         assert!(p.stalled);
         assert!((p.speed_err_mean - 5.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_creeping_log_cannot_blow_the_ratio_up() {
+        // The log creeps 0.3 m over 8 s while the ego drives 40 m: 40 / 2, not 40 / 0.3.
+        let tr = drive(0.3 / 8.0, 8.0, |t, _| VehicleState::new(Pose2::new(5.0 * t, 0.0, 0.0), 5.0));
+        let p = progress(&tr);
+        assert!((p.progress_ratio - 20.0).abs() < 1e-9, "{}", p.progress_ratio);
+        assert!(!p.stalled);
+        // Both standing: 1.
+        let p = progress(&drive(0.0, 8.0, |_, log| VehicleState::new(log, 0.0)));
+        assert_eq!((p.progress_ratio, p.route_progress), (1.0, 0.0));
+    }
+
+    #[test]
+    fn stopping_with_a_log_that_stops_is_not_a_stall() {
+        // The log drives 5 m/s for 6 s, then stands 2 s; the ego stops with it.
+        let tr = drive(5.0, 8.0, |t, log| VehicleState::new(log, if t < 6.0 { 5.0 } else { 0.0 }));
+        let mut tr = tr;
+        for s in tr.steps.iter_mut().filter(|s| s.t_us >= 6_000_000) {
+            s.log_speed = 0.0;
+        }
+        assert!(!progress(&tr).stalled);
+        // The same ego against a log still moving at the end: stalled.
+        let tr = drive(5.0, 8.0, |t, log| VehicleState::new(log, if t < 6.0 { 5.0 } else { 0.0 }));
+        assert!(progress(&tr).stalled);
     }
 
     #[test]

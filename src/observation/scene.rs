@@ -30,6 +30,32 @@ use crate::data::types::{DrivingLog, LogSource, Pose2};
 use crate::map::{DrivableArea, LaneMap, Route};
 use crate::util::search::partition_slice_by_time;
 
+/// [`route_privilege`] in a few words, for plot titles.
+pub fn route_privilege_short(source: LogSource) -> &'static str {
+    match source {
+        LogSource::Nuscenes => "privileged route = logged path",
+        LogSource::ScenarioNet => "privileged route = the expert's lanes",
+        LogSource::HighwayEnv => "privileged route = the expert's lane",
+    }
+}
+
+/// What the `route` input is on `source`, for the reports: it is privileged everywhere
+/// (see the module docs), and on the nuScenes tables it is the very path the drift split is
+/// measured against.
+pub fn route_privilege(source: LogSource) -> &'static str {
+    match source {
+        LogSource::Nuscenes => {
+            "route = the logged future ego path over the whole scene (privileged: it is also the reference d_lat is measured against)"
+        }
+        LogSource::ScenarioNet => {
+            "route = the lane centre lines the logged path runs along, chained (privileged: the lanes the expert took)"
+        }
+        LogSource::HighwayEnv => {
+            "route = the centre line of the lane the IDM/MOBIL expert occupies 3 s later (privileged: the expert's lane choice)"
+        }
+    }
+}
+
 /// Route points in the observation.
 pub const ROUTE_POINTS: usize = 10;
 /// Spacing of the route points, metres.

@@ -56,6 +56,15 @@ pub fn row_colour(i: usize) -> RGBColor {
 /// Write the drift plot of `report` to `path` (a PNG, see the module docs). Parent directories
 /// are created. On any error the target is untouched, no temporary file is left behind, and the
 /// error names `path`.
+/// ` — privileged route = logged path (rows …)` when some row reads a privileged input.
+fn privileged_suffix(report: &RunReport) -> String {
+    report
+        .privileged
+        .iter()
+        .map(|p| format!(" — {} ({})", p.short, p.rows.join(", ")))
+        .collect()
+}
+
 pub fn plot_drift(report: &RunReport, path: &Path) -> Result<()> {
     let tmp = png_temp_for(path)
         .with_context(|| format!("cannot write drift plot {}", path.display()))?;
@@ -114,8 +123,9 @@ fn render_split(report: &RunReport, file: &Path) -> Result<()> {
     title
         .draw_text(
             &format!(
-                "{} — drift and its split, mean over episodes",
-                report.scenario
+                "{} — drift and its split, mean over episodes{}",
+                report.scenario,
+                privileged_suffix(report)
             ),
             &("sans-serif", 18).into_font().color(&BLACK),
             (12, 6),
@@ -406,11 +416,12 @@ fn render(report: &RunReport, file: &Path) -> Result<()> {
 
     let n_eps = report.episodes_per_planner;
     let title = format!(
-        "{} — {} dynamics, {} episode{}",
+        "{} — {} dynamics, {} episode{}{}",
         report.scenario,
         report.dynamics,
         n_eps,
-        if n_eps == 1 { "" } else { "s" }
+        if n_eps == 1 { "" } else { "s" },
+        privileged_suffix(report)
     );
     let mut chart = ChartBuilder::on(&main)
         .caption(title, ("sans-serif", 20))
@@ -479,6 +490,7 @@ mod tests {
         EpisodeMetrics {
             scene: scene.into(),
             t0_us: 0,
+            mirrored: false,
             drift: Drift {
                 d_mean: mean(&d),
                 d_final: *d.last().unwrap_or(&0.0),
@@ -540,6 +552,7 @@ mod tests {
             encoding: None,
             origin: "synthetic".into(),
             seeds: Vec::new(),
+            training: None,
             aggregate: agg,
             per_seed: Vec::new(),
             episodes: crate::metrics::episode_means(&[episodes]),
@@ -557,7 +570,15 @@ mod tests {
             horizon_s: 8.0,
             episodes_per_planner: planners.first().map_or(0, |p| p.episodes.len()),
             scenes: planners.first().map_or(0, |p| p.episodes.len()),
+            privileged: Vec::new(),
             planners,
+            verdicts: crate::output::report::VerdictRules {
+                method: String::new(),
+                primary: Vec::new(),
+                comparisons: Vec::new(),
+                replicate_seeds: Vec::new(),
+                min_scenes: crate::util::stats::MIN_SCENES_FOR_VERDICT,
+            },
             paired: Vec::new(),
         }
     }

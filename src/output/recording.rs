@@ -241,9 +241,10 @@ fn row_names(out: &RunOutput) -> Vec<String> {
 }
 
 /// `t05.0`: seconds since the scene's first ego pose.
-fn t0_label(log: &DrivingLog, t0_us: i64) -> String {
+fn t0_label(log: &DrivingLog, t0_us: i64, mirrored: bool) -> String {
     let first = log.ego.first().map_or(t0_us, |e| e.t_us);
-    format!("t{:04.1}", (t0_us - first) as f64 / US_PER_S)
+    let side = if mirrored { "-mirrored" } else { "" };
+    format!("t{:04.1}{side}", (t0_us - first) as f64 / US_PER_S)
 }
 
 /// The log episode `index` of row `row` is drawn against: its own (highway-env), else its
@@ -267,7 +268,11 @@ pub fn episode_root(out: &RunOutput, row: usize, index: usize) -> Result<String>
         .and_then(|t| t.get(index))
         .with_context(|| format!("no episode {index} in planner row {row}"))?;
     let log = log_of(out, row, index)?;
-    let tail = format!("{}/{}", sanitize(&tr.scene), t0_label(log, tr.t0_us));
+    let tail = format!(
+        "{}/{}",
+        sanitize(&tr.scene),
+        t0_label(log, tr.t0_us, tr.mirrored)
+    );
     Ok(if out.traces.len() > 1 {
         format!("episodes/{}/{tail}", row_names(out)[row])
     } else {

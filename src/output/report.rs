@@ -7,16 +7,17 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use crate::data::types::DrivingLog;
+use crate::learn::checkpoint::TrainingAmount;
 use crate::learn::openloop::OpenLoopMetrics;
 use crate::learn::train::{MetricsFile, SplitMetrics};
 use crate::metrics::{Aggregate, EpisodeMean, Metric};
 use crate::planner::encoding::Encoding;
 use crate::sim::trace::EpisodeTrace;
 use crate::util::io::write_json;
-use crate::util::stats::Verdict;
+use crate::util::stats::PairTest;
 
 /// Report format tag.
-pub const REPORT_FORMAT: &str = "sim-eval-run-v2";
+pub const REPORT_FORMAT: &str = "sim-eval-run-v3";
 
 /// What drives a row.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -46,6 +47,8 @@ pub struct PlannerResult {
     pub origin: String,
     /// Training seeds averaged (empty for baselines and the expert).
     pub seeds: Vec<u64>,
+    /// How much training its networks had, averaged over seeds and folds (learned rows).
+    pub training: Option<TrainingSummary>,
     /// Over every episode of every seed.
     pub aggregate: Aggregate,
     /// Each seed's means (empty without seeds).
@@ -54,22 +57,121 @@ pub struct PlannerResult {
     pub episodes: Vec<EpisodeMean>,
 }
 
-/// A paired difference of a row against the reference row on the same episodes.
+/// Whether a comparison may carry a headline.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Family {
+    /// A declared comparison on a declared primary metric: Holm-adjusted over the family.
+    Primary,
+    /// Everything else: the per-comparison test, never headlined.
+    Exploratory,
+}
+
+impl Family {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Family::Primary => "primary",
+            Family::Exploratory => "exploratory",
+        }
+    }
+}
+
+/// How much training a learned row's networks had: means over its planners (seeds × folds)
+/// of [`TrainingAmount`]'s counts.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainingSummary {
+    /// Planners averaged.
+    pub planners: usize,
+    pub dataset_size: f64,
+    pub optimizer_steps: f64,
+    pub samples_seen: f64,
+    pub total_optimizer_steps: f64,
+}
+
+impl TrainingSummary {
+    /// The means over `amounts`; `None` if any is unknown or there are none.
+    pub fn of(amounts: &[Option<TrainingAmount>]) -> Option<TrainingSummary> {
+        let known: Vec<TrainingAmount> = amounts.iter().copied().collect::<Option<_>>()?;
+        if known.is_empty() {
+            return None;
+        }
+        let n = known.len() as f64;
+        let mean = |f: fn(&TrainingAmount) -> f64| known.iter().map(f).sum::<f64>() / n;
+        Some(TrainingSummary {
+            planners: known.len(),
+            dataset_size: mean(|t| t.dataset_size as f64),
+            optimizer_steps: mean(|t| t.optimizer_steps as f64),
+            samples_seen: mean(|t| t.samples_seen as f64),
+            total_optimizer_steps: mean(|t| t.total_optimizer_steps as f64),
+        })
+    }
+}
+
+/// A paired difference of a row against a reference row on the same episodes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PairedEpisodes {
     pub planner: String,
     pub baseline: String,
     pub metric: Metric,
-    /// Paired episodes, and the scenes they come from (the bootstrap's clusters).
-    pub n: usize,
-    pub scenes: usize,
-    /// Mean over episodes of (row − reference), each averaged over seeds.
-    pub mean_diff: f64,
-    /// Scene-bootstrap 95% interval.
-    pub ci95: [f64; 2],
-    /// The same mean difference seed by seed (empty when neither row has seeds).
-    pub per_seed: Vec<f64>,
-    pub verdict: Verdict,
+    pub family: Family,
+    #[serde(flatten)]
+    pub test: PairTest,
+    /// The same comparison on the replicate seeds (`planner.replicate_seeds`), when given.
+    pub replication: Option<Replication>,
+}
+
+/// A comparison re-run on a second, disjoint set of training seeds.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Replication {
+    pub seeds: Vec<u64>,
+    #[serde(flatten)]
+    pub test: PairTest,
+    /// The replicate's verdict is the same as the first seed set's.
+    pub replicated: bool,
+}
+
+/// An input that reads what a deployed planner would not have, and the rows that read it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Privileged {
+    /// The input group (`route`).
+    pub input: String,
+    /// What it is on this source.
+    pub what: String,
+    /// The same in a few words (plot titles).
+    pub short: String,
+    pub rows: Vec<String>,
+}
+
+impl Privileged {
+    /// The route read by `rows` on `source`; `None` when no row reads it.
+    pub fn route(source: crate::data::types::LogSource, rows: Vec<String>) -> Option<Privileged> {
+        (!rows.is_empty()).then(|| Privileged {
+            input: "route".into(),
+            what: crate::observation::scene::route_privilege(source).into(),
+            short: crate::observation::scene::route_privilege_short(source).into(),
+            rows,
+        })
+    }
+    /// One line for tables.
+    pub fn line(&self) -> String {
+        format!("{} — read by {}", self.what, self.rows.join(", "))
+    }
+}
+
+/// How a report's verdicts were reached.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VerdictRules {
+    /// The interval and test, in words.
+    pub method: String,
+    /// The scenario's primary metrics (`[verdicts] primary`); empty: every verdict is
+    /// exploratory.
+    pub primary: Vec<Metric>,
+    /// The compared row pairs, `[row, reference]`.
+    pub comparisons: Vec<[String; 2]>,
+    /// The second seed set the comparisons were replicated on (empty: none).
+    pub replicate_seeds: Vec<u64>,
+    /// Fewer scenes than this give no verdict.
+    pub min_scenes: usize,
 }
 
 /// `reports/NAME.json`.
@@ -86,7 +188,11 @@ pub struct RunReport {
     pub episodes_per_planner: usize,
     /// Distinct scenes (or highway-env episodes) the episodes come from.
     pub scenes: usize,
+    /// Inputs that read what a deployed planner would not have (e.g. the logged future path
+    /// as the route), named wherever results are shown.
+    pub privileged: Vec<Privileged>,
     pub planners: Vec<PlannerResult>,
+    pub verdicts: VerdictRules,
     pub paired: Vec<PairedEpisodes>,
 }
 
@@ -99,6 +205,11 @@ pub struct RunOutput {
     /// Per planner row and episode, a log that replaces the scene's for drawing: highway-env
     /// episodes, whose traffic reacts to each planner differently. Empty otherwise.
     pub episode_logs: Vec<Vec<DrivingLog>>,
+    /// Per planner row, per seed (the replicate seeds last), per episode: the metrics the
+    /// report's rows and comparisons were computed from.
+    pub metrics: Vec<Vec<Vec<crate::metrics::EpisodeMetrics>>>,
+    /// The scene of every episode, in episode order.
+    pub episode_scenes: Vec<String>,
 }
 
 /// Write `reports/NAME.json`.
@@ -110,12 +221,12 @@ fn pct(v: f64) -> String {
     format!("{:.1}", 100.0 * v)
 }
 
-/// The per-row metrics table (means over episodes and seeds; `prog~` and `route~` are
-/// medians, since a ratio over a log that barely moves can be huge).
+/// The per-row metrics table (means over episodes and seeds; `prog` is the progress ratio's
+/// mean, `prog~` and `route~` medians).
 fn metrics_table(out: &mut String, r: &RunReport) {
     let _ = writeln!(
         out,
-        "{:<26} {:>5} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}",
+        "{:<26} {:>5} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}",
         "planner",
         "seeds",
         "d mean",
@@ -127,6 +238,7 @@ fn metrics_table(out: &mut String, r: &RunReport) {
         "coll%",
         "offr%",
         "stall%",
+        "prog",
         "prog~",
         "route~",
         "comf%"
@@ -135,7 +247,7 @@ fn metrics_table(out: &mut String, r: &RunReport) {
         let a = &p.aggregate;
         let _ = writeln!(
             out,
-            "{:<26} {:>5} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7} {:>7.2} {:>6} {:>6} {:>6} {:>6.3} {:>6.3} {:>6}",
+            "{:<26} {:>5} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7} {:>7.2} {:>6} {:>6} {:>6} {:>6.3} {:>6.3} {:>6.3} {:>6}",
             p.name,
             if p.seeds.is_empty() {
                 "-".into()
@@ -153,6 +265,7 @@ fn metrics_table(out: &mut String, r: &RunReport) {
             pct(a.collision_rate),
             a.offroad_rate.map_or("-".to_string(), pct),
             pct(a.stall_rate),
+            a.progress_ratio.mean,
             a.progress_ratio.median,
             a.route_progress.median,
             pct(a.comfortable_rate)
@@ -206,7 +319,7 @@ fn compounding_table(out: &mut String, r: &RunReport) {
     }
     let _ = writeln!(
         out,
-        "\nmatched-horizon compounding (same starts): open-loop error of the plan from the log state at T, closed-loop d(T), factor; d(t) ≈ c·t^α"
+        "\ncompounding (same starts): the open-loop error at T of the plan from the log state (offline score); d(T) with the first plan kept (no replanning) → closed-loop d(T), factor (1: replans continue the first plan; a start offset is in both); d(t) ≈ c·t^α"
     );
     for p in &r.planners {
         let c = &p.aggregate.compounding;
@@ -216,8 +329,8 @@ fn compounding_table(out: &mut String, r: &RunReport) {
             .enumerate()
             .map(|(k, t)| {
                 format!(
-                    "{t} s: {:.2} → {:.2} m (×{:.1})",
-                    c.open_loop_err[k], c.closed_loop_d[k], c.factor[k]
+                    "{t} s: OL {:.2}, kept {:.2} → {:.2} m (×{:.2})",
+                    c.open_loop_err[k], c.kept_plan_d[k], c.closed_loop_d[k], c.factor[k]
                 )
             })
             .collect();
@@ -231,31 +344,128 @@ fn compounding_table(out: &mut String, r: &RunReport) {
     }
 }
 
+/// `[lo, hi]` of an interval, `[-, -]` where it is undefined.
+fn ci_text(ci: [f64; 2]) -> String {
+    if ci.iter().any(|v| v.is_nan()) {
+        "[-, -]".into()
+    } else {
+        format!("[{:+.3}, {:+.3}]", ci[0], ci[1])
+    }
+}
+
+/// A test's p-value (and the Holm-adjusted one in the primary family).
+fn p_text(t: &PairTest) -> String {
+    let f = |p: f64| {
+        if p.is_nan() {
+            "-".to_string()
+        } else if p < 0.001 {
+            "<0.001".to_string()
+        } else {
+            format!("{p:.3}")
+        }
+    };
+    match t.p_holm {
+        Some(h) => format!("p {} (Holm {})", f(t.p_value), f(h)),
+        None => format!("p {}", f(t.p_value)),
+    }
+}
+
+/// Seeds as `0–4` when consecutive, else listed.
+pub fn seeds_text(seeds: &[u64]) -> String {
+    match (seeds.first(), seeds.last()) {
+        (Some(a), Some(b)) if seeds.len() > 2 && b - a + 1 == seeds.len() as u64 => {
+            format!("{a}–{b}")
+        }
+        _ => seeds
+            .iter()
+            .map(u64::to_string)
+            .collect::<Vec<_>>()
+            .join(", "),
+    }
+}
+
 fn paired_table(out: &mut String, r: &RunReport) {
     let Some(first) = r.paired.first() else {
         return;
     };
     let _ = writeln!(
         out,
-        "\npaired differences vs {} on the same {} episodes from {} scenes (mean over seeds; scene-bootstrap 95% CI; per-seed means):",
-        first.baseline, first.n, first.scenes
-    );
-    for p in &r.paired {
-        let seeds = if p.per_seed.is_empty() {
-            String::new()
+        "\npaired differences on the same {} episodes from {} scenes ({}); primary: {}",
+        first.test.n,
+        first.test.scenes,
+        r.verdicts.method,
+        if r.verdicts.primary.is_empty() {
+            "none declared, so every verdict is exploratory".to_string()
         } else {
-            let s: Vec<String> = p.per_seed.iter().map(|v| format!("{v:+.2}")).collect();
-            format!(" seeds [{}]", s.join(" "))
-        };
+            r.verdicts
+                .primary
+                .iter()
+                .map(|m| m.name())
+                .collect::<Vec<_>>()
+                .join(", ")
+        }
+    );
+    for family in [Family::Primary, Family::Exploratory] {
+        let rows: Vec<&PairedEpisodes> = r.paired.iter().filter(|p| p.family == family).collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let _ = writeln!(out, "  {}:", family.as_str());
+        for p in rows {
+            let t = &p.test;
+            let seeds = if t.per_seed.is_empty() {
+                String::new()
+            } else {
+                let s: Vec<String> = t.per_seed.iter().map(|v| format!("{v:+.2}")).collect();
+                format!(" seeds [{}]", s.join(" "))
+            };
+            let rep = p.replication.as_ref().map_or(String::new(), |q| {
+                format!(
+                    "; seeds {}: {:+.3} {} {} — {}",
+                    seeds_text(&q.seeds),
+                    q.test.mean_diff,
+                    ci_text(q.test.ci95),
+                    q.test.verdict.text(q.test.scenes),
+                    if q.replicated {
+                        "replicated"
+                    } else {
+                        "not replicated"
+                    }
+                )
+            });
+            let _ = writeln!(
+                out,
+                "    {:<40} {:<20} {:+.3} {} {}{seeds} — {}{rep}",
+                format!("{} − {}", p.planner, p.baseline),
+                p.metric.name(),
+                t.mean_diff,
+                ci_text(t.ci95),
+                p_text(t),
+                t.verdict.text(t.scenes)
+            );
+        }
+    }
+}
+
+/// How much training each learned row had (so the amount is not mistaken for the method).
+fn training_table(out: &mut String, r: &RunReport) {
+    let rows: Vec<(&str, &TrainingSummary)> = r
+        .planners
+        .iter()
+        .filter_map(|p| p.training.as_ref().map(|t| (p.name.as_str(), t)))
+        .collect();
+    if rows.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        out,
+        "\ntraining of the kept networks (means over seeds × folds): data set, optimiser steps, samples seen; steps over every fit (DAgger's iterations included)"
+    );
+    for (name, t) in rows {
         let _ = writeln!(
             out,
-            "  {:<24} {:<22} {:+.3} [{:+.3}, {:+.3}]{seeds} — {}",
-            p.planner,
-            p.metric.name(),
-            p.mean_diff,
-            p.ci95[0],
-            p.ci95[1],
-            p.verdict.as_str()
+            "  {:<24} {:>9.0} samples {:>9.0} steps {:>11.0} seen {:>9.0} steps in all",
+            name, t.dataset_size, t.optimizer_steps, t.samples_seen, t.total_optimizer_steps
         );
     }
 }
@@ -274,7 +484,11 @@ pub fn render_table(r: &RunReport) -> String {
         r.data,
         r.attribution
     );
+    for p in &r.privileged {
+        let _ = writeln!(out, "privileged input: {}", p.line());
+    }
     metrics_table(&mut out, r);
+    training_table(&mut out, r);
     split_table(&mut out, r);
     compounding_table(&mut out, r);
     paired_table(&mut out, r);

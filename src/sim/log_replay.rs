@@ -28,9 +28,9 @@ use crate::sim::dynamics::{
     Actuation, AgentBox, Dynamics, DynamicsKind, Limits, VehicleState, make_dynamics,
 };
 use crate::sim::rollout::{
-    NoProbe, NoiseConfig, Probe, RolloutOptions, Stage, rollout_batch, timed,
+    NoProbe, NoiseConfig, Probe, RolloutOptions, Stage, rollout, rollout_batch, timed,
 };
-use crate::sim::trace::{EpisodeTrace, HISTORY_US, SIM_DT, SIM_DT_US, StepRecord};
+use crate::sim::trace::{EpisodeTrace, HISTORY_US, SIM_DT, SIM_DT_US, StepRecord, Trace};
 use crate::sim::world::World;
 use crate::util::geometry::Obb;
 
@@ -634,12 +634,48 @@ pub fn drive_logs_probed(
     };
     let mut refs: Vec<&mut dyn World> = worlds.iter_mut().map(|w| w as &mut dyn World).collect();
     let closed = rollout_batch(&mut refs, planner, &controller, &opts, probe)?;
+    // With the counterpart, the compounding reference too: each start driven by the planner
+    // kept to its first plan, over the plan's 3 s, with the same controller and noise.
+    let kept = if cfg.open_loop {
+        let short = LoopConfig {
+            horizon_s: cfg.horizon_s.min(MATCHED_HORIZON_S),
+            ..cfg.clone()
+        };
+        let mut out = Vec::with_capacity(episodes.len());
+        for &(scene, t0) in episodes {
+            let mut world = LogReplay::new(scene, t0, &short)?;
+            let keeper = crate::planner::KeepFirstPlan::new(planner);
+            let tr = rollout(&mut world, &keeper, &controller, &opts, &mut NoProbe)?;
+            out.push(d_every_second(&tr));
+        }
+        out
+    } else {
+        vec![Vec::new(); episodes.len()]
+    };
     Ok(closed
         .into_iter()
+        .zip(kept)
         .enumerate()
-        .map(|(k, c)| {
+        .map(|(k, (c, kept))| {
             let (scene, t0) = episodes[k];
-            EpisodeTrace::merge(&scene.log.name, t0, c, open.as_ref().map(|o| &o[k]))
+            let mut tr =
+                EpisodeTrace::merge(&scene.log.name, t0, c, open.as_ref().map(|o| &o[k]));
+            tr.kept_first_plan_d = kept;
+            tr
         })
         .collect())
+}
+
+/// The horizon of the compounding factor's reference: a plan's length, s.
+pub const MATCHED_HORIZON_S: f64 = 3.0;
+
+/// d = ‖sim − log‖ at 1, 2, … s of a trace.
+fn d_every_second(tr: &Trace) -> Vec<f64> {
+    let per = (1.0 / crate::sim::trace::SIM_DT).round() as usize;
+    tr.steps
+        .iter()
+        .skip(per)
+        .step_by(per)
+        .map(|s| (s.sim.pose.x - s.log.x).hypot(s.sim.pose.y - s.log.y))
+        .collect()
 }

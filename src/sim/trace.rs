@@ -82,6 +82,13 @@ pub struct Trace {
 pub struct EpisodeTrace {
     pub scene: String,
     pub t0_us: i64,
+    /// The start perturbation was mirrored (−lateral, −heading): the second of the two
+    /// episodes a start gives with `perturbation.both_sides`.
+    pub mirrored: bool,
+    /// d at 1, 2, 3 s of the same start driven by the planner kept to its first plan
+    /// ([`crate::planner::KeepFirstPlan`]): the compounding factor's reference. Empty where
+    /// the world does not drive it.
+    pub kept_first_plan_d: Vec<f64>,
     pub steps: Vec<StepRecord>,
     pub replans: Vec<ReplanRecord>,
 }
@@ -108,6 +115,8 @@ impl EpisodeTrace {
         EpisodeTrace {
             scene: scene.to_string(),
             t0_us,
+            mirrored: false,
+            kept_first_plan_d: Vec::new(),
             steps,
             replans,
         }

@@ -21,3 +21,9 @@ pub fn bar(len: u64, prefix: &str, unit: &str, visible: bool) -> ProgressBar {
     bar.set_prefix(prefix.chars().take(9).collect::<String>());
     bar
 }
+
+/// One line of progress on stderr, for work whose units finish far apart (a scenario, a
+/// seed set): always printed, so a log without a terminal shows where the time goes.
+pub fn line(msg: &str) {
+    eprintln!("{msg}");
+}

@@ -266,17 +266,365 @@ pub fn cluster_bootstrap_mean_ci<C: Ord>(
 pub const MIN_SEEDS_FOR_VERDICT: usize = 5;
 /// Share of seeds that must agree in sign with the mean difference (4 of 5).
 pub const SEED_AGREEMENT: f64 = 0.8;
+/// Scenes needed before a difference may hold: with fewer, no interval over scenes is
+/// trustworthy (with 2 clusters a percentile interval is just [min, max] of the two means).
+pub const MIN_SCENES_FOR_VERDICT: usize = 6;
+/// Family-wise (primary, Holm) and per-comparison (exploratory) error level.
+pub const ALPHA: f64 = 0.05;
+
+/// The seed × cluster cells of a paired difference (row − reference on the same episodes):
+/// `values[k][g]` is the mean difference of training seed `k` over the episodes of cluster
+/// `g`, and `weights[g]` the number of those episodes. A cluster is what shares a trained
+/// network within a seed and is sampled as a unit: the scene, or the fold in
+/// cross-validation (the scenes of a fold are driven by one network per seed).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Cells {
+    pub values: Vec<Vec<f64>>,
+    pub weights: Vec<f64>,
+}
+
+impl Cells {
+    /// Cells from per-seed, per-episode differences (`diffs[k][e]`, `None` where the episode
+    /// has no value) and each episode's cluster. An episode without a value in some seed is
+    /// left out of every seed, so the cells stay paired. Clusters are ordered by key.
+    pub fn from_episodes<C: Ord + Clone>(diffs: &[Vec<Option<f64>>], clusters: &[C]) -> Cells {
+        let keep: Vec<usize> = (0..clusters.len())
+            .filter(|&e| diffs.iter().all(|d| d.get(e).copied().flatten().is_some()))
+            .collect();
+        let mut keys: Vec<C> = keep.iter().map(|&e| clusters[e].clone()).collect();
+        keys.sort();
+        keys.dedup();
+        let index = |c: &C| keys.binary_search(c).expect("a listed cluster");
+        let mut weights = vec![0.0; keys.len()];
+        for &e in &keep {
+            weights[index(&clusters[e])] += 1.0;
+        }
+        let values = diffs
+            .iter()
+            .map(|d| {
+                let mut sums = vec![0.0; keys.len()];
+                for &e in &keep {
+                    sums[index(&clusters[e])] += d[e].expect("kept");
+                }
+                sums.iter().zip(&weights).map(|(s, w)| s / w).collect()
+            })
+            .collect();
+        Cells { values, weights }
+    }
+    pub fn seeds(&self) -> usize {
+        self.values.len()
+    }
+    pub fn clusters(&self) -> usize {
+        self.weights.len()
+    }
+    /// Paired episodes in the cells.
+    pub fn episodes(&self) -> usize {
+        self.weights.iter().sum::<f64>() as usize
+    }
+    /// The episode-weighted mean difference of every seed.
+    pub fn per_seed(&self) -> Vec<f64> {
+        let total: f64 = self.weights.iter().sum();
+        self.values
+            .iter()
+            .map(|row| row.iter().zip(&self.weights).map(|(v, w)| v * w).sum::<f64>() / total)
+            .collect()
+    }
+    /// The episode-weighted mean over seeds and clusters: the mean over every paired
+    /// episode of its seed-averaged difference.
+    pub fn mean(&self) -> f64 {
+        mean(&self.per_seed())
+    }
+}
+
+/// A two-sided interval of a mean difference and its test of 0.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Interval {
+    #[serde(deserialize_with = "nan_from_null")]
+    pub mean: f64,
+    /// Standard error.
+    #[serde(deserialize_with = "nan_from_null")]
+    pub se: f64,
+    /// Degrees of freedom of the t reference (Satterthwaite).
+    #[serde(deserialize_with = "nan_from_null")]
+    pub df: f64,
+    #[serde(deserialize_with = "nan_from_null")]
+    pub lo: f64,
+    #[serde(deserialize_with = "nan_from_null")]
+    pub hi: f64,
+    /// Two-sided p-value of "the mean difference is 0".
+    #[serde(deserialize_with = "nan_from_null")]
+    pub p: f64,
+}
+
+impl Interval {
+    fn undefined(mean: f64) -> Interval {
+        Interval {
+            mean,
+            se: f64::NAN,
+            df: f64::NAN,
+            lo: f64::NAN,
+            hi: f64::NAN,
+            p: f64::NAN,
+        }
+    }
+    /// `mean ± t(df)·se` at `level`, and the p-value of 0.
+    fn from_t(mean: f64, se: f64, df: f64, level: f64) -> Interval {
+        if !(se.is_finite() && df.is_finite() && df > 0.0 && mean.is_finite()) {
+            return Interval::undefined(mean);
+        }
+        if se == 0.0 {
+            // No variation at all: the difference is exact.
+            let p = if mean == 0.0 { 1.0 } else { 0.0 };
+            return Interval {
+                mean,
+                se,
+                df,
+                lo: mean,
+                hi: mean,
+                p,
+            };
+        }
+        let q = t_quantile(0.5 + level / 2.0, df);
+        Interval {
+            mean,
+            se,
+            df,
+            lo: mean - q * se,
+            hi: mean + q * se,
+            p: t_two_sided_p(mean / se, df),
+        }
+    }
+}
+
+/// The `p` quantile of Student's t with `df` degrees of freedom (statrs).
+pub fn t_quantile(p: f64, df: f64) -> f64 {
+    use statrs::distribution::{ContinuousCDF, StudentsT};
+    match StudentsT::new(0.0, 1.0, df) {
+        Ok(t) => t.inverse_cdf(p),
+        Err(_) => f64::NAN,
+    }
+}
+
+/// Two-sided p-value of a t statistic with `df` degrees of freedom.
+pub fn t_two_sided_p(t: f64, df: f64) -> f64 {
+    use statrs::distribution::{ContinuousCDF, StudentsT};
+    match StudentsT::new(0.0, 1.0, df) {
+        Ok(d) => (2.0 * d.sf(t.abs())).min(1.0),
+        Err(_) => f64::NAN,
+    }
+}
+
+/// The interval of the mean difference of seed × cluster [`Cells`] that carries both the
+/// scene (cluster) noise and the training-seed noise.
+///
+/// Model: cell `y[k][g] = μ + a_g + b_k + e_kg`, with independent random effects of the
+/// cluster (`a`: which scenes were drawn), of the seed (`b`: a network's behaviour shared by
+/// every cluster it drives) and of their interaction (`e`: in cross-validation, the network
+/// of one seed and fold). The variance of the mean over K seeds and G clusters with weights
+/// `w` (Σw = 1, H = 1/Σw²) is σa²/H + σb²/K + σe²/(KH). Its unbiased two-way ANOVA estimate
+/// from the cells' mean squares (MSG over clusters, MSK over seeds, MSE residual) is
+/// `MSG/(KH) + MSK/(GK) − MSE/(GK)`, floored at the residual part MSE/(KH) (the variance
+/// is at least that of the interaction alone); the t reference takes Satterthwaite's
+/// degrees of freedom for that linear combination of mean squares. With one seed (or rows
+/// without seeds) it is the cluster-level t-interval: the cluster-robust (CR1) variance
+/// G/(G − 1)·Σ w_g²(y_g − ȳ)² with G − 1 degrees of freedom.
+///
+/// Needs at least 2 clusters; `NaN` fields otherwise, or for non-finite cells.
+pub fn two_way_interval(cells: &Cells, level: f64) -> Interval {
+    let (k, g) = (cells.seeds(), cells.clusters());
+    let m = cells.mean();
+    if k == 0
+        || g < 2
+        || !(level > 0.0 && level < 1.0)
+        || cells.values.iter().flatten().any(|v| !v.is_finite())
+    {
+        return Interval::undefined(m);
+    }
+    let total: f64 = cells.weights.iter().sum();
+    let h = 1.0 / cells.weights.iter().map(|w| (w / total).powi(2)).sum::<f64>();
+    let (kf, gf) = (k as f64, g as f64);
+    // Unweighted two-way ANOVA of the cells.
+    let grand = cells.values.iter().flatten().sum::<f64>() / (kf * gf);
+    let col: Vec<f64> = (0..g)
+        .map(|j| cells.values.iter().map(|r| r[j]).sum::<f64>() / kf)
+        .collect();
+    let row: Vec<f64> = cells.values.iter().map(|r| r.iter().sum::<f64>() / gf).collect();
+    if k == 1 {
+        // The cluster-robust (CR1) variance of the weighted mean of the cluster means.
+        let var = gf / (gf - 1.0)
+            * cells.values[0]
+                .iter()
+                .zip(&cells.weights)
+                .map(|(y, w)| (w / total).powi(2) * (y - m).powi(2))
+                .sum::<f64>();
+        return Interval::from_t(m, var.sqrt(), gf - 1.0, level);
+    }
+    let msg = kf * col.iter().map(|c| (c - grand).powi(2)).sum::<f64>() / (gf - 1.0);
+    let msk = gf * row.iter().map(|r| (r - grand).powi(2)).sum::<f64>() / (kf - 1.0);
+    let mut sse = 0.0;
+    for (i, r) in cells.values.iter().enumerate() {
+        for (j, v) in r.iter().enumerate() {
+            sse += (v - row[i] - col[j] + grand).powi(2);
+        }
+    }
+    let dfe = (gf - 1.0) * (kf - 1.0);
+    let mse = sse / dfe;
+    // (coefficient, mean square, its degrees of freedom)
+    let terms = [
+        (1.0 / (kf * h), msg, gf - 1.0),
+        (1.0 / (gf * kf), msk, kf - 1.0),
+        (-1.0 / (gf * kf), mse, dfe),
+    ];
+    let var: f64 = terms.iter().map(|(c, v, _)| c * v).sum();
+    let floor = mse / (kf * h);
+    let (var, df) = if var > floor {
+        let den: f64 = terms.iter().map(|(c, v, d)| (c * v).powi(2) / d).sum();
+        (var, var * var / den)
+    } else {
+        (floor, dfe)
+    };
+    Interval::from_t(m, var.sqrt(), df, level)
+}
+
+/// Holm's step-down adjustment of p-values (family-wise error control), in input order:
+/// the i-th smallest p is multiplied by (m − i + 1), made monotone, and capped at 1. NaN
+/// p-values stay NaN and do not count in m.
+pub fn holm(p: &[f64]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..p.len()).filter(|&i| !p[i].is_nan()).collect();
+    order.sort_by(|&a, &b| p[a].total_cmp(&p[b]).then(a.cmp(&b)));
+    let m = order.len();
+    let mut out = vec![f64::NAN; p.len()];
+    let mut running: f64 = 0.0;
+    for (rank, &i) in order.iter().enumerate() {
+        running = running.max(((m - rank) as f64 * p[i]).min(1.0));
+        out[i] = running;
+    }
+    out
+}
+
+fn nan_pair_from_null<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<[f64; 2], D::Error> {
+    let v = <[Option<f64>; 2]>::deserialize(d)?;
+    Ok(v.map(|x| x.unwrap_or(f64::NAN)))
+}
+
+/// A paired test of a row against a reference on the same units (closed-loop episodes or
+/// open-loop windows): the mean difference, its [`two_way_interval`] over seed × cluster
+/// [`Cells`], its p-value (Holm-adjusted within the primary family) and the verdict.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PairTest {
+    /// Paired units.
+    pub n: usize,
+    /// Distinct scenes of the units (a verdict needs [`MIN_SCENES_FOR_VERDICT`]).
+    pub scenes: usize,
+    /// Clusters of the interval: folds in cross-validation (a fold's scenes share one network
+    /// per seed), scenes otherwise.
+    pub clusters: usize,
+    /// Seed pairs (1 when neither row has training seeds).
+    pub seeds: usize,
+    /// Mean over units of (row − reference), each unit averaged over the seeds.
+    #[serde(deserialize_with = "nan_from_null")]
+    pub mean_diff: f64,
+    /// 95% interval carrying scene and seed noise; not adjusted for multiplicity.
+    #[serde(deserialize_with = "nan_pair_from_null")]
+    pub ci95: [f64; 2],
+    #[serde(deserialize_with = "nan_from_null")]
+    pub se: f64,
+    #[serde(deserialize_with = "nan_from_null")]
+    pub df: f64,
+    /// Two-sided p-value of "no difference".
+    #[serde(deserialize_with = "nan_from_null")]
+    pub p_value: f64,
+    /// Holm-adjusted p-value within the scenario's primary family; `None`: exploratory.
+    pub p_holm: Option<f64>,
+    /// The mean difference seed by seed (empty when neither row has training seeds).
+    pub per_seed: Vec<f64>,
+    pub verdict: Verdict,
+}
+
+/// The per-unit differences of two rows' per-seed values (`row[k][e]`), seeds paired by
+/// index; a row with one value list (no seeds) is paired with every seed of the other.
+fn seed_paired_diffs(row: &[Vec<Option<f64>>], reference: &[Vec<Option<f64>>]) -> Vec<Vec<Option<f64>>> {
+    let k = match (row.len(), reference.len()) {
+        (1, b) => b,
+        (a, 1) => a,
+        (a, b) => a.min(b),
+    };
+    (0..k)
+        .map(|i| {
+            let (a, b) = (&row[i.min(row.len() - 1)], &reference[i.min(reference.len() - 1)]);
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| Some((*x)? - (*y)?))
+                .collect()
+        })
+        .collect()
+}
+
+/// The paired test of `row` against `reference` (per seed, per unit; both with at least one
+/// value list over the same units), with each unit's cluster and scene. `seeded`: one of
+/// the rows has training seeds, so the seeds must agree for a verdict. The verdict is the
+/// per-comparison one; [`decide_family`] adjusts the primary family.
+pub fn pair_test<C: Ord + Clone, S: Ord + Clone>(
+    row: &[Vec<Option<f64>>],
+    reference: &[Vec<Option<f64>>],
+    clusters: &[C],
+    scenes: &[S],
+    seeded: bool,
+) -> PairTest {
+    let diffs = seed_paired_diffs(row, reference);
+    let cells = Cells::from_episodes(&diffs, clusters);
+    let mut kept: Vec<&S> = (0..scenes.len())
+        .filter(|&e| diffs.iter().all(|d| d.get(e).copied().flatten().is_some()))
+        .map(|e| &scenes[e])
+        .collect();
+    kept.sort();
+    kept.dedup();
+    let i = two_way_interval(&cells, 0.95);
+    let per_seed = if seeded { cells.per_seed() } else { Vec::new() };
+    PairTest {
+        n: cells.episodes(),
+        scenes: kept.len(),
+        clusters: cells.clusters(),
+        seeds: cells.seeds(),
+        mean_diff: i.mean,
+        ci95: [i.lo, i.hi],
+        se: i.se,
+        df: i.df,
+        p_value: i.p,
+        p_holm: None,
+        verdict: Verdict::of_test(i.p, i.mean, &per_seed, kept.len()),
+        per_seed,
+    }
+}
+
+/// Adjust a report's tests: Holm over those marked `primary` (their verdicts use the
+/// adjusted p), the per-comparison p for the rest (exploratory).
+pub fn decide_family(tests: &mut [&mut PairTest], primary: &[bool]) {
+    let p: Vec<f64> = tests
+        .iter()
+        .zip(primary)
+        .map(|(t, &on)| if on { t.p_value } else { f64::NAN })
+        .collect();
+    let adjusted = holm(&p);
+    for ((t, &on), adj) in tests.iter_mut().zip(primary).zip(adjusted) {
+        t.p_holm = on.then_some(adj);
+        let p = if on { adj } else { t.p_value };
+        t.verdict = Verdict::of_test(p, t.mean_diff, &t.per_seed, t.scenes);
+    }
+}
 
 /// Whether a paired difference holds on the data.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Verdict {
-    /// The interval excludes 0 above it and the seeds agree: the row is higher.
+    /// The test rejects 0 with the mean above it, and the seeds agree: the row is higher.
     HoldsHigher,
-    /// The interval excludes 0 below it and the seeds agree: the row is lower.
+    /// The test rejects 0 with the mean below it, and the seeds agree: the row is lower.
     HoldsLower,
     /// Anything else.
     NotDistinguishable,
+    /// Fewer than [`MIN_SCENES_FOR_VERDICT`] scenes: the numbers stand, no verdict is drawn.
+    TooFewScenes,
 }
 
 impl Verdict {
@@ -292,6 +640,21 @@ impl Verdict {
         } else {
             return Verdict::NotDistinguishable;
         };
+        Verdict::with_seeds(side, per_seed)
+    }
+    /// The verdict of a test: `p` (adjusted for the family where there is one) below
+    /// [`ALPHA`], with the seeds agreeing on the sign of `mean` ([`Verdict::judge`]'s rule);
+    /// [`Verdict::TooFewScenes`] below [`MIN_SCENES_FOR_VERDICT`] scenes, whatever the data.
+    pub fn of_test(p: f64, mean: f64, per_seed: &[f64], scenes: usize) -> Verdict {
+        if scenes < MIN_SCENES_FOR_VERDICT {
+            return Verdict::TooFewScenes;
+        }
+        if !(p < ALPHA) || mean == 0.0 || !mean.is_finite() {
+            return Verdict::NotDistinguishable;
+        }
+        Verdict::with_seeds(mean.signum(), per_seed)
+    }
+    fn with_seeds(side: f64, per_seed: &[f64]) -> Verdict {
         if !per_seed.is_empty() {
             let agree = per_seed.iter().filter(|d| **d * side > 0.0).count();
             let needed = (SEED_AGREEMENT * per_seed.len() as f64).ceil() as usize;
@@ -305,16 +668,24 @@ impl Verdict {
             Verdict::HoldsLower
         }
     }
-    /// Words for tables.
+    /// Words for tables ([`Verdict::TooFewScenes`] without its count; see [`Verdict::text`]).
     pub fn as_str(self) -> &'static str {
         match self {
             Verdict::HoldsHigher => "holds: higher",
             Verdict::HoldsLower => "holds: lower",
             Verdict::NotDistinguishable => "not distinguishable on this data",
+            Verdict::TooFewScenes => "too few scenes for a verdict",
+        }
+    }
+    /// Words for tables, with the scene count where there are too few.
+    pub fn text(self, scenes: usize) -> String {
+        match self {
+            Verdict::TooFewScenes => format!("too few scenes ({scenes}) for a verdict"),
+            v => v.as_str().to_string(),
         }
     }
     pub fn holds(self) -> bool {
-        self != Verdict::NotDistinguishable
+        matches!(self, Verdict::HoldsHigher | Verdict::HoldsLower)
     }
 }
 
@@ -484,6 +855,151 @@ mod tests {
                 .1
                 .is_nan()
         );
+    }
+
+    /// Synthetic clustered paired differences with a known effect: `clusters` scenes of
+    /// 8–24 episodes, `seeds` training seeds; per episode of seed k in scene g the difference
+    /// is δ + a_g + b_k + e_kg + w (scene, seed, seed×scene and episode noise).
+    fn clustered(
+        rng: &mut StdRng,
+        delta: f64,
+        clusters: usize,
+        seeds: usize,
+        sd: [f64; 4],
+    ) -> (Vec<Vec<Option<f64>>>, Vec<usize>) {
+        use rand_distr::{Distribution, Normal};
+        let n = |s: f64| Normal::new(0.0, s).unwrap();
+        let a: Vec<f64> = (0..clusters).map(|_| n(sd[0]).sample(rng)).collect();
+        let b: Vec<f64> = (0..seeds).map(|_| n(sd[1]).sample(rng)).collect();
+        let sizes: Vec<usize> = (0..clusters).map(|_| rng.random_range(8..25)).collect();
+        let scene: Vec<usize> = (0..clusters).flat_map(|g| vec![g; sizes[g]]).collect();
+        let diffs = (0..seeds)
+            .map(|k| {
+                let e: Vec<f64> = (0..clusters).map(|_| n(sd[2]).sample(rng)).collect();
+                scene
+                    .iter()
+                    .map(|&g| Some(delta + a[g] + b[k] + e[g] + n(sd[3]).sample(rng)))
+                    .collect()
+            })
+            .collect();
+        (diffs, scene)
+    }
+
+    #[test]
+    fn the_t_reference_matches_tables() {
+        assert!((t_quantile(0.975, 4.0) - 2.776_445).abs() < 1e-5);
+        // scipy.stats.t.ppf(0.975, df)
+        for (df, q) in [(1.5, 6.016_663), (9.0, 2.262_157), (30.0, 2.042_272), (1000.0, 1.962_339)] {
+            let got = t_quantile(0.975, df);
+            assert!((got - q).abs() < 1e-5, "df {df}: {got} vs {q}");
+        }
+        assert!((t_two_sided_p(2.776_445, 4.0) - 0.05).abs() < 1e-6);
+        assert_eq!(t_two_sided_p(0.0, 7.0), 1.0);
+        assert!(t_quantile(0.975, 0.0).is_nan());
+    }
+
+    #[test]
+    fn cells_average_episodes_per_seed_and_cluster_and_drop_unpaired_ones() {
+        let diffs = vec![
+            vec![Some(1.0), Some(3.0), Some(10.0), None],
+            vec![Some(2.0), Some(2.0), Some(20.0), Some(5.0)],
+        ];
+        let c = Cells::from_episodes(&diffs, &["b", "b", "a", "a"]);
+        // Cluster "a" keeps one episode (the other lacks a value in seed 0), "b" two.
+        assert_eq!(c.weights, vec![1.0, 2.0]);
+        assert_eq!(c.values, vec![vec![10.0, 2.0], vec![20.0, 2.0]]);
+        assert_eq!((c.seeds(), c.clusters(), c.episodes()), (2, 2, 3));
+        assert_eq!(c.per_seed(), vec![14.0 / 3.0, 24.0 / 3.0]);
+        assert!((c.mean() - 19.0 / 3.0).abs() < 1e-12);
+    }
+
+    /// The share of `sims` intervals that cover δ.
+    fn coverage(seed: u64, sims: usize, clusters: usize, seeds: usize, sd: [f64; 4]) -> f64 {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let delta = 0.4;
+        let covered = (0..sims)
+            .filter(|_| {
+                let (d, scene) = clustered(&mut rng, delta, clusters, seeds, sd);
+                let i = two_way_interval(&Cells::from_episodes(&d, &scene), 0.95);
+                i.lo <= delta && delta <= i.hi
+            })
+            .count();
+        covered as f64 / sims as f64
+    }
+
+    #[test]
+    fn the_two_way_interval_covers_a_known_effect_at_the_nominal_rate() {
+        // 10 scenes × 5 seeds with scene, seed, interaction and episode noise: within ±2
+        // points of 95% over 2,000 simulations (Monte Carlo s.e. 0.5 points).
+        for (seed, sd) in [(1, [0.6, 0.4, 0.5, 1.5]), (2, [0.3, 0.6, 0.3, 1.0])] {
+            let c = coverage(seed, 2000, 10, 5, sd);
+            assert!((0.93..=0.97).contains(&c), "{sd:?}: coverage {c}");
+        }
+        // One seed (deterministic rows): the cluster-robust t-interval.
+        let c = coverage(3, 2000, 10, 1, [0.6, 0.0, 0.5, 1.5]);
+        assert!((0.93..=0.97).contains(&c), "one seed: coverage {c}");
+    }
+
+    #[test]
+    fn the_scene_bootstrap_of_seed_means_misses_the_seed_noise() {
+        // The interval this project used before: seed-averaged episodes, scenes resampled.
+        // With seed noise it covers far below 95%, which the two-way interval does not.
+        let mut rng = StdRng::seed_from_u64(4);
+        let (delta, sims) = (0.4, 1000);
+        let mut covered = [0usize; 2];
+        for _ in 0..sims {
+            let (d, scene) = clustered(&mut rng, delta, 10, 5, [0.2, 0.6, 0.3, 1.0]);
+            let means: Vec<f64> = (0..scene.len())
+                .map(|e| d.iter().map(|s| s[e].unwrap()).sum::<f64>() / d.len() as f64)
+                .collect();
+            let (_, lo, hi) = cluster_bootstrap_mean_ci(&means, &scene, 400, 1, 0.95);
+            covered[0] += (lo <= delta && delta <= hi) as usize;
+            let i = two_way_interval(&Cells::from_episodes(&d, &scene), 0.95);
+            covered[1] += (i.lo <= delta && delta <= i.hi) as usize;
+        }
+        let [old, new] = covered.map(|c| c as f64 / sims as f64);
+        assert!(old < 0.85, "scene bootstrap covered {old}");
+        assert!((0.93..=0.97).contains(&new), "two-way covered {new}");
+    }
+
+    #[test]
+    fn the_interval_is_undefined_below_two_clusters_and_exact_without_variation() {
+        let one = Cells::from_episodes(&[vec![Some(1.0), Some(2.0)]], &[0, 0]);
+        let i = two_way_interval(&one, 0.95);
+        assert!(i.lo.is_nan() && i.p.is_nan() && (i.mean - 1.5).abs() < 1e-12);
+        let flat = Cells::from_episodes(&[vec![Some(0.0); 4], vec![Some(0.0); 4]], &[0, 0, 1, 1]);
+        let i = two_way_interval(&flat, 0.95);
+        assert_eq!((i.lo, i.hi, i.p), (0.0, 0.0, 1.0));
+        let nan = Cells::from_episodes(&[vec![Some(f64::NAN), Some(1.0)]], &[0, 1]);
+        assert!(two_way_interval(&nan, 0.95).p.is_nan());
+    }
+
+    #[test]
+    fn holm_adjusts_step_down_and_monotone() {
+        let adj = holm(&[0.01, 0.04, 0.03, 0.005]);
+        let want = [0.03, 0.06, 0.06, 0.02];
+        for (a, w) in adj.iter().zip(want) {
+            assert!((a - w).abs() < 1e-12, "{adj:?}");
+        }
+        assert_eq!(holm(&[0.6, 0.9]), vec![1.0, 1.0]);
+        let with_nan = holm(&[0.01, f64::NAN]);
+        assert!((with_nan[0] - 0.01).abs() < 1e-12 && with_nan[1].is_nan());
+        assert!(holm(&[]).is_empty());
+    }
+
+    #[test]
+    fn no_verdict_below_six_scenes() {
+        let seeds = [-1.0; 5];
+        assert_eq!(Verdict::of_test(1e-9, -1.0, &seeds, 5), Verdict::TooFewScenes);
+        assert_eq!(Verdict::of_test(1e-9, -1.0, &seeds, 6), Verdict::HoldsLower);
+        assert_eq!(Verdict::of_test(0.2, -1.0, &seeds, 6), Verdict::NotDistinguishable);
+        assert_eq!(Verdict::of_test(f64::NAN, -1.0, &seeds, 9), Verdict::NotDistinguishable);
+        assert_eq!(
+            Verdict::of_test(1e-9, 1.0, &[1.0, 1.0, 1.0, -1.0, -1.0], 9),
+            Verdict::NotDistinguishable
+        );
+        assert_eq!(Verdict::TooFewScenes.text(2), "too few scenes (2) for a verdict");
+        assert!(!Verdict::TooFewScenes.holds());
     }
 
     #[test]

@@ -505,6 +505,8 @@ pub fn run_episode_mixed(
         trace: EpisodeTrace {
             scene: name,
             t0_us: 0,
+            mirrored: false,
+            kept_first_plan_d: Vec::new(),
             steps,
             replans,
         },
