@@ -428,9 +428,16 @@ fn combine(mut errs: Vec<anyhow::Error>) -> anyhow::Error {
 pub fn run_check(ctx: &RunContext, opts: &CheckOptions) -> Result<CheckOutcome> {
     let targets = targets(opts)?;
     let mut out = CheckOutcome::default();
+    let started = std::time::Instant::now();
+    let done = |k: usize, name: &str| {
+        if ctx.progress {
+            crate::util::progress::line(&scenario_done(k, targets.len(), name, started.elapsed()));
+        }
+    };
     if opts.update {
-        for t in &targets {
+        for (k, t) in targets.iter().enumerate() {
             update_one(ctx, t, &mut out)?;
+            done(k + 1, &t.sc.name);
         }
         return Ok(out);
     }
@@ -448,13 +455,30 @@ pub fn run_check(ctx: &RunContext, opts: &CheckOptions) -> Result<CheckOutcome> 
     if !errs.is_empty() {
         return Err(combine(errs));
     }
-    for (t, b) in targets.iter().zip(&baselines) {
+    for (k, (t, b)) in targets.iter().zip(&baselines).enumerate() {
         let run =
-            run_scenario(ctx, &t.sc).with_context(|| format!("running scenario {}", t.sc.name))?;
+            gated_run(ctx, &t.sc).with_context(|| format!("running scenario {}", t.sc.name))?;
         compare(t, b, &run.report, &mut out);
+        done(k + 1, &t.sc.name);
     }
     out.failed = out.rows.iter().any(|r| r.status == Status::Fail);
     Ok(out)
+}
+
+/// `check: 3/21 scenarios done (NAME) after 95 s, about 570 s left`: the rest estimated
+/// at the mean time per scenario so far.
+fn scenario_done(k: usize, n: usize, name: &str, elapsed: std::time::Duration) -> String {
+    let s = elapsed.as_secs_f64();
+    let left = s / k.max(1) as f64 * (n - k) as f64;
+    format!("check: {k}/{n} scenarios done ({name}) after {s:.0} s, about {left:.0} s left")
+}
+
+/// The run `check` gates: the scenario without its replicate seeds, which decide only
+/// whether verdicts replicate, never a checked metric (those are over `planner.seeds`).
+fn gated_run(ctx: &RunContext, sc: &LoadedScenario) -> Result<crate::output::report::RunOutput> {
+    let mut sc = sc.clone();
+    sc.scenario.planner.replicate_seeds = None;
+    run_scenario(ctx, &sc)
 }
 
 /// One check row of a scenario.
@@ -643,7 +667,7 @@ fn update_one(ctx: &RunContext, t: &Target, out: &mut CheckOutcome) -> Result<()
     } else {
         None
     };
-    let run = run_scenario(ctx, &t.sc).with_context(|| format!("running scenario {name}"))?;
+    let run = gated_run(ctx, &t.sc).with_context(|| format!("running scenario {name}"))?;
     let new = baseline_from_report(&run.report, &t.sc.scenario.thresholds)?;
     let tol = &t.sc.scenario.thresholds;
     let mut changed = Vec::new();

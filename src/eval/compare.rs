@@ -22,8 +22,6 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
 use crate::learn::openloop::{OlMetric, WindowScore, aggregate, evaluate};
@@ -205,46 +203,27 @@ fn learned_scores(
         .iter()
         .map(|(_, te)| build_windows(te, &eval_opts(o)))
         .collect::<Result<_>>()?;
-    let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<Vec<WindowScore>>>>> =
-        Mutex::new((0..jobs.len()).map(|_| None).collect());
-    std::thread::scope(|scope| {
-        for _ in 0..o.threads.max(1) {
-            scope.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, Ordering::SeqCst);
-                    if i >= jobs.len() {
-                        break;
-                    }
-                    let ((inputs, encoding, loss), seed, part) = jobs[i];
-                    let (tr, te) = &parts[part];
-                    let r = (|| {
-                        let spec = TrainSpec {
-                            inputs,
-                            encoding,
-                            loss,
-                            seed,
-                            ..o.base.clone()
-                        };
-                        let data = DataSpec {
-                            version: o.version.clone(),
-                            train_scenes: tr.iter().map(|l| l.name.clone()).collect(),
-                            val_scenes: te.iter().map(|l| l.name.clone()).collect(),
-                        };
-                        let trained = train(&spec, tr, data, Some(bar))?;
-                        Ok(evaluate(&trained.planner, &windows[part], te))
-                    })();
-                    results.lock().expect("no worker panics holding the lock")[i] = Some(r);
-                }
-            });
-        }
-    });
+    let results = crate::util::par::with_threads(o.threads, || {
+        crate::util::par::map(&jobs, |&((inputs, encoding, loss), seed, part)| {
+            let (tr, te) = &parts[part];
+            let spec = TrainSpec {
+                inputs,
+                encoding,
+                loss,
+                seed,
+                ..o.base.clone()
+            };
+            let data = DataSpec {
+                version: o.version.clone(),
+                train_scenes: tr.iter().map(|l| l.name.clone()).collect(),
+                val_scenes: te.iter().map(|l| l.name.clone()).collect(),
+            };
+            let trained = train(&spec, tr, data, Some(bar))?;
+            Ok(evaluate(&trained.planner, &windows[part], te))
+        })
+    })?;
     let mut out: BTreeMap<Variant, SeedScores> = BTreeMap::new();
-    for (&(variant, seed, part), r) in jobs
-        .iter()
-        .zip(results.into_inner().expect("workers finished"))
-    {
-        let scores = r.expect("every job ran")?;
+    for (&(variant, seed, part), scores) in jobs.iter().zip(results) {
         let per_seed = out.entry(variant).or_default();
         let k = seeds
             .iter()

@@ -15,8 +15,6 @@ use anyhow::{Context, Result, bail};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::sync::Arc;
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::RunContext;
 use super::compare::scene_folds;
@@ -254,36 +252,19 @@ struct Job<'a> {
 /// A trained planner and how much training it had.
 type Trained = (SharedPlanner, Option<TrainingAmount>);
 
-/// Train (or fetch) every job on the context's threads; results in job order.
+/// Train (or fetch) every job on the context's pool; results in job order.
 fn train_all(ctx: &RunContext, jobs: &[Job<'_>]) -> Result<Vec<Trained>> {
-    let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<Trained>>>> =
-        Mutex::new((0..jobs.len()).map(|_| None).collect());
     let bar = crate::util::progress::bar(jobs.len() as u64, "train", "planners", ctx.progress);
-    std::thread::scope(|scope| {
-        for _ in 0..ctx.threads.max(1).min(jobs.len().max(1)) {
-            scope.spawn(|| {
-                loop {
-                    let j = next.fetch_add(1, Ordering::SeqCst);
-                    if j >= jobs.len() {
-                        break;
-                    }
-                    let job = &jobs[j];
-                    let r = cached_planner_with(ctx, &job.spec, job.version, job.logs, job.worlds)
-                        .map(|(p, t)| (Arc::new(p) as SharedPlanner, t));
-                    results.lock().expect("no worker panics holding the lock")[j] = Some(r);
-                    bar.inc(1);
-                }
-            });
-        }
+    let out = crate::util::par::with_threads(ctx.threads, || {
+        crate::util::par::map(jobs, |job| {
+            let r = cached_planner_with(ctx, &job.spec, job.version, job.logs, job.worlds)
+                .map(|(p, t)| (Arc::new(p) as SharedPlanner, t));
+            bar.inc(1);
+            r
+        })
     });
     bar.finish_and_clear();
-    results
-        .into_inner()
-        .expect("workers finished")
-        .into_iter()
-        .map(|r| r.expect("every job ran"))
-        .collect()
+    out
 }
 
 /// The constant-velocity and linear-regression drivers of `spec` fitted on `logs`.

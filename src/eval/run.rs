@@ -8,8 +8,6 @@
 
 use anyhow::{Context, Result, bail};
 use std::collections::BTreeMap;
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::RunContext;
 use super::compare::scene_folds;
@@ -227,29 +225,17 @@ fn drive_all(
     let bar = progress::bar(n_episodes as u64, &sc.name, "episodes", ctx.progress);
     // One scene per log, shared by every job on it (its route and agent index are built once).
     let scenes: Vec<LogScene> = logs.iter().map(LogScene::new).collect();
-    let next = AtomicUsize::new(0);
-    type Out = Result<Vec<(EpisodeMetrics, Option<EpisodeTrace>)>>;
-    let results: Mutex<Vec<Option<Out>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
-    std::thread::scope(|scope| {
-        for _ in 0..ctx.threads.max(1) {
-            scope.spawn(|| {
-                loop {
-                    let j = next.fetch_add(1, Ordering::SeqCst);
-                    if j >= jobs.len() {
-                        break;
-                    }
-                    let keep = jobs[j].seed == 0;
-                    let out = drive_batch(rows, &jobs[j], &scenes, episodes, cfg).map(|trs| {
-                        trs.into_iter()
-                            .map(|tr| (episode_metrics(&tr), keep.then_some(tr)))
-                            .collect()
-                    });
-                    results.lock().expect("no worker panics holding the lock")[j] = Some(out);
-                    bar.inc(jobs[j].episodes.len() as u64);
-                }
-            });
-        }
-    });
+    let results = crate::util::par::with_threads(ctx.threads, || {
+        crate::util::par::map(&jobs, |job| {
+            let keep = job.seed == 0;
+            let trs = drive_batch(rows, job, &scenes, episodes, cfg)?;
+            bar.inc(job.episodes.len() as u64);
+            Ok(trs
+                .into_iter()
+                .map(|tr| (episode_metrics(&tr), keep.then_some(tr)))
+                .collect::<Vec<_>>())
+        })
+    })?;
     bar.finish_and_clear();
     // Back into (row, seed, episode) order.
     type Done = (EpisodeMetrics, Option<EpisodeTrace>);
@@ -261,11 +247,8 @@ fn drive_all(
                 .collect()
         })
         .collect();
-    for (b, out) in jobs
-        .iter()
-        .zip(results.into_inner().expect("workers finished"))
-    {
-        for (&e, done) in b.episodes.iter().zip(out.expect("every job ran")?) {
+    for (b, out) in jobs.iter().zip(results) {
+        for (&e, done) in b.episodes.iter().zip(out) {
             per[b.row][b.seed][e] = Some(done);
         }
     }

@@ -25,7 +25,6 @@
 //! rollouts, which run on threads, are collected in job order (scene order, then start time).
 
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, anyhow, bail};
@@ -559,8 +558,8 @@ pub fn dagger_samples(
 
 /// The labelled replans of DAgger iteration `iteration` (1-based) of `planner` in `worlds`,
 /// in episode order, and the number of rollouts. With [`DaggerWorlds::parallel`], rollouts
-/// run on up to `available_parallelism` threads, each writing only its own slot; otherwise
-/// one after another.
+/// run on the current thread pool (`--threads`, [`crate::util::par`]), collected in episode
+/// order; otherwise one after another.
 pub fn dagger_samples_in(
     spec: &TrainSpec,
     worlds: &dyn DaggerWorlds,
@@ -581,40 +580,12 @@ pub fn dagger_samples_in(
         trace_windows(&name, trace)
             .with_context(|| format!("DAgger iteration {iteration}: rollout {k} ({name})"))
     };
-    let mut out = Vec::new();
-    if !worlds.parallel() {
-        for k in 0..n {
-            out.extend(job(k)?);
-        }
-        return Ok((out, n));
-    }
-    let slots: Vec<Mutex<Option<Result<Vec<Window>>>>> = (0..n).map(|_| Mutex::new(None)).collect();
-    let next = AtomicUsize::new(0);
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |t| t.get())
-        .min(n);
-    std::thread::scope(|scope| {
-        for _ in 0..threads {
-            scope.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, Ordering::SeqCst);
-                    if i >= n {
-                        break;
-                    }
-                    let r = job(i);
-                    *slots[i].lock().expect("no rollout panics holding its slot") = Some(r);
-                }
-            });
-        }
-    });
-    for slot in slots {
-        let r = slot
-            .into_inner()
-            .expect("no rollout panics holding its slot")
-            .expect("every job ran");
-        out.extend(r?);
-    }
-    Ok((out, n))
+    let windows: Vec<Vec<Window>> = if worlds.parallel() {
+        crate::util::par::map(0..n, job)?
+    } else {
+        (0..n).map(job).collect::<Result<_>>()?
+    };
+    Ok((windows.into_iter().flatten().collect(), n))
 }
 
 /// `dagger`: a behaviour-cloned fit, then N iterations of rollouts, labels, aggregation and a

@@ -5,6 +5,7 @@
 pub mod geometry;
 pub mod hash;
 pub mod io;
+pub mod par;
 pub mod progress;
 pub mod python;
 pub mod search;
