@@ -42,6 +42,9 @@ pub enum Command {
     /// seed sets, compare each with itself, and report the share of false "holds" (writes
     /// reports/calibration.json).
     Calibrate(CalibrateArgs),
+    /// Combine the shard files of `run --shard k/N` (a complete set per scenario) into the
+    /// reports the unsharded runs write, byte for byte.
+    Merge(MergeArgs),
     /// List the shipped scenarios with their descriptions.
     List,
     /// Regenerate the rerun recording of every shipped scenario (or the named ones) into
@@ -93,9 +96,29 @@ pub struct RunCommon {
     /// Cache of planners trained from inline specs (keyed by a hash of spec and data).
     #[arg(long, env = "SIM_EVAL_CACHE", default_value = "cache/planners")]
     pub cache_dir: PathBuf,
-    /// Worker threads for episodes (results do not depend on it).
-    #[arg(long, default_value_t = default_threads())]
+    /// Worker threads for training, episodes and rollouts [default: all cores] (results do
+    /// not depend on it).
+    #[arg(long, default_value_t = default_threads(), value_parser = parse_threads)]
     pub threads: usize,
+    /// Do only shard k of N of the work (training jobs and episode batches, 1 ≤ k ≤ N) and
+    /// write a shard file instead of the report; `sim-eval merge` combines a complete set
+    /// into the report the unsharded run writes, byte for byte.
+    #[arg(long, value_name = "k/N")]
+    pub shard: Option<crate::eval::shard::Shard>,
+}
+
+/// Most worker threads accepted: more than this many cores are not seen on one machine, and
+/// a typo such as 100000 would only cost thread start-up.
+pub const MAX_THREADS: usize = 1024;
+
+fn parse_threads(s: &str) -> Result<usize, String> {
+    let n: usize = s
+        .parse()
+        .map_err(|_| format!("--threads {s:?} is not a whole number"))?;
+    if !(1..=MAX_THREADS).contains(&n) {
+        return Err(format!("--threads must be within 1..={MAX_THREADS}, got {n}"));
+    }
+    Ok(n)
 }
 
 impl RunCommon {
@@ -109,6 +132,7 @@ impl RunCommon {
             threads: self.threads,
             progress: true,
             python_env,
+            shard: self.shard.unwrap_or(crate::eval::shard::Shard::ALL),
         }
     }
 }
@@ -123,8 +147,22 @@ pub struct RunArgs {
     #[arg(long, default_value = "reports")]
     pub reports: PathBuf,
     /// Also write a rerun recording (default path: artifacts/NAME.rrd).
-    #[arg(long, num_args = 0..=1, value_name = "PATH")]
+    #[arg(long, num_args = 0..=1, value_name = "PATH", conflicts_with = "shard")]
     pub rrd: Option<Option<PathBuf>>,
+    /// Folder of the shard file with `--shard` (NAME.shard-k-of-N.json).
+    #[arg(long, default_value = "shards")]
+    pub shard_dir: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct MergeArgs {
+    /// Shard files, or folders of them (every `*.shard-*-of-*.json` inside), of one or more
+    /// runs: each run's complete set is merged into its report.
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Report folder (NAME.json and NAME.png are written there).
+    #[arg(long, default_value = "reports")]
+    pub reports: PathBuf,
 }
 
 #[derive(Args, Debug)]

@@ -5,7 +5,7 @@ use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 
 use super::args::{
-    BenchArgs, CalibrateArgs, CheckArgs, CheckFormat, CompareArgs, EvalArgs, RecordArtifactsArgs, RunArgs,
+    BenchArgs, CalibrateArgs, CheckArgs, MergeArgs, CheckFormat, CompareArgs, EvalArgs, RecordArtifactsArgs, RunArgs,
     SourceArg, TrainArgs,
 };
 use crate::data::resolve_dataroot;
@@ -176,12 +176,87 @@ pub fn run(a: RunArgs, python_env: Option<PathBuf>) -> Result<()> {
     let sc = scenario::load(&a.scenario)?;
     let ctx = a.common.context(python_env);
     let started = std::time::Instant::now();
+    if !ctx.shard.is_all() {
+        let part = crate::eval::run::collect(&ctx, &sc)?;
+        let path = crate::eval::shard::shard_path(&a.shard_dir, &sc.name, ctx.shard);
+        write_json(&path, &part).with_context(|| format!("writing {}", path.display()))?;
+        eprintln!(
+            "{} shard {} in {:.2} s ({} of {} batches); wrote {}",
+            sc.name,
+            ctx.shard,
+            started.elapsed().as_secs_f64(),
+            part.results.len(),
+            part.batches,
+            path.display()
+        );
+        return Ok(());
+    }
     let out = run_scenario(&ctx, &sc)?;
     let elapsed = started.elapsed().as_secs_f64();
-    let json = a.reports.join(format!("{}.json", sc.name));
-    let png = a.reports.join(format!("{}.png", sc.name));
+    write_outputs(&a.reports, &sc.name, &out)?;
+    eprintln!("{} in {elapsed:.2} s", sc.name);
+    if let Some(rrd) = a.rrd {
+        let path =
+            rrd.unwrap_or_else(|| PathBuf::from("artifacts").join(format!("{}.rrd", sc.name)));
+        record(&sc, &out, &path)?;
+    }
+    Ok(())
+}
+
+/// `merge`: every complete set of shard files among the inputs, merged into its report.
+pub fn merge(a: MergeArgs) -> Result<()> {
+    let mut files = Vec::new();
+    for p in &a.inputs {
+        if p.is_dir() {
+            let mut inside: Vec<PathBuf> = std::fs::read_dir(p)
+                .with_context(|| format!("cannot list {}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| {
+                    f.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.contains(".shard-") && n.ends_with(".json"))
+                })
+                .collect();
+            inside.sort();
+            files.extend(inside);
+        } else {
+            files.push(p.clone());
+        }
+    }
+    if files.is_empty() {
+        bail!("merge: no shard files in {:?}", a.inputs);
+    }
+    // Group by scenario (the file name's stem before `.shard-`).
+    let mut groups: std::collections::BTreeMap<String, Vec<PathBuf>> = Default::default();
+    for f in files {
+        let name = f
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(|n| n.split(".shard-").next())
+            .unwrap_or_default()
+            .to_string();
+        groups.entry(name).or_default().push(f);
+    }
+    for (name, paths) in groups {
+        let parts: Vec<crate::eval::run::Collected> =
+            crate::eval::shard::read_set(&paths, |c: &crate::eval::run::Collected| &c.header)?;
+        if parts[0].header.kind != "run" {
+            bail!("merge: {} holds {} shards, not run shards", name, parts[0].header.kind);
+        }
+        let n = parts.len();
+        let out = crate::eval::run::finish(parts)?;
+        write_outputs(&a.reports, &out.report.scenario.clone(), &out)?;
+        eprintln!("merged {n} shard(s) of {name}");
+    }
+    Ok(())
+}
+
+/// Write `NAME.json` and its plots under `reports`, and print the table.
+fn write_outputs(reports: &Path, name: &str, out: &RunOutput) -> Result<()> {
+    let json = reports.join(format!("{name}.json"));
+    let png = reports.join(format!("{name}.png"));
     crate::output::plot::plot_drift(&out.report, &png)?;
-    let split = a.reports.join(format!("{}-split.png", sc.name));
+    let split = reports.join(format!("{name}-split.png"));
     let wrote_split = crate::output::plot::has_split(&out.report);
     if wrote_split {
         crate::output::plot::plot_split(&out.report, &split)?;
@@ -189,8 +264,7 @@ pub fn run(a: RunArgs, python_env: Option<PathBuf>) -> Result<()> {
     write_report(&json, &out.report)?;
     print!("{}", render_table(&out.report));
     eprintln!(
-        "{} in {elapsed:.2} s; wrote {}, {}{}",
-        sc.name,
+        "wrote {}, {}{}",
         json.display(),
         png.display(),
         if wrote_split {
@@ -199,11 +273,6 @@ pub fn run(a: RunArgs, python_env: Option<PathBuf>) -> Result<()> {
             String::new()
         }
     );
-    if let Some(rrd) = a.rrd {
-        let path =
-            rrd.unwrap_or_else(|| PathBuf::from("artifacts").join(format!("{}.rrd", sc.name)));
-        record(&sc, &out, &path)?;
-    }
     Ok(())
 }
 

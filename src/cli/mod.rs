@@ -42,6 +42,7 @@ pub fn main(cli: Cli) -> ExitCode {
         Command::Compare(a) => commands::compare(a),
         Command::Run(a) => commands::run(a, py),
         Command::Calibrate(a) => commands::calibrate(a, py),
+        Command::Merge(a) => commands::merge(a),
         Command::List => commands::list(),
         Command::RecordArtifacts(a) => commands::record_artifacts(a, py),
         Command::Bench(a) => commands::bench(a, py),

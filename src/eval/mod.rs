@@ -8,6 +8,7 @@ pub mod compare;
 pub mod planners;
 pub mod run;
 pub mod scenario;
+pub mod shard;
 pub mod sources;
 pub mod train;
 pub mod verdicts;
@@ -26,6 +27,8 @@ pub struct RunContext {
     /// The Python venv for highway-env and ScenarioNet (`--python-env`); `None`: `$VIRTUAL_ENV`,
     /// else the repository's `.venv`.
     pub python_env: Option<PathBuf>,
+    /// The share of the work this process does (`--shard k/N`; [`shard::Shard::ALL`]: all).
+    pub shard: shard::Shard,
 }
 
 impl RunContext {

@@ -40,6 +40,8 @@ pub enum Driver {
     Planner(SharedPlanner),
     /// The log's own future (built per log when the episode runs).
     LogExpert,
+    /// The planner of training job `j`, which another shard trains and drives (`--shard`).
+    Elsewhere(usize),
 }
 
 /// The drivers of one row for one training seed (`None` for baselines and the expert).
@@ -63,9 +65,19 @@ pub struct PlannerRow {
     pub seeds: Vec<SeedDrivers>,
     /// How many of `seeds` (at the end) are replicate seeds.
     pub replicate: usize,
-    /// How much training the row's planners had (the scenario's seeds; `None` for untrained
-    /// rows).
-    pub training: Option<crate::output::report::TrainingSummary>,
+    /// How much training each of the row's planners this process trained had (training job,
+    /// seed index, amount; empty for untrained rows).
+    pub amounts: Vec<JobAmount>,
+}
+
+/// The training amount of one planner of a row: its training job (in the run's job order),
+/// its seed's index in the row, and the amount (`None`: a checkpoint that does not record
+/// it).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct JobAmount {
+    pub job: usize,
+    pub seed: usize,
+    pub amount: Option<TrainingAmount>,
 }
 
 impl PlannerRow {
@@ -252,11 +264,14 @@ struct Job<'a> {
 /// A trained planner and how much training it had.
 type Trained = (SharedPlanner, Option<TrainingAmount>);
 
-/// Train (or fetch) every job on the context's pool; results in job order.
-fn train_all(ctx: &RunContext, jobs: &[Job<'_>]) -> Result<Vec<Trained>> {
-    let bar = crate::util::progress::bar(jobs.len() as u64, "train", "planners", ctx.progress);
-    let out = crate::util::par::with_threads(ctx.threads, || {
-        crate::util::par::map(jobs, |job| {
+/// Train (or fetch) every job of this shard on the context's pool; results in job order,
+/// `None` for the other shards' jobs.
+fn train_all(ctx: &RunContext, jobs: &[Job<'_>]) -> Result<Vec<Option<Trained>>> {
+    let mine: Vec<usize> = (0..jobs.len()).filter(|&j| ctx.shard.owns(j)).collect();
+    let bar = crate::util::progress::bar(mine.len() as u64, "train", "planners", ctx.progress);
+    let trained = crate::util::par::with_threads(ctx.threads, || {
+        crate::util::par::map(&mine, |&j| {
+            let job = &jobs[j];
             let r = cached_planner_with(ctx, &job.spec, job.version, job.logs, job.worlds)
                 .map(|(p, t)| (Arc::new(p) as SharedPlanner, t));
             bar.inc(1);
@@ -264,7 +279,11 @@ fn train_all(ctx: &RunContext, jobs: &[Job<'_>]) -> Result<Vec<Trained>> {
         })
     });
     bar.finish_and_clear();
-    out
+    let mut out: Vec<Option<Trained>> = (0..jobs.len()).map(|_| None).collect();
+    for (j, t) in mine.into_iter().zip(trained?) {
+        out[j] = Some(t);
+    }
+    Ok(out)
 }
 
 /// The constant-velocity and linear-regression drivers of `spec` fitted on `logs`.
@@ -490,11 +509,19 @@ fn inline_rows(
         for (si, &seed) in seeds.iter().enumerate() {
             let mut by_scene = BTreeMap::new();
             for (_, driven) in &f.parts {
+                let driver = match &trained[k] {
+                    Some((p, amount)) => {
+                        amounts.push(JobAmount {
+                            job: k,
+                            seed: si,
+                            amount: *amount,
+                        });
+                        Driver::Planner(p.clone())
+                    }
+                    None => Driver::Elsewhere(k),
+                };
                 for n in driven {
-                    by_scene.insert(n.clone(), Driver::Planner(trained[k].0.clone()));
-                }
-                if si < main_seeds.len() {
-                    amounts.push(trained[k].1);
+                    by_scene.insert(n.clone(), driver.clone());
                 }
                 k += 1;
             }
@@ -520,7 +547,7 @@ fn inline_rows(
             ),
             seeds: per_seed,
             replicate: replicate.len(),
-            training: crate::output::report::TrainingSummary::of(&amounts),
+            amounts,
         });
     }
     if p.baselines {
@@ -567,7 +594,7 @@ fn baseline_rows(
             by_scene,
         }],
         replicate: 0,
-        training: None,
+        amounts: Vec::new(),
     };
     Ok(vec![
         row(
@@ -642,7 +669,11 @@ fn checkpoint_rows(
             by_scene: scenes.iter().map(|n| (n.clone(), driver.clone())).collect(),
         }],
         replicate: 0,
-        training: cfg.training.and_then(|t| crate::output::report::TrainingSummary::of(&[Some(t)])),
+        amounts: vec![JobAmount {
+            job: 0,
+            seed: 0,
+            amount: cfg.training,
+        }],
     }];
     if sc.scenario.planner.baselines && cfg.data.version != HIGHWAY_ENV {
         let train_logs = load_logs(ctx, &cfg.data.version, &cfg.data.train_scenes, true)?;
@@ -686,7 +717,7 @@ pub fn build_planners(
                     .collect(),
             }],
             replicate: 0,
-            training: None,
+            amounts: Vec::new(),
     };
     let log_expert = p.expert && version != HIGHWAY_ENV;
     let mut rows = if p.checkpoint.is_some() {

@@ -3,25 +3,33 @@
 //! per row, pooled over seeds; per episode, averaged over seeds; and the scenario's paired
 //! comparisons ([`super::verdicts`]), on the scenario's seeds and on its replicate seeds.
 //!
-//! Episodes run on the context's worker threads and are collected in a fixed order, so the
-//! thread count cannot change a number.
+//! A run is collected ([`collect`]: the rows, then every batch of episodes this process
+//! owns, driven on the context's thread pool) and then scored ([`finish`]); a sharded run
+//! (`--shard k/N`) collects its share into a shard file, and `merge` finishes the union of
+//! a complete set with the same code ([`super::shard`]). Batches are collected in a fixed
+//! order, so neither the thread count nor the sharding can change a number.
 
 use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
 use super::RunContext;
 use super::compare::scene_folds;
-use super::planners::{Driver, PlannerRow, SeedDrivers, build_planners, driven_source};
-use super::scenario::{HIGHWAY_ENV, LoadedScenario};
+use super::planners::{
+    Driver, JobAmount, PlannerRow, SeedDrivers, build_planners, driven_source,
+};
+use super::scenario::{HIGHWAY_ENV, LoadedScenario, VerdictSpec};
+use super::shard::ShardHeader;
 use super::sources::{SCENARIONET_VERSION, source_logs};
 use super::verdicts::{RowEpisodes, paired_episodes};
 use crate::data::types::{DrivingLog, LogSource, NUSCENES_ATTRIBUTION};
 use crate::metrics::{EpisodeMetrics, Metric, aggregate, episode_means, episode_metrics};
-use crate::observation::{InputGroup, LogScene};
+use crate::observation::{InputGroup, InputSet, LogScene};
 use crate::output::report::{
-    PairedEpisodes, PlannerResult, Privileged, REPORT_FORMAT, RowKind, RunOutput, RunReport,
-    SeedValues, VerdictRules,
+    PlannerResult, Privileged, REPORT_FORMAT, RowKind, RunOutput, RunReport, SeedValues,
+    TrainingSummary, VerdictRules,
 };
+use crate::planner::encoding::Encoding;
 use crate::planner::{LogExpert, Planner};
 use crate::sim::dynamics::{DynamicsKind, Limits};
 use crate::sim::highway::HighwayConfig;
@@ -30,11 +38,78 @@ use crate::sim::rollout::NoiseConfig;
 use crate::sim::trace::EpisodeTrace;
 use crate::util::progress;
 
-/// One row's results: per seed (in the row's seed order, replicate seeds last), per episode,
-/// the metrics; and the traces of the first seed (for recordings).
-pub struct RowRun {
-    pub metrics: Vec<Vec<EpisodeMetrics>>,
+/// A report row as scoring needs it (and a shard file carries it).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RowInfo {
+    pub name: String,
+    pub kind: RowKind,
+    pub encoding: Option<Encoding>,
+    pub inputs: Option<InputSet>,
+    pub origin: String,
+    /// Every seed (`None` for untrained rows), the replicate seeds last.
+    pub seeds: Vec<Option<u64>>,
+    pub replicate: usize,
+}
+
+impl RowInfo {
+    fn of(row: &PlannerRow) -> RowInfo {
+        RowInfo {
+            name: row.name.clone(),
+            kind: row.kind,
+            encoding: row.encoding,
+            inputs: row.inputs,
+            origin: row.origin.clone(),
+            seeds: row.seeds.iter().map(|s| s.seed).collect(),
+            replicate: row.replicate,
+        }
+    }
+    fn main_seeds(&self) -> usize {
+        self.seeds.len() - self.replicate
+    }
+    /// The scenario's training seeds (empty for untrained rows).
+    fn seed_list(&self) -> Vec<u64> {
+        self.seeds[..self.main_seeds()].iter().flatten().copied().collect()
+    }
+}
+
+/// One batch of episodes driven: its row, seed, episode indices and their metrics (with the
+/// traces and drawn logs of seed 0, for recordings; not in shard files).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct BatchResult {
+    pub batch: usize,
+    pub row: usize,
+    pub seed: usize,
+    pub episodes: Vec<usize>,
+    pub metrics: Vec<EpisodeMetrics>,
+    #[serde(skip)]
     pub traces: Vec<EpisodeTrace>,
+    /// highway-env: the expert's log of each episode, and the log to draw it with (the
+    /// traffic of this run, which reacted to it).
+    #[serde(skip)]
+    pub logs: Vec<(DrivingLog, DrivingLog)>,
+}
+
+/// What a run, or one shard of it, collected before scoring: the report without its rows'
+/// results, the rows, and the batches this process drove.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Collected {
+    pub header: ShardHeader,
+    /// The report's fields that do not depend on the episodes' metrics.
+    pub skeleton: RunReport,
+    pub rows: Vec<RowInfo>,
+    /// Per row, the training amounts of the planners this process trained.
+    pub amounts: Vec<Vec<JobAmount>>,
+    /// Batches of the whole run.
+    pub batches: usize,
+    pub results: Vec<BatchResult>,
+    /// Per episode: its scene and its cluster (the fold in cross-validation).
+    pub episode_scenes: Vec<String>,
+    pub clusters: Vec<String>,
+    pub verdicts: VerdictSpec,
+    pub replicate_seeds: Vec<u64>,
+    /// The source logs (log replay; not in shard files).
+    #[serde(skip)]
+    pub logs: Vec<DrivingLog>,
 }
 
 /// One closed-loop episode: the log, the start, and whether the start offset is mirrored.
@@ -126,21 +201,29 @@ fn loop_config(sc: &LoadedScenario, dynamics: DynamicsKind) -> LoopConfig {
 }
 
 /// Episodes of one (row, seed) that share a driver: the same planner (one fold's, or the
-/// same baseline) or one scene's log expert. They run together in lockstep.
+/// same baseline) or one scene's log expert, and a side. They run together in lockstep.
 struct Batch {
     row: usize,
     seed: usize,
     /// Indices into the episode list.
     episodes: Vec<usize>,
+    /// Whether this process drives it: its planner was trained here, or (untrained rows) its
+    /// index is this shard's.
+    owned: bool,
 }
 
-/// Split every (row, seed) into [`Batch`]es of episodes with the same driver (in episode
-/// order; a batch of a cross-validated row is one fold's held-out scenes).
-fn batches(rows: &[PlannerRow], logs: &[DrivingLog], episodes: &[Episode]) -> Result<Vec<Batch>> {
+/// Split every (row, seed) into [`Batch`]es of episodes with the same driver and side (in
+/// episode order; a batch of a cross-validated row is one fold's held-out scenes).
+fn batches(
+    ctx: &RunContext,
+    rows: &[PlannerRow],
+    logs: &[DrivingLog],
+    episodes: &[Episode],
+) -> Result<Vec<Batch>> {
     let mut out = Vec::new();
     for (r, row) in rows.iter().enumerate() {
         for (s, drivers) in row.seeds.iter().enumerate() {
-            // Key: the planner's address, or the scene of a log expert; and the side.
+            // Key: the planner's address or job, or the scene of a log expert; and the side.
             let mut groups: Vec<((usize, usize, bool), Vec<usize>)> = Vec::new();
             for (e, ep) in episodes.iter().enumerate() {
                 let li = ep.log;
@@ -149,6 +232,7 @@ fn batches(rows: &[PlannerRow], logs: &[DrivingLog], episodes: &[Episode]) -> Re
                         (0, std::sync::Arc::as_ptr(p) as *const () as usize, ep.mirrored)
                     }
                     Some(Driver::LogExpert) => (1, li, ep.mirrored),
+                    Some(Driver::Elsewhere(j)) => (2, *j, ep.mirrored),
                     None => bail!("row {}: no planner for scene {}", row.name, logs[li].name),
                 };
                 match groups.iter_mut().find(|(k, _)| *k == key) {
@@ -156,11 +240,15 @@ fn batches(rows: &[PlannerRow], logs: &[DrivingLog], episodes: &[Episode]) -> Re
                     None => groups.push((key, vec![e])),
                 }
             }
-            out.extend(groups.into_iter().map(|(_, episodes)| Batch {
-                row: r,
-                seed: s,
-                episodes,
-            }));
+            for (key, episodes) in groups {
+                let owned = key.0 != 2 && (row.kind == RowKind::Learned || ctx.shard.owns(out.len()));
+                out.push(Batch {
+                    row: r,
+                    seed: s,
+                    episodes,
+                    owned,
+                });
+            }
         }
     }
     Ok(out)
@@ -197,8 +285,8 @@ fn drive_batch(
     let planner: &dyn Planner = match rows[batch.row].seeds[batch.seed].by_scene.get(&log.name) {
         Some(Driver::Planner(p)) => p.as_ref(),
         Some(Driver::LogExpert) => &expert,
-        None => bail!(
-            "row {}: no planner for scene {}",
+        Some(Driver::Elsewhere(_)) | None => bail!(
+            "row {}: no planner for scene {} in this process",
             rows[batch.row].name,
             log.name
         ),
@@ -210,8 +298,8 @@ fn drive_batch(
     Ok(traces)
 }
 
-/// Drive every (row, seed, episode) on the context's threads, a batch of episodes with the
-/// same driver at a time.
+/// Drive every batch this process owns on the context's thread pool; results in batch
+/// order, the traces of seed 0 kept.
 fn drive_all(
     ctx: &RunContext,
     sc: &LoadedScenario,
@@ -219,59 +307,31 @@ fn drive_all(
     logs: &[DrivingLog],
     episodes: &[Episode],
     cfg: &LoopConfig,
-) -> Result<Vec<RowRun>> {
-    let jobs = batches(rows, logs, episodes)?;
-    let n_episodes: usize = jobs.iter().map(|b| b.episodes.len()).sum();
+) -> Result<(usize, Vec<BatchResult>)> {
+    let all = batches(ctx, rows, logs, episodes)?;
+    let jobs: Vec<(usize, &Batch)> = all.iter().enumerate().filter(|(_, b)| b.owned).collect();
+    let n_episodes: usize = jobs.iter().map(|(_, b)| b.episodes.len()).sum();
     let bar = progress::bar(n_episodes as u64, &sc.name, "episodes", ctx.progress);
     // One scene per log, shared by every job on it (its route and agent index are built once).
     let scenes: Vec<LogScene> = logs.iter().map(LogScene::new).collect();
     let results = crate::util::par::with_threads(ctx.threads, || {
-        crate::util::par::map(&jobs, |job| {
-            let keep = job.seed == 0;
+        crate::util::par::map(&jobs, |&(k, job)| {
             let trs = drive_batch(rows, job, &scenes, episodes, cfg)?;
             bar.inc(job.episodes.len() as u64);
-            Ok(trs
-                .into_iter()
-                .map(|tr| (episode_metrics(&tr), keep.then_some(tr)))
-                .collect::<Vec<_>>())
+            let metrics = trs.iter().map(episode_metrics).collect();
+            Ok(BatchResult {
+                batch: k,
+                row: job.row,
+                seed: job.seed,
+                episodes: job.episodes.clone(),
+                metrics,
+                traces: if job.seed == 0 { trs } else { Vec::new() },
+                logs: Vec::new(),
+            })
         })
     })?;
     bar.finish_and_clear();
-    // Back into (row, seed, episode) order.
-    type Done = (EpisodeMetrics, Option<EpisodeTrace>);
-    let mut per: Vec<Vec<Vec<Option<Done>>>> = rows
-        .iter()
-        .map(|row| {
-            (0..row.seeds.len())
-                .map(|_| (0..episodes.len()).map(|_| None).collect())
-                .collect()
-        })
-        .collect();
-    for (b, out) in jobs.iter().zip(results) {
-        for (&e, done) in b.episodes.iter().zip(out) {
-            per[b.row][b.seed][e] = Some(done);
-        }
-    }
-    let mut runs = Vec::with_capacity(rows.len());
-    for seeds in per {
-        let mut run = RowRun {
-            metrics: Vec::with_capacity(seeds.len()),
-            traces: Vec::new(),
-        };
-        for eps in seeds {
-            let mut metrics = Vec::with_capacity(eps.len());
-            for (m, tr) in eps
-                .into_iter()
-                .map(|d| d.expect("every episode of every seed ran"))
-            {
-                metrics.push(m);
-                run.traces.extend(tr);
-            }
-            run.metrics.push(metrics);
-        }
-        runs.push(run);
-    }
-    Ok(runs)
+    Ok((all.len(), results))
 }
 
 /// Each metric's mean over the episodes that have it.
@@ -286,8 +346,12 @@ fn seed_values(eps: &[EpisodeMetrics]) -> BTreeMap<Metric, f64> {
     out
 }
 
-/// The report row of a planner row's metrics.
-fn row_result(row: &PlannerRow, metrics: &[Vec<EpisodeMetrics>]) -> PlannerResult {
+/// The report row of a planner row's metrics (over the scenario's seeds).
+fn row_result(
+    row: &RowInfo,
+    training: Option<TrainingSummary>,
+    metrics: &[Vec<EpisodeMetrics>],
+) -> PlannerResult {
     let pooled: Vec<EpisodeMetrics> = metrics.iter().flatten().cloned().collect();
     let seeds = row.seed_list();
     let per_seed = if seeds.is_empty() {
@@ -308,7 +372,7 @@ fn row_result(row: &PlannerRow, metrics: &[Vec<EpisodeMetrics>]) -> PlannerResul
         encoding: row.encoding,
         origin: row.origin.clone(),
         seeds,
-        training: row.training,
+        training,
         aggregate: aggregate(&pooled),
         per_seed,
         episodes: episode_means(metrics),
@@ -331,6 +395,15 @@ pub fn scene_clusters(sc: &LoadedScenario, scenes: &[String]) -> BTreeMap<String
     out
 }
 
+/// The cluster of every episode (`scenes[e]` is episode `e`'s scene).
+fn episode_clusters(sc: &LoadedScenario, scenes: &[String]) -> Vec<String> {
+    let mut distinct = scenes.to_vec();
+    distinct.sort();
+    distinct.dedup();
+    let of = scene_clusters(sc, &distinct);
+    scenes.iter().map(|n| of[n].clone()).collect()
+}
+
 /// The privileged inputs of a run's rows (the route, wherever a row reads it).
 fn privileged(rows: &[PlannerRow], source: LogSource) -> Vec<Privileged> {
     let readers: Vec<String> = rows
@@ -341,51 +414,6 @@ fn privileged(rows: &[PlannerRow], source: LogSource) -> Vec<Privileged> {
     Privileged::route(source, readers).into_iter().collect()
 }
 
-/// The report rows (over the scenario's seeds), their comparisons and the rules, from every
-/// row's per-seed episode metrics; `scenes[e]` is episode `e`'s scene.
-fn score(
-    sc: &LoadedScenario,
-    rows: &[PlannerRow],
-    runs: &[RowRun],
-    scenes: &[String],
-) -> Result<(Vec<PlannerResult>, Vec<PairedEpisodes>, VerdictRules)> {
-    let planners: Vec<PlannerResult> = rows
-        .iter()
-        .zip(runs)
-        .map(|(row, run)| row_result(row, &run.metrics[..row.main_seeds()]))
-        .collect();
-    let episodes: Vec<RowEpisodes> = rows
-        .iter()
-        .zip(runs)
-        .map(|(row, run)| RowEpisodes {
-            name: &row.name,
-            seeded: !row.seed_list().is_empty(),
-            main: &run.metrics[..row.main_seeds()],
-            replicate: &run.metrics[row.main_seeds()..],
-        })
-        .collect();
-    let mut distinct = scenes.to_vec();
-    distinct.sort();
-    distinct.dedup();
-    let of = scene_clusters(sc, &distinct);
-    let clusters: Vec<String> = scenes.iter().map(|n| of[n].clone()).collect();
-    let replicate = sc
-        .scenario
-        .planner
-        .replicate_seeds
-        .clone()
-        .unwrap_or_default();
-    let (paired, rules) = paired_episodes(
-        &episodes,
-        &clusters,
-        scenes,
-        &sc.scenario.verdicts,
-        &replicate,
-    )
-    .with_context(|| sc.path.display().to_string())?;
-    Ok((planners, paired, rules))
-}
-
 /// Distinct scenes of the episodes.
 fn scene_count(scenes: &[String]) -> usize {
     let mut s: Vec<&str> = scenes.iter().map(String::as_str).collect();
@@ -394,11 +422,71 @@ fn scene_count(scenes: &[String]) -> usize {
     s.len()
 }
 
-/// Run a loaded scenario.
-pub fn run_scenario(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
+/// What every report of the scenario has before its rows are scored.
+fn skeleton(
+    sc: &LoadedScenario,
+    attribution: String,
+    data: String,
+    dynamics: String,
+    horizon_s: f64,
+    episode_scenes: &[String],
+    privileged: Vec<Privileged>,
+) -> RunReport {
+    RunReport {
+        format: REPORT_FORMAT.into(),
+        scenario: sc.name.clone(),
+        scenario_hash: sc.hash.clone(),
+        attribution,
+        data,
+        dynamics,
+        horizon_s,
+        episodes_per_planner: episode_scenes.len(),
+        scenes: scene_count(episode_scenes),
+        privileged,
+        planners: Vec::new(),
+        verdicts: VerdictRules {
+            method: String::new(),
+            primary: Vec::new(),
+            comparisons: Vec::new(),
+            replicate_seeds: Vec::new(),
+            min_scenes: 0,
+        },
+        paired: Vec::new(),
+    }
+}
+
+/// The parts of a [`Collected`] that come from the scenario.
+#[allow(clippy::too_many_arguments)]
+fn collected(
+    ctx: &RunContext,
+    sc: &LoadedScenario,
+    skeleton: RunReport,
+    rows: &[PlannerRow],
+    batches: usize,
+    results: Vec<BatchResult>,
+    episode_scenes: Vec<String>,
+    logs: Vec<DrivingLog>,
+) -> Result<Collected> {
+    Ok(Collected {
+        header: ShardHeader::new("run", &sc.name, &sc.hash, ctx.shard)?,
+        skeleton,
+        rows: rows.iter().map(RowInfo::of).collect(),
+        amounts: rows.iter().map(|r| r.amounts.clone()).collect(),
+        batches,
+        results,
+        clusters: episode_clusters(sc, &episode_scenes),
+        episode_scenes,
+        verdicts: sc.scenario.verdicts.clone(),
+        replicate_seeds: sc.scenario.planner.replicate_seeds.clone().unwrap_or_default(),
+        logs,
+    })
+}
+
+/// Collect this process's share of a scenario (all of it with [`super::shard::Shard::ALL`]).
+pub fn collect(ctx: &RunContext, sc: &LoadedScenario) -> Result<Collected> {
     let s = &sc.scenario;
     if s.dynamics.model == HIGHWAY_ENV {
-        return run_highway(ctx, sc);
+        return collect_highway(ctx, sc);
     }
     let dynamics: DynamicsKind = s
         .dynamics
@@ -416,46 +504,166 @@ pub fn run_scenario(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> 
     let scenes: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
     let rows = build_planners(ctx, sc, &scenes, &logs, &version)?;
     let cfg = loop_config(sc, dynamics);
-    let runs = drive_all(ctx, sc, &rows, &logs, &episodes, &cfg)?;
+    let (n_batches, results) = drive_all(ctx, sc, &rows, &logs, &episodes, &cfg)?;
     let episode_scenes: Vec<String> = episodes.iter().map(|e| logs[e.log].name.clone()).collect();
-    let (planners, paired, verdicts) = score(sc, &rows, &runs, &episode_scenes)?;
-    let source_kind = driven_source(&version);
+    let skel = skeleton(
+        sc,
+        source.attribution,
+        source.label,
+        dynamics.to_string(),
+        s.horizon_s,
+        &episode_scenes,
+        privileged(&rows, driven_source(&version)),
+    );
+    collected(ctx, sc, skel, &rows, n_batches, results, episode_scenes, logs)
+}
+
+/// Run a loaded scenario (all of it: the context's shard must be the whole run).
+pub fn run_scenario(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
+    if !ctx.shard.is_all() {
+        bail!(
+            "run_scenario runs a whole scenario; shard {} is collected with `collect` and merged",
+            ctx.shard
+        );
+    }
+    finish(vec![collect(ctx, sc)?])
+}
+
+/// Score the union of one complete set of collected parts (one part for an unsharded run):
+/// every batch of the run exactly once, the training amounts of every planner. The report
+/// equals the unsharded run's byte for byte.
+pub fn finish(parts: Vec<Collected>) -> Result<RunOutput> {
+    let mut parts = parts.into_iter();
+    let mut first = parts.next().context("nothing to finish")?;
+    let name = first.skeleton.scenario.clone();
+    for p in parts {
+        if p.skeleton != first.skeleton || p.rows != first.rows || p.batches != first.batches {
+            bail!(
+                "merge: shards of {name} disagree on the run they belong to (its rows or episodes differ)"
+            );
+        }
+        for (a, b) in first.amounts.iter_mut().zip(p.amounts) {
+            a.extend(b);
+        }
+        first.results.extend(p.results);
+    }
+    let c = first;
+    let n_eps = c.episode_scenes.len();
+    // Every batch once, then every (row, seed, episode) once.
+    let mut seen = vec![false; c.batches];
+    for b in &c.results {
+        if b.batch >= c.batches || std::mem::replace(&mut seen[b.batch], true) {
+            bail!("merge: batch {} of {name} appears twice or is out of range", b.batch);
+        }
+    }
+    if let Some(k) = seen.iter().position(|s| !s) {
+        bail!("merge: batch {k} of {name} is in no shard");
+    }
+    let mut results = c.results;
+    results.sort_by_key(|b| b.batch);
+    let mut per: Vec<Vec<Vec<Option<EpisodeMetrics>>>> = c
+        .rows
+        .iter()
+        .map(|r| (0..r.seeds.len()).map(|_| vec![None; n_eps]).collect())
+        .collect();
+    let mut traces: Vec<Vec<Option<EpisodeTrace>>> =
+        c.rows.iter().map(|_| (0..n_eps).map(|_| None).collect()).collect();
+    let mut drawn: Vec<Vec<Option<(DrivingLog, DrivingLog)>>> =
+        c.rows.iter().map(|_| (0..n_eps).map(|_| None).collect()).collect();
+    for b in results {
+        let mut tr = b.traces.into_iter();
+        let mut lg = b.logs.into_iter();
+        for (&e, m) in b.episodes.iter().zip(b.metrics) {
+            if e >= n_eps || b.row >= per.len() || b.seed >= per[b.row].len() {
+                bail!("merge: batch {} of {name} names an episode it cannot have", b.batch);
+            }
+            per[b.row][b.seed][e] = Some(m);
+            if let Some(t) = tr.next() {
+                traces[b.row][e] = Some(t);
+            }
+            if let Some(l) = lg.next() {
+                drawn[b.row][e] = Some(l);
+            }
+        }
+    }
+    let metrics: Vec<Vec<Vec<EpisodeMetrics>>> = per
+        .into_iter()
+        .zip(&c.rows)
+        .map(|(seeds, row)| {
+            seeds
+                .into_iter()
+                .map(|eps| {
+                    eps.into_iter()
+                        .collect::<Option<Vec<_>>>()
+                        .with_context(|| format!("merge: row {} of {name} misses episodes", row.name))
+                })
+                .collect::<Result<Vec<_>>>()
+        })
+        .collect::<Result<_>>()?;
+    let planners: Vec<PlannerResult> = c
+        .rows
+        .iter()
+        .zip(&metrics)
+        .zip(&c.amounts)
+        .map(|((row, m), amounts)| {
+            let mut a = amounts.clone();
+            a.sort_by_key(|x| x.job);
+            let main: Vec<_> = a
+                .iter()
+                .filter(|x| x.seed < row.main_seeds())
+                .map(|x| x.amount)
+                .collect();
+            row_result(row, TrainingSummary::of(&main), &m[..row.main_seeds()])
+        })
+        .collect();
+    let episodes: Vec<RowEpisodes> = c
+        .rows
+        .iter()
+        .zip(&metrics)
+        .map(|(row, m)| RowEpisodes {
+            name: &row.name,
+            seeded: !row.seed_list().is_empty(),
+            main: &m[..row.main_seeds()],
+            replicate: &m[row.main_seeds()..],
+        })
+        .collect();
+    let (paired, verdicts) = paired_episodes(
+        &episodes,
+        &c.clusters,
+        &c.episode_scenes,
+        &c.verdicts,
+        &c.replicate_seeds,
+    )
+    .with_context(|| format!("scenario {name}"))?;
+    drop(episodes);
     let report = RunReport {
-        format: REPORT_FORMAT.into(),
-        scenario: sc.name.clone(),
-        scenario_hash: sc.hash.clone(),
-        attribution: source.attribution,
-        data: source.label,
-        dynamics: dynamics.to_string(),
-        horizon_s: s.horizon_s,
-        episodes_per_planner: episodes.len(),
-        scenes: scene_count(&episode_scenes),
-        privileged: privileged(&rows, source_kind),
         planners,
         verdicts,
         paired,
+        ..c.skeleton
     };
-    Ok(finish(report, runs, logs, Vec::new(), episode_scenes))
-}
-
-/// The run's output, keeping every row's per-seed episode metrics (replicate seeds
-/// included) beside the report.
-fn finish(
-    report: RunReport,
-    runs: Vec<RowRun>,
-    logs: Vec<DrivingLog>,
-    episode_logs: Vec<Vec<DrivingLog>>,
-    episode_scenes: Vec<String>,
-) -> RunOutput {
-    let (metrics, traces) = runs.into_iter().map(|r| (r.metrics, r.traces)).unzip();
-    RunOutput {
+    let traces: Vec<Vec<EpisodeTrace>> = traces.into_iter().map(|t| t.into_iter().flatten().collect()).collect();
+    let (mut logs, mut episode_logs) = (c.logs, Vec::new());
+    if drawn.iter().flatten().any(Option::is_some) {
+        for row in drawn {
+            let mut v = Vec::new();
+            for (expert, shown) in row.into_iter().flatten() {
+                if !logs.iter().any(|l| l.name == expert.name) {
+                    logs.push(expert);
+                }
+                v.push(shown);
+            }
+            episode_logs.push(v);
+        }
+    }
+    Ok(RunOutput {
         report,
         traces,
         logs,
         episode_logs,
         metrics,
-        episode_scenes,
-    }
+        episode_scenes: c.episode_scenes,
+    })
 }
 
 /// A highway-env scenario's `[highway]` table, checked.
@@ -470,10 +678,10 @@ fn highway_config(sc: &LoadedScenario) -> Result<HighwayConfig> {
     Ok(cfg)
 }
 
-/// A highway-env scenario: every row and training seed drives every episode seed in
-/// highway-env, scored against the IDM expert of the same episode seed (sequentially: the
-/// environments share the embedded interpreter).
-fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
+/// A highway-env scenario: every row and training seed (one batch each) drives every
+/// episode seed in highway-env, scored against the IDM expert of the same episode seed (one
+/// after another: the environments share the embedded interpreter).
+fn collect_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<Collected> {
     let cfg = highway_config(sc)?;
     let env = ctx.python()?;
     let names: Vec<String> = cfg
@@ -494,93 +702,102 @@ fn run_highway(ctx: &RunContext, sc: &LoadedScenario) -> Result<RunOutput> {
                 by_scene: names.iter().map(|n| (n.clone(), Driver::LogExpert)).collect(),
             }],
             replicate: 0,
-            training: None,
+            amounts: Vec::new(),
         });
     }
-    let total: usize = rows.iter().map(|r| r.seeds.len() * names.len()).sum();
-    let bar = progress::bar(total as u64, &sc.name, "highway-env episodes", ctx.progress);
-    let (mut runs, mut logs, mut episode_logs) =
-        (Vec::new(), Vec::<DrivingLog>::new(), Vec::new());
-    for row in &rows {
-        let mut metrics = vec![Vec::new(); row.seeds.len()];
-        let (mut row_traces, mut row_logs) = (Vec::new(), Vec::new());
+    // One batch per (row, seed); owned as log-replay batches are.
+    let mut all = Vec::new();
+    for (r, row) in rows.iter().enumerate() {
         for (k, drivers) in row.seeds.iter().enumerate() {
-            for (&seed, name) in cfg.seeds.iter().zip(&names) {
-                let ep = match drivers.by_scene.get(name) {
-                    Some(Driver::Planner(planner)) => crate::sim::highway::run_episode(
-                        &env,
-                        &cfg,
-                        seed,
-                        planner.as_ref(),
-                        &sc.scenario.controller,
-                    )?,
-                    // The IDM expert drives every replan; the placeholder planner only names
-                    // the (ego) inputs and its plan is never tracked.
-                    Some(Driver::LogExpert) => crate::sim::highway::run_episode_mixed(
-                        &env,
-                        &cfg,
-                        seed,
-                        &crate::planner::ConstantVelocity {
-                            frame: crate::observation::Frame::Ego,
-                        },
-                        &sc.scenario.controller,
-                        crate::sim::rollout::ExpertMix {
-                            label: false,
-                            beta: 1.0,
-                            seed: 0,
-                        },
-                    )?,
-                    None => bail!("highway-env row {} has no planner for {name}", row.name),
-                };
-                let mut m = episode_metrics(&ep.trace);
-                m.lane_offset_mean = Some(ep.lane_offset_mean);
-                m.lane_heading_err_mean = Some(ep.lane_heading_err_mean);
-                metrics[k].push(m);
-                if k == 0 {
-                    let log = ep.expert_log.clone();
-                    // For drawing: the traffic of this closed-loop run (it reacted to it).
-                    row_logs.push(DrivingLog {
-                        agents: ep.agents.clone(),
-                        ..log.clone()
-                    });
-                    if !logs.iter().any(|l| l.name == log.name) {
-                        logs.push(log);
-                    }
-                    row_traces.push(ep.trace);
-                }
-                bar.inc(1);
-            }
+            let elsewhere = drivers
+                .by_scene
+                .values()
+                .any(|d| matches!(d, Driver::Elsewhere(_)));
+            let owned = !elsewhere && (row.kind == RowKind::Learned || ctx.shard.owns(all.len()));
+            all.push((r, k, owned));
         }
-        runs.push(RowRun {
-            metrics,
-            traces: row_traces,
-        });
-        episode_logs.push(row_logs);
+    }
+    let total = all.iter().filter(|b| b.2).count() * names.len();
+    let bar = progress::bar(total as u64, &sc.name, "highway-env episodes", ctx.progress);
+    let mut results = Vec::new();
+    for (batch, &(r, k, owned)) in all.iter().enumerate() {
+        if !owned {
+            continue;
+        }
+        let (row, drivers) = (&rows[r], &rows[r].seeds[k]);
+        let mut res = BatchResult {
+            batch,
+            row: r,
+            seed: k,
+            episodes: (0..names.len()).collect(),
+            metrics: Vec::new(),
+            traces: Vec::new(),
+            logs: Vec::new(),
+        };
+        for (&seed, name) in cfg.seeds.iter().zip(&names) {
+            let ep = match drivers.by_scene.get(name) {
+                Some(Driver::Planner(planner)) => crate::sim::highway::run_episode(
+                    &env,
+                    &cfg,
+                    seed,
+                    planner.as_ref(),
+                    &sc.scenario.controller,
+                )?,
+                // The IDM expert drives every replan; the placeholder planner only names
+                // the (ego) inputs and its plan is never tracked.
+                Some(Driver::LogExpert) => crate::sim::highway::run_episode_mixed(
+                    &env,
+                    &cfg,
+                    seed,
+                    &crate::planner::ConstantVelocity {
+                        frame: crate::observation::Frame::Ego,
+                    },
+                    &sc.scenario.controller,
+                    crate::sim::rollout::ExpertMix {
+                        label: false,
+                        beta: 1.0,
+                        seed: 0,
+                    },
+                )?,
+                Some(Driver::Elsewhere(_)) | None => {
+                    bail!("highway-env row {} has no planner for {name}", row.name)
+                }
+            };
+            let mut m = episode_metrics(&ep.trace);
+            m.lane_offset_mean = Some(ep.lane_offset_mean);
+            m.lane_heading_err_mean = Some(ep.lane_heading_err_mean);
+            res.metrics.push(m);
+            if k == 0 {
+                let log = ep.expert_log.clone();
+                // For drawing: the traffic of this closed-loop run (it reacted to it).
+                let shown = DrivingLog {
+                    agents: ep.agents.clone(),
+                    ..log.clone()
+                };
+                res.logs.push((log, shown));
+                res.traces.push(ep.trace);
+            }
+            bar.inc(1);
+        }
+        results.push(res);
     }
     bar.finish_and_clear();
-    let (planners, paired, verdicts) = score(sc, &rows, &runs, &names)?;
-    let transfer = planners.iter().any(|p| p.origin.contains("nuScenes"));
-    let report = RunReport {
-        format: REPORT_FORMAT.into(),
-        scenario: sc.name.clone(),
-        scenario_hash: sc.hash.clone(),
-        attribution: if transfer {
+    let transfer = rows.iter().any(|p| p.origin.contains("nuScenes"));
+    let skel = skeleton(
+        sc,
+        if transfer {
             format!("highway-env (MIT); planners trained on {NUSCENES_ATTRIBUTION}")
         } else {
             "highway-env (MIT); no nuScenes data".into()
         },
-        data: format!(
+        format!(
             "highway-env {} ({} lanes, {} vehicles, {} Hz simulation), episode seeds {:?}; reference: the IDM/MOBIL expert of the same seed",
             cfg.env_id, cfg.lanes_count, cfg.vehicles_count, cfg.simulation_frequency, cfg.seeds
         ),
-        dynamics: HIGHWAY_ENV.into(),
-        horizon_s: cfg.duration_s,
-        episodes_per_planner: names.len(),
-        scenes: names.len(),
-        privileged: privileged(&rows, LogSource::HighwayEnv),
-        planners,
-        verdicts,
-        paired,
-    };
-    Ok(finish(report, runs, logs, episode_logs, names))
+        HIGHWAY_ENV.into(),
+        cfg.duration_s,
+        &names,
+        privileged(&rows, LogSource::HighwayEnv),
+    );
+    collected(ctx, sc, skel, &rows, all.len(), results, names, Vec::new())
 }
