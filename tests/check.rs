@@ -75,6 +75,7 @@ impl Ws {
             threads: 2,
             progress: false,
             python_env: None,
+            shard: sim_eval::eval::shard::Shard::ALL,
         }
     }
     /// A context whose data root does not exist: any attempt to run a scenario fails, so a
@@ -86,6 +87,7 @@ impl Ws {
             threads: 2,
             progress: false,
             python_env: None,
+            shard: sim_eval::eval::shard::Shard::ALL,
         }
     }
     fn baselines(&self) -> PathBuf {

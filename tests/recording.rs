@@ -51,6 +51,7 @@ fn run() -> &'static RunOutput {
             threads: 2,
             progress: false,
             python_env: None,
+            shard: sim_eval::eval::shard::Shard::ALL,
         };
         run_scenario(&ctx, &sc).expect("run the expert scenario")
     })
@@ -364,6 +365,7 @@ fn run_toml(name: &str, toml: &str) -> RunOutput {
         threads: 2,
         progress: false,
         python_env: None,
+        shard: sim_eval::eval::shard::Shard::ALL,
     };
     run_scenario(&ctx, &sc).expect("run the scenario")
 }

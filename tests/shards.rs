@@ -149,3 +149,47 @@ fn shard_arguments_are_checked() {
         assert!(e.contains("--shard"), "{bad}: {e}");
     }
 }
+
+#[test]
+fn a_sharded_comparison_merges_into_the_same_report() {
+    use sim_eval::eval::compare::{CompareCollected, CompareOptions, collect_compare, finish_compare, run_compare};
+    use sim_eval::learn::train::TrainSpec;
+    use sim_eval::planner::encoding::{Encoding, Loss};
+    let root = common::dataroot();
+    let train = sim_eval::eval::train::load_split(&root, "v1.0-mini", "train").unwrap();
+    let val = sim_eval::eval::train::load_split(&root, "v1.0-mini", "val").unwrap();
+    let opts = CompareOptions {
+        base: TrainSpec {
+            epochs: 2,
+            hidden: vec![8],
+            ..TrainSpec::default()
+        },
+        inputs: vec![sim_eval::observation::InputSet::ego()],
+        encodings: vec![Encoding::Relative, Encoding::Delta],
+        losses: vec![Loss::L1],
+        seeds: vec![0, 1],
+        replicate_seeds: vec![2],
+        cv_folds: 2,
+        threads: 2,
+        data_label: "mini".into(),
+        version: "v1.0-mini".into(),
+        command: "sim-eval compare".into(),
+        shard: Shard::ALL,
+    };
+    let want = serde_json::to_vec(&run_compare(&opts, &train, &val).unwrap()).unwrap();
+    for n in [2, 3] {
+        let parts: Vec<CompareCollected> = (1..=n)
+            .map(|k| {
+                let o = CompareOptions {
+                    shard: Shard { index: k, count: n },
+                    threads: 1 + k % 2,
+                    ..opts.clone()
+                };
+                let part = collect_compare(&o, &train, &val).unwrap();
+                serde_json::from_slice(&serde_json::to_vec(&part).unwrap()).unwrap()
+            })
+            .collect();
+        let got = serde_json::to_vec(&finish_compare(parts).unwrap()).unwrap();
+        assert!(got == want, "{n} compare shards merged differ");
+    }
+}

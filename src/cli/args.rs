@@ -83,6 +83,10 @@ pub struct CheckArgs {
     /// Folder of the committed baselines.
     #[arg(long, default_value = "baselines")]
     pub baselines: PathBuf,
+    /// Folder of the shard file with `--shard` (check.shard-k-of-N.json): `sim-eval merge`
+    /// combines a complete set into the unsharded check's table and exit status.
+    #[arg(long, default_value = "shards")]
+    pub shard_dir: PathBuf,
     #[command(flatten)]
     pub common: RunCommon,
 }
@@ -394,12 +398,19 @@ pub struct CompareArgs {
     /// and say for every comparison whether its verdict replicated; 0: no replication.
     #[arg(long, default_value_t = 5)]
     pub replicate_seeds: usize,
-    /// Worker threads (each trains one model at a time).
-    #[arg(long, default_value_t = default_threads())]
+    /// Worker threads (each trains one model at a time) [default: all cores].
+    #[arg(long, default_value_t = default_threads(), value_parser = parse_threads)]
     pub threads: usize,
     /// Markdown report path (a JSON twin is written beside it).
     #[arg(long, default_value = "reports/open-loop.md")]
     pub report: PathBuf,
+    /// Train only shard k of N of the jobs (1 ≤ k ≤ N) and write a shard file to
+    /// `--shard-dir` (open-loop.shard-k-of-N.json); `sim-eval merge` writes the report.
+    #[arg(long, value_name = "k/N")]
+    pub shard: Option<crate::eval::shard::Shard>,
+    /// Folder of the shard file with `--shard`.
+    #[arg(long, default_value = "shards")]
+    pub shard_dir: PathBuf,
 }
 
 pub fn default_threads() -> usize {

@@ -116,25 +116,47 @@ pub fn compare(a: CompareArgs) -> Result<()> {
             names(&val_logs)
         ),
         version: a.data.version.clone(),
+        command: {
+            let mut command = format!("sim-eval compare --seeds {} --cv {}", a.seeds, a.cv);
+            if a.inputs != [crate::observation::InputSet::ego()] {
+                let sets: Vec<String> = a.inputs.iter().map(|i| i.label()).collect();
+                command.push_str(&format!(" --inputs {}", sets.join(" ")));
+            }
+            command
+        },
+        shard: a.shard.unwrap_or(crate::eval::shard::Shard::ALL),
     };
     let started = std::time::Instant::now();
-    let report = run_compare(&opts, &train_logs, &val_logs)?;
-    let mut command = format!("sim-eval compare --seeds {} --cv {}", a.seeds, a.cv);
-    if a.inputs != [crate::observation::InputSet::ego()] {
-        let sets: Vec<String> = a.inputs.iter().map(|i| i.label()).collect();
-        command.push_str(&format!(" --inputs {}", sets.join(" ")));
+    if !opts.shard.is_all() {
+        let part = crate::eval::compare::collect_compare(&opts, &train_logs, &val_logs)?;
+        let path = crate::eval::shard::shard_path(&a.shard_dir, "open-loop", opts.shard);
+        write_json(&path, &part).with_context(|| format!("writing {}", path.display()))?;
+        eprintln!(
+            "compare shard {} took {:.1} s; wrote {}",
+            opts.shard,
+            started.elapsed().as_secs_f64(),
+            path.display()
+        );
+        return Ok(());
     }
-    let md = render_markdown(&report, &command);
-    let json_path = a.report.with_extension("json");
-    write_json(&json_path, &report).with_context(|| format!("writing {}", json_path.display()))?;
-    write_atomic(&a.report, md.as_bytes())?;
+    let report = run_compare(&opts, &train_logs, &val_logs)?;
+    write_compare(&a.report, &report, &opts.command)?;
+    eprintln!("compare took {:.1} s", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// Write the comparison's Markdown report at `md_path` and its JSON twin, and print it.
+fn write_compare(
+    md_path: &Path,
+    report: &crate::eval::compare::CompareReport,
+    command: &str,
+) -> Result<()> {
+    let md = render_markdown(report, command);
+    let json_path = md_path.with_extension("json");
+    write_json(&json_path, report).with_context(|| format!("writing {}", json_path.display()))?;
+    write_atomic(md_path, md.as_bytes())?;
     print!("{md}");
-    eprintln!(
-        "compare took {:.1} s; wrote {} and {}",
-        started.elapsed().as_secs_f64(),
-        a.report.display(),
-        json_path.display()
-    );
+    eprintln!("wrote {} and {}", md_path.display(), json_path.display());
     Ok(())
 }
 
@@ -237,7 +259,26 @@ pub fn merge(a: MergeArgs) -> Result<()> {
             .to_string();
         groups.entry(name).or_default().push(f);
     }
+    let mut failed = false;
     for (name, paths) in groups {
+        if name == "open-loop" {
+            let parts: Vec<crate::eval::compare::CompareCollected> = crate::eval::shard::read_set(
+                &paths,
+                |c: &crate::eval::compare::CompareCollected| &c.header,
+            )?;
+            let command = parts[0].options.command.clone();
+            let report = crate::eval::compare::finish_compare(parts)?;
+            write_compare(&a.reports.join("open-loop.md"), &report, &command)?;
+            continue;
+        }
+        if name == "check" {
+            let shards: Vec<crate::eval::check::CheckShard> =
+                crate::eval::shard::read_set(&paths, |c: &crate::eval::check::CheckShard| &c.header)?;
+            let outcome = crate::eval::check::merge_check(shards)?;
+            print!("{}", crate::eval::check::render_table(&outcome));
+            failed |= outcome.failed;
+            continue;
+        }
         let parts: Vec<crate::eval::run::Collected> =
             crate::eval::shard::read_set(&paths, |c: &crate::eval::run::Collected| &c.header)?;
         if parts[0].header.kind != "run" {
@@ -247,6 +288,9 @@ pub fn merge(a: MergeArgs) -> Result<()> {
         let out = crate::eval::run::finish(parts)?;
         write_outputs(&a.reports, &out.report.scenario.clone(), &out)?;
         eprintln!("merged {n} shard(s) of {name}");
+    }
+    if failed {
+        bail!("the merged check found drift regressions");
     }
     Ok(())
 }
@@ -339,8 +383,18 @@ pub fn check(a: CheckArgs, python_env: Option<PathBuf>) -> Result<bool> {
         all: a.all,
         update: a.update,
         baselines_dir: a.baselines.clone(),
+        shard: ctx.shard,
     };
-    let outcome: CheckOutcome = run_check(&ctx, &opts)?;
+    ctx.shard = crate::eval::shard::Shard::ALL;
+    let outcome: CheckOutcome = if opts.shard.is_all() {
+        run_check(&ctx, &opts)?
+    } else {
+        let shard = crate::eval::check::run_check_shard(&ctx, &opts)?;
+        let path = crate::eval::shard::shard_path(&a.shard_dir, "check", opts.shard);
+        write_json(&path, &shard).with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("check shard {} wrote {}", opts.shard, path.display());
+        crate::eval::check::merge_check(vec![shard])?
+    };
     match a.format {
         CheckFormat::Table => print!("{}", crate::eval::check::render_table(&outcome)),
         CheckFormat::Json => println!("{}", crate::eval::check::render_json(&outcome)),

@@ -74,6 +74,8 @@ pub struct CheckOptions {
     pub update: bool,
     /// Folder of `NAME.json` baselines (default [`BASELINE_DIR`]).
     pub baselines_dir: PathBuf,
+    /// Check only scenario i of the list when i ≡ k − 1 mod N (`--shard k/N`).
+    pub shard: crate::eval::shard::Shard,
 }
 
 impl Default for CheckOptions {
@@ -83,8 +85,47 @@ impl Default for CheckOptions {
             all: false,
             update: false,
             baselines_dir: PathBuf::from(BASELINE_DIR),
+            shard: crate::eval::shard::Shard::ALL,
         }
     }
+}
+
+/// A check shard's file: its outcome, each row and note with the index of its scenario in
+/// the whole list, so `merge` restores the unsharded order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CheckShard {
+    pub header: crate::eval::shard::ShardHeader,
+    /// Every scenario of the unsharded check, in order.
+    pub scenarios: Vec<String>,
+    pub rows: Vec<(usize, MetricCheck)>,
+    pub notes: Vec<(usize, String)>,
+    pub updated: Vec<(usize, PathBuf)>,
+}
+
+/// The outcome of a complete set of check shards, in the unsharded order.
+pub fn merge_check(shards: Vec<CheckShard>) -> Result<CheckOutcome> {
+    let mut rows = Vec::new();
+    let mut notes = Vec::new();
+    let mut updated = Vec::new();
+    let first = shards.first().context("merge: no check shards")?.scenarios.clone();
+    for s in shards {
+        if s.scenarios != first {
+            bail!("merge: check shards of different scenario lists");
+        }
+        rows.extend(s.rows);
+        notes.extend(s.notes);
+        updated.extend(s.updated);
+    }
+    rows.sort_by_key(|r| r.0);
+    notes.sort_by_key(|n| n.0);
+    updated.sort_by_key(|u| u.0);
+    let rows: Vec<MetricCheck> = rows.into_iter().map(|r| r.1).collect();
+    Ok(CheckOutcome {
+        failed: rows.iter().any(|r| r.status == Status::Fail),
+        rows,
+        updated: updated.into_iter().map(|u| u.1).collect(),
+        notes: notes.into_iter().map(|n| n.1).collect(),
+    })
 }
 
 /// Verdict of one metric row.
@@ -118,16 +159,23 @@ impl std::fmt::Display for Status {
     }
 }
 
+fn nan_from_null<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// One compared value. NaN in `baseline` / `now` / `change` means "none" (a new baseline, a
 /// missing row); JSON output writes it as `null`.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MetricCheck {
     pub scenario: String,
     pub planner: String,
     pub metric: String,
+    #[serde(deserialize_with = "nan_from_null")]
     pub baseline: f64,
+    #[serde(deserialize_with = "nan_from_null")]
     pub now: f64,
     /// `now − baseline`.
+    #[serde(deserialize_with = "nan_from_null")]
     pub change: f64,
     /// e.g. `rel 5%`, `abs 0.02`, `exact`.
     pub tolerance: String,
@@ -135,7 +183,7 @@ pub struct MetricCheck {
 }
 
 /// Result of [`run_check`].
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct CheckOutcome {
     pub rows: Vec<MetricCheck>,
     /// Some row is [`Status::Fail`]: the CLI exits non-zero.
@@ -370,6 +418,7 @@ fn judge(baseline: f64, now: f64, metric: Metric, t: &Thresholds) -> (f64, Statu
 }
 
 /// A scenario to check: the user's argument, the loaded file, its baseline path.
+#[derive(Clone)]
 struct Target {
     arg: String,
     sc: LoadedScenario,
@@ -426,8 +475,53 @@ fn combine(mut errs: Vec<anyhow::Error>) -> anyhow::Error {
 
 /// Run `check` (or `check --update`).
 pub fn run_check(ctx: &RunContext, opts: &CheckOptions) -> Result<CheckOutcome> {
-    let targets = targets(opts)?;
+    Ok(run_check_tagged(ctx, opts)?.0)
+}
+
+/// [`run_check`] on this shard's share of the scenarios, with every row, note and updated
+/// file tagged by its scenario's index in the whole list, and the whole list.
+pub fn run_check_shard(ctx: &RunContext, opts: &CheckOptions) -> Result<CheckShard> {
+    let (_, tags, names) = run_check_tagged(ctx, opts)?;
+    let spec = names.join("\n");
+    use sha2::Digest;
+    Ok(CheckShard {
+        header: crate::eval::shard::ShardHeader::new(
+            "check",
+            "check",
+            &crate::util::hash::hex(&sha2::Sha256::digest(spec.as_bytes())),
+            opts.shard,
+        )?,
+        scenarios: names,
+        rows: tags.0,
+        notes: tags.1,
+        updated: tags.2,
+    })
+}
+
+type Tagged = (
+    Vec<(usize, MetricCheck)>,
+    Vec<(usize, String)>,
+    Vec<(usize, PathBuf)>,
+);
+
+fn run_check_tagged(
+    ctx: &RunContext,
+    opts: &CheckOptions,
+) -> Result<(CheckOutcome, Tagged, Vec<String>)> {
+    let all = targets(opts)?;
+    let names: Vec<String> = all.iter().map(|t| t.sc.name.clone()).collect();
+    let mine: Vec<usize> = (0..all.len()).filter(|&i| opts.shard.owns(i)).collect();
+    let targets: Vec<Target> = mine.iter().map(|&i| all[i].clone()).collect();
     let mut out = CheckOutcome::default();
+    let mut tags: Tagged = (Vec::new(), Vec::new(), Vec::new());
+    // What target k added to `out` since `mark`, tagged with its index in the whole list.
+    let tag = |out: &CheckOutcome, mark: (usize, usize, usize), k: usize, tags: &mut Tagged| {
+        let i = mine[k];
+        tags.0.extend(out.rows[mark.0..].iter().map(|r| (i, r.clone())));
+        tags.1.extend(out.notes[mark.1..].iter().map(|r| (i, r.clone())));
+        tags.2.extend(out.updated[mark.2..].iter().map(|r| (i, r.clone())));
+    };
+    let mark = |out: &CheckOutcome| (out.rows.len(), out.notes.len(), out.updated.len());
     let started = std::time::Instant::now();
     let done = |k: usize, name: &str| {
         if ctx.progress {
@@ -436,10 +530,12 @@ pub fn run_check(ctx: &RunContext, opts: &CheckOptions) -> Result<CheckOutcome> 
     };
     if opts.update {
         for (k, t) in targets.iter().enumerate() {
+            let m = mark(&out);
             update_one(ctx, t, &mut out)?;
+            tag(&out, m, k, &mut tags);
             done(k + 1, &t.sc.name);
         }
-        return Ok(out);
+        return Ok((out, tags, names));
     }
     // Every baseline must be usable before anything runs.
     let mut baselines = Vec::new();
@@ -458,11 +554,13 @@ pub fn run_check(ctx: &RunContext, opts: &CheckOptions) -> Result<CheckOutcome> 
     for (k, (t, b)) in targets.iter().zip(&baselines).enumerate() {
         let run =
             gated_run(ctx, &t.sc).with_context(|| format!("running scenario {}", t.sc.name))?;
+        let m = mark(&out);
         compare(t, b, &run.report, &mut out);
+        tag(&out, m, k, &mut tags);
         done(k + 1, &t.sc.name);
     }
     out.failed = out.rows.iter().any(|r| r.status == Status::Fail);
-    Ok(out)
+    Ok((out, tags, names))
 }
 
 /// `check: 3/21 scenarios done (NAME) after 95 s, about 570 s left`: the rest estimated
@@ -478,7 +576,11 @@ fn scenario_done(k: usize, n: usize, name: &str, elapsed: std::time::Duration) -
 fn gated_run(ctx: &RunContext, sc: &LoadedScenario) -> Result<crate::output::report::RunOutput> {
     let mut sc = sc.clone();
     sc.scenario.planner.replicate_seeds = None;
-    run_scenario(ctx, &sc)
+    let ctx = RunContext {
+        shard: crate::eval::shard::Shard::ALL,
+        ..ctx.clone()
+    };
+    run_scenario(&ctx, &sc)
 }
 
 /// One check row of a scenario.

@@ -15,7 +15,7 @@
 //! - with replicate seeds, every comparison is re-run on them and says whether it
 //!   replicated.
 
-use anyhow::Result;
+use anyhow::{Context, Result, bail};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
@@ -49,7 +49,7 @@ pub fn scene_folds(names: &[String], k: usize) -> Vec<Vec<String>> {
 }
 
 /// What to compare.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CompareOptions {
     pub base: TrainSpec,
     /// Input sets to train with (the first is the reference of the inputs comparison; the
@@ -63,9 +63,17 @@ pub struct CompareOptions {
     pub replicate_seeds: Vec<u64>,
     /// Folds of the scene-level cross-validation; 0 turns it off.
     pub cv_folds: usize,
+    /// Does not change a number (not part of a shard set's identity).
+    #[serde(skip)]
     pub threads: usize,
+    /// Train only the jobs j ≡ k − 1 mod N (`--shard k/N`; see [`collect_compare`]).
+    #[serde(skip, default = "all_shards")]
+    pub shard: crate::eval::shard::Shard,
     /// Data description for the report header.
     pub data_label: String,
+    /// The command line, for the Markdown report.
+    #[serde(default)]
+    pub command: String,
     pub version: String,
 }
 
@@ -179,14 +187,31 @@ impl CompareOptions {
     }
 }
 
-/// Train every (inputs, encoding, loss, seed, part) of `parts` on the worker threads and
-/// score it.
+fn all_shards() -> crate::eval::shard::Shard {
+    crate::eval::shard::Shard::ALL
+}
+
+/// The window scores of one training job: (inputs, encoding, loss), seed, part, and its
+/// index in the whole comparison's job list.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct JobScores {
+    pub job: usize,
+    pub variant: Variant,
+    pub seed: u64,
+    pub part: usize,
+    pub scores: Vec<WindowScore>,
+}
+
+/// Train this shard's (inputs, encoding, loss, seed, part) jobs of `parts` on the worker
+/// threads and score them; `first` is the index of this list's first job in the whole
+/// comparison.
 fn learned_scores(
     o: &CompareOptions,
     seeds: &[u64],
     parts: &Parts,
+    first: usize,
     bar: &indicatif::ProgressBar,
-) -> Result<BTreeMap<Variant, SeedScores>> {
+) -> Result<Vec<JobScores>> {
     let mut jobs = Vec::new();
     for &inputs in &o.inputs {
         for &e in &o.encodings {
@@ -199,12 +224,18 @@ fn learned_scores(
             }
         }
     }
+    let jobs: Vec<(usize, (Variant, u64, usize))> = jobs
+        .into_iter()
+        .enumerate()
+        .map(|(k, j)| (first + k, j))
+        .filter(|(k, _)| o.shard.owns(*k))
+        .collect();
     let windows: Vec<_> = parts
         .iter()
         .map(|(_, te)| build_windows(te, &eval_opts(o)))
         .collect::<Result<_>>()?;
-    let results = crate::util::par::with_threads(o.threads, || {
-        crate::util::par::map(&jobs, |&((inputs, encoding, loss), seed, part)| {
+    crate::util::par::with_threads(o.threads, || {
+        crate::util::par::map(&jobs, |&(job, ((inputs, encoding, loss), seed, part))| {
             let (tr, te) = &parts[part];
             let spec = TrainSpec {
                 inputs,
@@ -219,11 +250,35 @@ fn learned_scores(
                 val_scenes: te.iter().map(|l| l.name.clone()).collect(),
             };
             let trained = train(&spec, tr, data, Some(bar))?;
-            Ok(evaluate(&trained.planner, &windows[part], te))
+            Ok(JobScores {
+                job,
+                variant: (inputs, encoding, loss),
+                seed,
+                part,
+                scores: evaluate(&trained.planner, &windows[part], te),
+            })
         })
-    })?;
+    })
+}
+
+/// Jobs this many: `learned_scores`' list for `seeds` and `parts`.
+fn job_count(o: &CompareOptions, seeds: &[u64], parts: usize) -> usize {
+    o.inputs.len() * o.encodings.len() * o.losses.len() * seeds.len() * parts
+}
+
+/// Per variant, per seed, the window scores of every part in part order, from the jobs of
+/// one list (any order, each once).
+fn assemble(mut jobs: Vec<JobScores>, seeds: &[u64]) -> BTreeMap<Variant, SeedScores> {
+    jobs.sort_by_key(|j| j.job);
     let mut out: BTreeMap<Variant, SeedScores> = BTreeMap::new();
-    for (&(variant, seed, part), scores) in jobs.iter().zip(results) {
+    for JobScores {
+        variant,
+        seed,
+        part,
+        scores,
+        ..
+    } in jobs
+    {
         let per_seed = out.entry(variant).or_default();
         let k = seeds
             .iter()
@@ -235,7 +290,7 @@ fn learned_scores(
         debug_assert!(part == 0 || !per_seed[k].is_empty());
         per_seed[k].extend(scores);
     }
-    Ok(out)
+    out
 }
 
 /// The two baselines' scores on every part (fitted on its training logs).
@@ -335,21 +390,58 @@ struct SeedSet<'a> {
     baselines: &'a [(&'static str, SeedScores); 2],
 }
 
-/// Rows and paired differences of one test set; `folds` are the cross-validation folds
-/// (empty for the val split).
-fn split_report(
+/// What one test set's comparison is computed from: this process's learned jobs (the
+/// scenario's seeds, and the replicate seeds), and the baselines' scores.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SplitScores {
+    pub learned: Vec<JobScores>,
+    pub replicate: Vec<JobScores>,
+    pub baselines: [Vec<WindowScore>; 2],
+    /// Jobs of the whole comparison in this test set (main, replicate).
+    pub jobs: [usize; 2],
+}
+
+/// Train and score this shard's jobs of one test set; `first` is its first job's index.
+fn split_scores(
     o: &CompareOptions,
     parts: &Parts,
-    folds: &[Vec<String>],
+    first: usize,
     bar: &indicatif::ProgressBar,
-) -> Result<SplitReport> {
-    let learned = learned_scores(o, &o.seeds, parts, bar)?;
+) -> Result<SplitScores> {
+    let n_main = job_count(o, &o.seeds, parts.len());
+    let n_rep = job_count(o, &o.replicate_seeds, parts.len());
+    Ok(SplitScores {
+        learned: learned_scores(o, &o.seeds, parts, first, bar)?,
+        replicate: learned_scores(o, &o.replicate_seeds, parts, first + n_main, bar)?,
+        baselines: baseline_scores(o, parts)?,
+        jobs: [n_main, n_rep],
+    })
+}
+
+/// Rows and paired differences of one test set from all its scores; `folds` are the
+/// cross-validation folds (empty for the val split).
+fn split_report(o: &CompareOptions, s: SplitScores, folds: &[Vec<String>]) -> Result<SplitReport> {
+    for (list, n, what) in [
+        (&s.learned, s.jobs[0], "seed"),
+        (&s.replicate, s.jobs[1], "replicate seed"),
+    ] {
+        let mut ids: Vec<usize> = list.iter().map(|j| j.job).collect();
+        ids.sort_unstable();
+        ids.dedup();
+        if ids.len() != n || ids.len() != list.len() {
+            bail!(
+                "merge: the comparison's {what} jobs are incomplete or doubled ({} of {n})",
+                list.len()
+            );
+        }
+    }
+    let learned = assemble(s.learned, &o.seeds);
     let replicate = if o.replicate_seeds.is_empty() {
         None
     } else {
-        Some(learned_scores(o, &o.replicate_seeds, parts, bar)?)
+        Some(assemble(s.replicate, &o.replicate_seeds))
     };
-    let [cv, lr] = baseline_scores(o, parts)?;
+    let [cv, lr] = s.baselines;
     let baselines = [
         ("constant-velocity", vec![cv.clone()]),
         ("linear-regression", vec![lr.clone()]),
@@ -503,12 +595,30 @@ fn split_report(
 /// The method of every open-loop verdict, as the report states it.
 pub const METHOD: &str = "paired on the same windows; 95% t-intervals over clusters (folds in cross-validation, scenes on the val split) × training seeds, two-way random effects with Satterthwaite df; a verdict needs 6 scenes, p < 0.05 (Holm-adjusted in the primary family: each encoding against relative on its trained loss) and 4 of 5 seeds agreeing";
 
-/// Run the comparison. `train_logs`/`val_logs` are the official splits; CV uses both.
-pub fn run_compare(
+/// What a comparison, or one shard of it, collected.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CompareCollected {
+    pub header: crate::eval::shard::ShardHeader,
+    pub options: CompareOptions,
+    pub folds: Vec<Vec<String>>,
+    pub val: SplitScores,
+    pub cv: Option<SplitScores>,
+}
+
+/// A hash of what decides a comparison's numbers: its options (not threads or shard).
+fn options_hash(o: &CompareOptions) -> String {
+    use sha2::Digest;
+    let bytes = serde_json::to_vec(o).expect("options serialise");
+    crate::util::hash::hex(&sha2::Sha256::digest(&bytes))
+}
+
+/// Train and score this shard's share (`opts.shard`) of the comparison.
+/// `train_logs`/`val_logs` are the official splits; CV uses both.
+pub fn collect_compare(
     opts: &CompareOptions,
     train_logs: &[DrivingLog],
     val_logs: &[DrivingLog],
-) -> Result<CompareReport> {
+) -> Result<CompareCollected> {
     let all: Vec<DrivingLog> = train_logs.iter().chain(val_logs).cloned().collect();
     let names: Vec<String> = all.iter().map(|l| l.name.clone()).collect();
     let folds = if opts.cv_folds > 0 {
@@ -521,18 +631,16 @@ pub fn run_compare(
         * opts.losses.len()
         * (opts.seeds.len() + opts.replicate_seeds.len())
         * (1 + folds.len());
+    let mine = (0..trainings).filter(|&k| opts.shard.owns(k)).count();
     let bar = crate::util::progress::bar(
-        (trainings * opts.base.epochs) as u64,
+        (mine * opts.base.epochs) as u64,
         "compare",
         "epochs",
         true,
     );
-    let val = split_report(
-        opts,
-        &vec![(train_logs.to_vec(), val_logs.to_vec())],
-        &[],
-        &bar,
-    )?;
+    let val_parts = vec![(train_logs.to_vec(), val_logs.to_vec())];
+    let val = split_scores(opts, &val_parts, 0, &bar)?;
+    let first_cv = val.jobs[0] + val.jobs[1];
     let cv = if folds.is_empty() {
         None
     } else {
@@ -544,9 +652,44 @@ pub fn run_compare(
                 (tr, te)
             })
             .collect();
-        Some(split_report(opts, &parts, &folds, &bar)?)
+        Some(split_scores(opts, &parts, first_cv, &bar)?)
     };
     bar.finish_and_clear();
+    Ok(CompareCollected {
+        header: crate::eval::shard::ShardHeader::new(
+            "compare",
+            "open-loop",
+            &options_hash(opts),
+            opts.shard,
+        )?,
+        options: opts.clone(),
+        folds,
+        val,
+        cv,
+    })
+}
+
+/// The report of one complete set of collected parts (one for an unsharded comparison).
+pub fn finish_compare(parts: Vec<CompareCollected>) -> Result<CompareReport> {
+    let mut parts = parts.into_iter();
+    let mut c = parts.next().context("nothing to finish")?;
+    for p in parts {
+        if p.options != c.options || p.folds != c.folds {
+            bail!("merge: compare shards of different comparisons");
+        }
+        c.val.learned.extend(p.val.learned);
+        c.val.replicate.extend(p.val.replicate);
+        if let (Some(a), Some(b)) = (c.cv.as_mut(), p.cv) {
+            a.learned.extend(b.learned);
+            a.replicate.extend(b.replicate);
+        }
+    }
+    let opts = &c.options;
+    let val = split_report(opts, c.val, &[])?;
+    let cv = match c.cv {
+        Some(s) => Some(split_report(opts, s, &c.folds)?),
+        None => None,
+    };
     let route_readers: Vec<String> = opts
         .inputs
         .iter()
@@ -569,9 +712,21 @@ pub fn run_compare(
         spec: opts.base.clone(),
         inputs: opts.inputs.clone(),
         val,
-        cv_folds: folds,
+        cv_folds: c.folds,
         cv,
     })
+}
+
+/// Run the whole comparison. `train_logs`/`val_logs` are the official splits; CV uses both.
+pub fn run_compare(
+    opts: &CompareOptions,
+    train_logs: &[DrivingLog],
+    val_logs: &[DrivingLog],
+) -> Result<CompareReport> {
+    if !opts.shard.is_all() {
+        bail!("run_compare runs the whole comparison; shard {} is collected with collect_compare", opts.shard);
+    }
+    finish_compare(vec![collect_compare(opts, train_logs, val_logs)?])
 }
 
 fn table(out: &mut String, rows: &[Row]) {

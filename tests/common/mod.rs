@@ -30,6 +30,7 @@ pub fn ctx(cache: &Path) -> RunContext {
         threads: 2,
         progress: false,
         python_env: None,
+        shard: sim_eval::eval::shard::Shard::ALL,
     }
 }
 
