@@ -36,9 +36,14 @@
 //!    --seeds 5` and `sim-eval run nuscenes-mini-cv` through the CLI's own functions, from an
 //!    empty planner cache, each and their sum against 300 s.
 //!
+//! 8. **Scaling** (`--scaling`, [`scaling`], issue #33): `run nuscenes-mini-cv` from an
+//!    empty cache and warm, with 1 thread and with every core.
+//!
 //! Timings on a shared machine are noisy: the report carries the load average before and
 //! after, and every section's process CPU time against its wall time (a ratio below 1 means
 //! the process was waiting for a core).
+
+mod scaling;
 
 use anyhow::{Context, Result, bail};
 use burn::optim::{AdamWConfig, GradientsParams};
@@ -617,26 +622,11 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
         (None, true) => no_data(),
         (Some(root), true) => Outcome::Measured(verdict_bench(opts, root)?),
     };
-    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").ok();
     Ok(BenchReport {
         format: BENCH_FORMAT.into(),
         machine: MachineInfo {
-            cpu_model: cpuinfo
-                .as_deref()
-                .and_then(|t| cpuinfo_field(t, "model name"))
-                .map(str::to_string),
-            cpu_id: cpuinfo.as_deref().and_then(cpu_id),
-            simd: Some(Isa::best().name().to_string()),
-            l2_kib: l2_kib(),
-            logical_cpus: std::thread::available_parallelism().map_or(1, |n| n.get()),
             load_avg_start,
-            load_avg_end: load_avg(),
-            build: if cfg!(debug_assertions) {
-                "debug"
-            } else {
-                "release"
-            }
-            .into(),
+            ..machine_info()
         },
         training,
         flops,
@@ -645,6 +635,29 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
         dagger,
         verdicts,
     })
+}
+
+/// The machine the bench runs on (CPU kind, cores, load average now).
+fn machine_info() -> MachineInfo {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").ok();
+    MachineInfo {
+        cpu_model: cpuinfo
+            .as_deref()
+            .and_then(|t| cpuinfo_field(t, "model name"))
+            .map(str::to_string),
+        cpu_id: cpuinfo.as_deref().and_then(cpu_id),
+        simd: Some(Isa::best().name().to_string()),
+        l2_kib: l2_kib(),
+        logical_cpus: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        load_avg_start: load_avg(),
+        load_avg_end: load_avg(),
+        build: if cfg!(debug_assertions) {
+            "debug"
+        } else {
+            "release"
+        }
+        .into(),
+    }
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1408,6 +1421,7 @@ fn run_context(opts: &BenchOptions, root: &Path, threads: usize) -> RunContext {
         threads,
         progress: false,
         python_env: None,
+        shard: sim_eval::eval::shard::Shard::ALL,
     }
 }
 
@@ -3656,6 +3670,13 @@ struct BenchArgs {
     /// against 300 s). Minutes of training.
     #[arg(long)]
     verdicts: bool,
+    /// Also time `sim-eval run nuscenes-mini-cv` from an empty cache and warm, with 1
+    /// thread and with every core (issue #33: at least 1.7× on 2 cores). Minutes.
+    #[arg(long)]
+    scaling: bool,
+    /// Run only the scaling section.
+    #[arg(long)]
+    scaling_only: bool,
     /// Internal (the trainval section's child): load DATAROOT/VERSION, print one JSON line.
     #[arg(long, num_args = 2, value_names = ["DATAROOT", "VERSION"], hide = true)]
     load_only: Option<Vec<String>>,
@@ -3799,6 +3820,18 @@ fn run_main(a: BenchArgs) -> Result<()> {
         ..Default::default()
     };
     opts.sections.verdicts = a.verdicts;
+    if a.scaling_only {
+        let root = opts
+            .dataroot
+            .clone()
+            .context("--scaling-only needs the nuScenes data root (--dataroot or $NUSCENES_DATAROOT)")?;
+        let s = scaling::scaling_bench(&root)?;
+        print!("{}", scaling::render_scaling(&s));
+        let json = serde_json::json!({ "format": BENCH_FORMAT, "machine": machine_info(), "scaling": s });
+        sim_eval::util::io::write_json(&a.out, &json)?;
+        eprintln!("wrote {}", a.out.display());
+        return Ok(());
+    }
     if a.closed_loop_only {
         opts.sections = Sections {
             training: false,
@@ -3823,6 +3856,16 @@ fn run_main(a: BenchArgs) -> Result<()> {
     json["trainval_loading"] = serde_json::to_value(&tv)?;
     print!("{}", render_dagger(&report.dagger));
     print!("{}", render_verdicts(&report.verdicts));
+    if a.scaling {
+        match &opts.dataroot {
+            Some(root) => {
+                let s = scaling::scaling_bench(root)?;
+                print!("{}", scaling::render_scaling(&s));
+                json["scaling"] = serde_json::to_value(&s)?;
+            }
+            None => println!("\n8. scaling: skipped (no nuScenes data root)"),
+        }
+    }
     sim_eval::util::io::write_json(&a.out, &json)?;
     eprintln!("wrote {}", a.out.display());
     Ok(())

@@ -295,8 +295,7 @@ fn simulate(
     let name = episode_name(cfg, seed);
     Python::attach(|py| -> Result<_> {
         let bridge = Bridge::make(py, py_env, cfg, seed)?;
-        let ef =
-            expert_frames(&bridge, cfg, seed).with_context(|| format!("{name}: expert run"))?;
+        let ef = expert_run(&bridge, cfg, seed).with_context(|| format!("{name}: expert run"))?;
         let lanes = bridge.lanes()?;
         let lane_map =
             std::sync::Arc::new(highway_lane_map(&lanes, super::demos::HIGHWAY_LANE_WIDTH)?);
@@ -321,6 +320,25 @@ fn simulate(
             lanes,
         })
     })
+}
+
+/// The IDM/MOBIL expert's run of an episode seed: it depends only on the settings and the
+/// seed (highway-env is deterministic from a reset, which `HighwayEnv::new` checks against
+/// it), so every row and seed that drives the episode shares one run per process instead of
+/// simulating it again (half of highway-env's frames in a scenario).
+fn expert_run(bridge: &Bridge<'_>, cfg: &HighwayConfig, seed: u64) -> Result<Vec<SimFrame>> {
+    type Runs = std::sync::Mutex<std::collections::BTreeMap<String, std::sync::Arc<Vec<SimFrame>>>>;
+    static RUNS: std::sync::OnceLock<Runs> = std::sync::OnceLock::new();
+    let key = format!("{}\n{seed}", serde_json::to_string(cfg).expect("settings serialise"));
+    let runs = RUNS.get_or_init(Default::default);
+    if let Some(f) = runs.lock().expect("no panic holding the runs").get(&key) {
+        return Ok(f.as_ref().clone());
+    }
+    let frames = expert_frames(bridge, cfg, seed)?;
+    runs.lock()
+        .expect("no panic holding the runs")
+        .insert(key, std::sync::Arc::new(frames.clone()));
+    Ok(frames)
 }
 
 /// The 10 Hz steps of the closed-loop frames: `sim` interpolated at each tick (acceleration
