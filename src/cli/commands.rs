@@ -375,7 +375,75 @@ pub fn bench(a: BenchArgs, python_env: Option<PathBuf>) -> Result<()> {
 }
 
 /// `check`: `Ok(true)` when every metric passes, `Ok(false)` on a regression.
+/// `check --processes N`: shards 1/N … N/N in child processes, merged.
+fn check_in_processes(a: &CheckArgs, python_env: Option<&Path>) -> Result<CheckOutcome> {
+    let n = a.processes;
+    let exe = std::env::current_exe().context("cannot locate the sim-eval binary")?;
+    let dir = tempfile_dir("check-shards")?;
+    let threads = (a.common.threads / n).max(1);
+    let mut children = Vec::new();
+    for k in 1..=n {
+        let mut cmd = std::process::Command::new(&exe);
+        if let Some(p) = python_env {
+            cmd.arg("--python-env").arg(p);
+        }
+        cmd.arg("check").args(&a.scenarios);
+        if a.all {
+            cmd.arg("--all");
+        }
+        if a.update {
+            cmd.arg("--update");
+        }
+        cmd.arg("--baselines").arg(&a.baselines);
+        cmd.arg("--cache-dir").arg(&a.common.cache_dir);
+        if let Some(d) = &a.common.dataroot {
+            cmd.arg("--dataroot").arg(d);
+        }
+        cmd.args(["--threads", &threads.to_string(), "--shard", &format!("{k}/{n}")]);
+        cmd.arg("--shard-dir").arg(&dir);
+        cmd.stdout(std::process::Stdio::null());
+        children.push(
+            cmd.spawn()
+                .with_context(|| format!("cannot start {}", exe.display()))?,
+        );
+    }
+    for mut c in children {
+        // A child's exit status 1 is a regression, which the merged outcome carries.
+        let status = c.wait().context("waiting for a check process")?;
+        if !status.success() && status.code() != Some(crate::cli::EXIT_FAILURE as i32) {
+            bail!("a check process failed ({status}); its error is above");
+        }
+    }
+    let paths: Vec<PathBuf> = (1..=n)
+        .map(|k| {
+            crate::eval::shard::shard_path(&dir, "check", crate::eval::shard::Shard { index: k, count: n })
+        })
+        .collect();
+    let shards: Vec<crate::eval::check::CheckShard> =
+        crate::eval::shard::read_set(&paths, |c: &crate::eval::check::CheckShard| &c.header)?;
+    let out = crate::eval::check::merge_check(shards);
+    let _ = std::fs::remove_dir_all(&dir);
+    out
+}
+
+/// A fresh folder under the system's temporary directory.
+fn tempfile_dir(what: &str) -> Result<PathBuf> {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    let p = std::env::temp_dir().join(format!("sim-eval-{what}-{}-{nanos}", std::process::id()));
+    std::fs::create_dir_all(&p).with_context(|| format!("creating {}", p.display()))?;
+    Ok(p)
+}
+
 pub fn check(a: CheckArgs, python_env: Option<PathBuf>) -> Result<bool> {
+    if a.processes == 0 {
+        bail!("--processes must be at least 1");
+    }
+    if a.processes > 1 {
+        let outcome = check_in_processes(&a, python_env.as_deref())?;
+        return report_check(&a, outcome);
+    }
     let mut ctx: RunContext = a.common.context(python_env);
     ctx.progress = a.format == CheckFormat::Table;
     let opts = CheckOptions {
@@ -395,6 +463,11 @@ pub fn check(a: CheckArgs, python_env: Option<PathBuf>) -> Result<bool> {
         eprintln!("check shard {} wrote {}", opts.shard, path.display());
         crate::eval::check::merge_check(vec![shard])?
     };
+    report_check(&a, outcome)
+}
+
+/// Print a check's outcome as asked, and whether it passed.
+fn report_check(a: &CheckArgs, outcome: CheckOutcome) -> Result<bool> {
     match a.format {
         CheckFormat::Table => print!("{}", crate::eval::check::render_table(&outcome)),
         CheckFormat::Json => println!("{}", crate::eval::check::render_json(&outcome)),
