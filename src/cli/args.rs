@@ -161,6 +161,11 @@ pub struct RunArgs {
     /// Folder of the shard file with `--shard` (NAME.shard-k-of-N.json).
     #[arg(long, default_value = "shards")]
     pub shard_dir: PathBuf,
+    /// Run in this many processes at once (shards 1/N … N/N, each with --threads / N
+    /// threads, merged into the same report): highway-env episodes step a process's embedded
+    /// interpreter one at a time, so only more processes run them in parallel.
+    #[arg(long, default_value_t = 1, conflicts_with_all = ["shard", "rrd"])]
+    pub processes: usize,
 }
 
 #[derive(Args, Debug)]

@@ -213,7 +213,14 @@ pub fn run(a: RunArgs, python_env: Option<PathBuf>) -> Result<()> {
         );
         return Ok(());
     }
-    let out = run_scenario(&ctx, &sc)?;
+    if a.processes == 0 {
+        bail!("--processes must be at least 1");
+    }
+    let out = if a.processes > 1 {
+        run_in_processes(&a, &sc, ctx.python_env.as_deref())?
+    } else {
+        run_scenario(&ctx, &sc)?
+    };
     let elapsed = started.elapsed().as_secs_f64();
     write_outputs(&a.reports, &sc.name, &out)?;
     eprintln!("{} in {elapsed:.2} s", sc.name);
@@ -223,6 +230,53 @@ pub fn run(a: RunArgs, python_env: Option<PathBuf>) -> Result<()> {
         record(&sc, &out, &path)?;
     }
     Ok(())
+}
+
+/// `run --processes N`: shards 1/N … N/N in child processes, merged.
+fn run_in_processes(a: &RunArgs, sc: &LoadedScenario, python_env: Option<&Path>) -> Result<RunOutput> {
+    let n = a.processes;
+    let exe = std::env::current_exe().context("cannot locate the sim-eval binary")?;
+    let dir = tempfile_dir("run-shards")?;
+    let threads = (a.common.threads / n).max(1);
+    let mut children = Vec::new();
+    for k in 1..=n {
+        let mut cmd = std::process::Command::new(&exe);
+        if let Some(p) = python_env {
+            cmd.arg("--python-env").arg(p);
+        }
+        cmd.args(["run", &a.scenario]);
+        cmd.arg("--cache-dir").arg(&a.common.cache_dir);
+        if let Some(d) = &a.common.dataroot {
+            cmd.arg("--dataroot").arg(d);
+        }
+        cmd.args(["--threads", &threads.to_string(), "--shard", &format!("{k}/{n}")]);
+        cmd.arg("--shard-dir").arg(&dir);
+        cmd.stdout(std::process::Stdio::null());
+        children.push(
+            cmd.spawn()
+                .with_context(|| format!("cannot start {}", exe.display()))?,
+        );
+    }
+    let mut failed = None;
+    for mut c in children {
+        let status = c.wait().context("waiting for a run process")?;
+        if !status.success() {
+            failed = Some(status);
+        }
+    }
+    if let Some(status) = failed {
+        bail!("a run process of {} failed ({status}); its error is above", sc.name);
+    }
+    let paths: Vec<PathBuf> = (1..=n)
+        .map(|k| {
+            crate::eval::shard::shard_path(&dir, &sc.name, crate::eval::shard::Shard { index: k, count: n })
+        })
+        .collect();
+    let parts: Vec<crate::eval::run::Collected> =
+        crate::eval::shard::read_set(&paths, |c: &crate::eval::run::Collected| &c.header)?;
+    let out = crate::eval::run::finish(parts);
+    let _ = std::fs::remove_dir_all(&dir);
+    out
 }
 
 /// `merge`: every complete set of shard files among the inputs, merged into its report.

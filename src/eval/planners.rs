@@ -214,12 +214,67 @@ pub fn cached_planner_with(
         &worlds.map_or(String::new(), |w| w.key()),
     );
     let dir = ctx.cache_dir.join(&key[..16]);
+    if let Some(hit) = cache_hit(&dir, &key, spec, version, logs, false) {
+        return Ok(hit);
+    }
+    // Another process (a shard, a parallel `check`) or thread may be training this very
+    // planner: wait for it, then take its entry instead of training it twice.
+    let _lock = TrainingLock::acquire(&ctx.cache_dir, &key[..16])?;
+    if let Some(hit) = cache_hit(&dir, &key, spec, version, logs, true) {
+        return Ok(hit);
+    }
+    let data = DataSpec {
+        version: version.to_string(),
+        train_scenes: logs.iter().map(|l| l.name.clone()).collect(),
+        val_scenes: Vec::new(),
+    };
+    let trained = train_with_worlds(spec, logs, data, None, worlds)?.0;
+    let key_line = format!("{key}\n");
+    write_checkpoint_files(&dir, &trained, &[(TRAINING_KEY_FILE, key_line.as_bytes())])
+        .with_context(|| format!("caching the trained planner in {}", dir.display()))?;
+    Ok((trained.planner, trained.config.training))
+}
+
+/// An exclusive `flock(2)` on `<cache>.locks/<key>.lock`, held while one planner is trained
+/// (the lock files sit beside the cache, so the cache holds only checkpoints).
+struct TrainingLock(#[allow(dead_code)] std::fs::File);
+
+impl TrainingLock {
+    fn acquire(cache: &std::path::Path, key: &str) -> Result<TrainingLock> {
+        let mut name = cache.as_os_str().to_os_string();
+        name.push(".locks");
+        let dir = std::path::PathBuf::from(name);
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("creating the planner cache's lock folder {}", dir.display()))?;
+        let path = dir.join(format!("{key}.lock"));
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .with_context(|| format!("opening the training lock {}", path.display()))?;
+        rustix::fs::flock(&f, rustix::fs::FlockOperation::LockExclusive)
+            .with_context(|| format!("locking {}", path.display()))?;
+        Ok(TrainingLock(f))
+    }
+}
+
+/// The cached planner of `key` in `dir` when it is there and valid; with `warn`, an entry
+/// that is there but not valid is named on stderr (it is then retrained and replaced).
+fn cache_hit(
+    dir: &std::path::Path,
+    key: &str,
+    spec: &TrainSpec,
+    version: &str,
+    logs: &[DrivingLog],
+    warn: bool,
+) -> Option<(crate::planner::LearnedPlanner, Option<TrainingAmount>)> {
     if dir.exists() {
         let names: Vec<String> = logs.iter().map(|l| l.name.clone()).collect();
         let why = match load_planner_files(&dir) {
             Ok((cfg, p, files)) => {
                 let stored = files.get(TRAINING_KEY_FILE).map(String::from_utf8_lossy);
-                if stored.as_deref().map(str::trim) != Some(key.as_str()) {
+                if stored.as_deref().map(str::trim) != Some(key) {
                     match stored {
                         None => "holds no training key".to_string(),
                         Some(k) => format!(
@@ -233,23 +288,16 @@ pub fn cached_planner_with(
                 } else if cfg.data.train_scenes != names {
                     "was trained on other scenes".to_string()
                 } else {
-                    return Ok((p, cfg.training));
+                    return Some((p, cfg.training));
                 }
             }
             Err(e) => format!("is unreadable ({e:#})"),
         };
-        eprintln!("warning: cache entry {} {why}; retraining", dir.display());
+        if warn {
+            eprintln!("warning: cache entry {} {why}; retraining", dir.display());
+        }
     }
-    let data = DataSpec {
-        version: version.to_string(),
-        train_scenes: logs.iter().map(|l| l.name.clone()).collect(),
-        val_scenes: Vec::new(),
-    };
-    let trained = train_with_worlds(spec, logs, data, None, worlds)?.0;
-    let key_line = format!("{key}\n");
-    write_checkpoint_files(&dir, &trained, &[(TRAINING_KEY_FILE, key_line.as_bytes())])
-        .with_context(|| format!("caching the trained planner in {}", dir.display()))?;
-    Ok((trained.planner, trained.config.training))
+    None
 }
 
 /// One training job: a spec on some training logs.
