@@ -193,3 +193,18 @@ fn a_sharded_comparison_merges_into_the_same_report() {
         assert!(got == want, "{n} compare shards merged differ");
     }
 }
+
+#[test]
+fn a_report_with_replications_reads_back_as_written() {
+    // Every field once: a replication's seed list and its test's seed count once collided
+    // under one JSON key.
+    let dir = tempfile::tempdir().unwrap();
+    let cache = tempfile::tempdir().unwrap();
+    let body = BODY.replace("seeds = [0, 1]\n", "seeds = [0, 1]\nreplicate_seeds = [2, 3]\n");
+    let sc = scenario(dir.path(), "rep", &body);
+    let out = run_scenario(&ctx(cache.path()), &sc).unwrap();
+    assert!(out.report.paired.iter().any(|p| p.replication.is_some()));
+    let bytes = report_bytes(&out);
+    let back: sim_eval::output::report::RunReport = serde_json::from_slice(&bytes).unwrap();
+    assert!(serde_json::to_vec_pretty(&back).unwrap() == bytes);
+}

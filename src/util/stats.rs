@@ -520,7 +520,7 @@ pub struct PairTest {
     /// per seed), scenes otherwise.
     pub clusters: usize,
     /// Seed pairs (1 when neither row has training seeds).
-    pub seeds: usize,
+    pub seed_pairs: usize,
     /// Mean over units of (row − reference), each unit averaged over the seeds.
     #[serde(deserialize_with = "nan_from_null")]
     pub mean_diff: f64,
@@ -585,7 +585,7 @@ pub fn pair_test<C: Ord + Clone, S: Ord + Clone>(
         n: cells.episodes(),
         scenes: kept.len(),
         clusters: cells.clusters(),
-        seeds: cells.seeds(),
+        seed_pairs: cells.seeds(),
         mean_diff: i.mean,
         ci95: [i.lo, i.hi],
         se: i.se,
