@@ -105,6 +105,7 @@ impl Ws {
             all: false,
             update,
             baselines_dir: self.baselines(),
+            ..Default::default()
         }
     }
     fn baseline_file(&self, name: &str) -> PathBuf {
@@ -592,6 +593,7 @@ fn all_checks_every_shipped_scenario_baseline_first() {
         all: true,
         update: false,
         baselines_dir: ws.baselines(),
+        ..Default::default()
     };
     let e = err_text(run_check(&ws.no_data_ctx(), &opts));
     let first = &scenario::list().unwrap()[0].0;
@@ -606,6 +608,7 @@ fn all_checks_every_shipped_scenario_baseline_first() {
         all: false,
         update: false,
         baselines_dir: ws.baselines(),
+        ..Default::default()
     };
     let e = err_text(run_check(&ws.no_data_ctx(), &none));
     assert!(e.contains("--all"), "{e}");
