@@ -613,3 +613,106 @@ fn all_checks_every_shipped_scenario_baseline_first() {
     let e = err_text(run_check(&ws.no_data_ctx(), &none));
     assert!(e.contains("--all"), "{e}");
 }
+
+#[test]
+fn processes_sharing_a_queue_check_every_scenario_once_in_list_order() {
+    use sim_eval::eval::check::{merge_check, run_check_shard};
+    use sim_eval::eval::shard::Shard;
+    let ws = Ws::new();
+    let a = ws.scenario("queue-a", EXPERT);
+    let b = ws.scenario("queue-b", &learned(3));
+    let c = ws.scenario("queue-c", &EXPERT.replace("max_starts_per_scene = 2", "max_starts_per_scene = 1"));
+    let list = vec![a, b, c];
+    let base = CheckOptions {
+        scenarios: list.clone(),
+        baselines_dir: ws.baselines(),
+        ..Default::default()
+    };
+    run_check(
+        &ws.ctx(),
+        &CheckOptions {
+            update: true,
+            ..base.clone()
+        },
+    )
+    .unwrap();
+    let want = run_check(&ws.ctx(), &base).unwrap();
+    assert!(!want.failed);
+    // Two processes, one after the other: the first claims every scenario, the second none;
+    // then three taking turns is the same as any interleaving. Either way the merge is the
+    // unsharded outcome.
+    for n in [2usize, 3] {
+        let queue = ws.dir.path().join(format!("queue-{n}"));
+        std::fs::create_dir_all(&queue).unwrap();
+        let shards: Vec<_> = (1..=n)
+            .map(|k| {
+                run_check_shard(
+                    &ws.ctx(),
+                    &CheckOptions {
+                        shard: Shard { index: k, count: n },
+                        queue: Some(queue.clone()),
+                        ..base.clone()
+                    },
+                )
+                .unwrap()
+            })
+            .collect();
+        assert_eq!(shards[0].rows.len(), want.rows.len(), "the first process takes all");
+        assert!(shards[1..].iter().all(|s| s.rows.is_empty()));
+        let got = merge_check(shards).unwrap();
+        assert_eq!(render_json(&got), render_json(&want), "{n} processes");
+        assert_eq!(std::fs::read_dir(&queue).unwrap().count(), list.len());
+    }
+    // A claim another process holds is skipped.
+    let queue = ws.dir.path().join("queue-held");
+    std::fs::create_dir_all(&queue).unwrap();
+    std::fs::write(queue.join("claim-1"), "").unwrap();
+    let part = run_check_shard(
+        &ws.ctx(),
+        &CheckOptions {
+            shard: Shard { index: 1, count: 2 },
+            queue: Some(queue),
+            ..base.clone()
+        },
+    )
+    .unwrap();
+    assert!(part.rows.iter().all(|r| r.0 != 1) && part.rows.iter().any(|r| r.0 == 0));
+}
+
+#[test]
+fn the_queue_takes_the_most_expensive_scenario_first() {
+    use sim_eval::eval::planners::work_estimate;
+    let ws = Ws::new();
+    let load = |name: &str, text: &str| scenario::load(&ws.scenario(name, text)).unwrap();
+    let expert = work_estimate(&load("cost-expert", EXPERT));
+    let bc = work_estimate(&load("cost-bc", &learned(100)));
+    let longer = work_estimate(&load("cost-bc-long", &learned(400)));
+    let dagger = work_estimate(&load(
+        "cost-dagger",
+        &learned(100).replace("epochs = 100", "epochs = 100\nmode = \"dagger\"\ndagger_iterations = 4"),
+    ));
+    assert!(expert < bc && bc < longer && bc < dagger, "{expert} {bc} {longer} {dagger}");
+}
+
+#[test]
+fn check_gates_the_first_two_seeds_and_refuses_a_baseline_of_other_seeds() {
+    use sim_eval::eval::check::CHECK_SEEDS;
+    let ws = Ws::new();
+    let text = learned(2).replace("baselines = false\n", "baselines = false\nseeds = [4, 7, 9]\n");
+    let sc = ws.scenario("three-seeds", &text);
+    let o = run_check(&ws.ctx(), &ws.opts(&sc, true)).unwrap();
+    assert!(!o.failed);
+    let path = ws.baseline_file("three-seeds");
+    let b: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert_eq!(CHECK_SEEDS, 2);
+    assert_eq!(b["seeds"], serde_json::json!([4, 7]), "{b}");
+    assert!(!run_check(&ws.ctx(), &ws.opts(&sc, false)).unwrap().failed);
+    // The same baseline, edited to claim other seeds, is refused before anything runs.
+    let edited = std::fs::read_to_string(&path)
+        .unwrap()
+        .replace("\"seeds\": [\n    4,\n    7\n  ]", "\"seeds\": [\n    4,\n    9\n  ]");
+    assert_ne!(edited, std::fs::read_to_string(&path).unwrap());
+    std::fs::write(&path, edited).unwrap();
+    let e = err_text(run_check(&ws.no_data_ctx(), &ws.opts(&sc, false)));
+    assert!(e.contains("seeds") && e.contains("--update"), "{e}");
+}

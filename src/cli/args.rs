@@ -87,11 +87,16 @@ pub struct CheckArgs {
     /// combines a complete set into the unsharded check's table and exit status.
     #[arg(long, default_value = "shards")]
     pub shard_dir: PathBuf,
-    /// Check in this many processes at once (shards 1/N … N/N of the scenarios, each with
-    /// --threads / N threads, merged): a highway-env scenario holds its process's embedded
-    /// interpreter for its whole run, so only a second process puts a second core to work.
+    /// Check in this many processes at once (each with --threads / N threads; they take the
+    /// scenarios from one queue, the most expensive first, and their outcomes are merged): a
+    /// highway-env scenario holds its process's embedded interpreter for its whole run, so
+    /// only a second process puts a second core to work.
     #[arg(long, default_value_t = 1, conflicts_with = "shard")]
     pub processes: usize,
+    /// The work queue of one process of `check --processes` (internal): take the unclaimed
+    /// scenarios, most expensive first, instead of a fixed share.
+    #[arg(long, hide = true, requires = "shard")]
+    pub queue: Option<PathBuf>,
     #[command(flatten)]
     pub common: RunCommon,
 }

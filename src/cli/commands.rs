@@ -429,11 +429,22 @@ pub fn bench(a: BenchArgs, python_env: Option<PathBuf>) -> Result<()> {
 }
 
 /// `check`: `Ok(true)` when every metric passes, `Ok(false)` on a regression.
-/// `check --processes N`: shards 1/N … N/N in child processes, merged.
+/// `check --processes N`: N child processes (shards 1/N … N/N) sharing one work queue of the
+/// scenarios, the most expensive first, so that a long scenario does not leave a core idle
+/// at the end as a fixed every-N-th share did; their shard files merge into one outcome.
 fn check_in_processes(a: &CheckArgs, python_env: Option<&Path>) -> Result<CheckOutcome> {
     let n = a.processes;
+    crate::eval::check::preflight(&CheckOptions {
+        scenarios: a.scenarios.clone(),
+        all: a.all,
+        update: a.update,
+        baselines_dir: a.baselines.clone(),
+        ..Default::default()
+    })?;
     let exe = std::env::current_exe().context("cannot locate the sim-eval binary")?;
     let dir = tempfile_dir("check-shards")?;
+    let queue = dir.join("queue");
+    std::fs::create_dir_all(&queue).with_context(|| format!("creating {}", queue.display()))?;
     let threads = (a.common.threads / n).max(1);
     let mut children = Vec::new();
     for k in 1..=n {
@@ -454,7 +465,7 @@ fn check_in_processes(a: &CheckArgs, python_env: Option<&Path>) -> Result<CheckO
             cmd.arg("--dataroot").arg(d);
         }
         cmd.args(["--threads", &threads.to_string(), "--shard", &format!("{k}/{n}")]);
-        cmd.arg("--shard-dir").arg(&dir);
+        cmd.arg("--shard-dir").arg(&dir).arg("--queue").arg(&queue);
         cmd.stdout(std::process::Stdio::null());
         children.push(
             cmd.spawn()
@@ -506,6 +517,7 @@ pub fn check(a: CheckArgs, python_env: Option<PathBuf>) -> Result<bool> {
         update: a.update,
         baselines_dir: a.baselines.clone(),
         shard: ctx.shard,
+        queue: a.queue.clone(),
     };
     ctx.shard = crate::eval::shard::Shard::ALL;
     let outcome: CheckOutcome = if opts.shard.is_all() {

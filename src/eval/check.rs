@@ -21,7 +21,11 @@
 //! scenario file are errors. `update` re-runs and rewrites the baselines atomically instead.
 //!
 //! The whole scheme relies on determinism: on one machine the same scenario gives identical
-//! numbers, so an unchanged tree checks with every change exactly 0.
+//! numbers, so an unchanged tree checks with every change exactly 0. It is also why `check`
+//! gates only the first [`CHECK_SEEDS`] of a scenario's `planner.seeds` (recorded in the
+//! baseline as `seeds`) and none of its `replicate_seeds`: a change to the code or the data
+//! moves a seed's numbers as surely as five seeds' mean, at two fifths of the training (the
+//! five-seed figures are the reports', from `sim-eval run`).
 
 use anyhow::{Context, Result, anyhow, bail};
 use serde::{Deserialize, Serialize};
@@ -37,7 +41,20 @@ use crate::output::report::{PlannerResult, RunReport};
 use crate::util::io::write_atomic;
 
 /// Format tag of baseline files.
-pub const BASELINE_FORMAT: &str = "sim-eval-baseline-v2";
+pub const BASELINE_FORMAT: &str = "sim-eval-baseline-v3";
+
+/// How many of a scenario's training seeds (`planner.seeds`, in order) `check` gates.
+pub const CHECK_SEEDS: usize = 2;
+
+/// The training seeds `check` drives for a scenario: the first [`CHECK_SEEDS`] of
+/// `planner.seeds`; `None` when it lists none (no learned row, or one seed from the spec).
+pub fn gated_seeds(sc: &LoadedScenario) -> Option<Vec<u64>> {
+    sc.scenario
+        .planner
+        .seeds
+        .as_ref()
+        .map(|s| s.iter().take(CHECK_SEEDS).copied().collect())
+}
 /// Format tag of [`render_json`]'s output.
 pub const CHECK_FORMAT: &str = "sim-eval-check-v1";
 /// Default folder of the baseline files, relative to the working directory.
@@ -76,6 +93,11 @@ pub struct CheckOptions {
     pub baselines_dir: PathBuf,
     /// Check only scenario i of the list when i ≡ k − 1 mod N (`--shard k/N`).
     pub shard: crate::eval::shard::Shard,
+    /// A work queue shared by `check --processes`: instead of a fixed share, this process
+    /// takes the scenarios, most expensive first, that no other process has claimed in this
+    /// folder (one `claim-i` file each, created exclusively). The shard file is still
+    /// numbered k of N, so the processes' files merge as one complete set.
+    pub queue: Option<PathBuf>,
 }
 
 impl Default for CheckOptions {
@@ -86,6 +108,7 @@ impl Default for CheckOptions {
             update: false,
             baselines_dir: PathBuf::from(BASELINE_DIR),
             shard: crate::eval::shard::Shard::ALL,
+            queue: None,
         }
     }
 }
@@ -204,6 +227,8 @@ pub struct Baseline {
     pub scenario_hash: String,
     /// The scenario's `[thresholds]` at recording time.
     pub tolerances: Thresholds,
+    /// The training seeds driven ([`gated_seeds`]); `null` without a seed list.
+    pub seeds: Option<Vec<u64>>,
     /// Planner row name → recorded values.
     pub planners: BTreeMap<String, PlannerBaseline>,
 }
@@ -244,7 +269,11 @@ pub fn baseline_path(dir: &Path, name: &str) -> PathBuf {
 }
 
 /// The baseline of a finished run.
-pub fn baseline_from_report(report: &RunReport, tolerances: &Thresholds) -> Result<Baseline> {
+pub fn baseline_from_report(
+    report: &RunReport,
+    tolerances: &Thresholds,
+    seeds: Option<Vec<u64>>,
+) -> Result<Baseline> {
     let mut planners = BTreeMap::new();
     for p in &report.planners {
         let b = PlannerBaseline::from_aggregate(&p.aggregate);
@@ -261,6 +290,7 @@ pub fn baseline_from_report(report: &RunReport, tolerances: &Thresholds) -> Resu
         scenario: report.scenario.clone(),
         scenario_hash: report.scenario_hash.clone(),
         tolerances: tolerances.clone(),
+        seeds,
         planners,
     })
 }
@@ -353,6 +383,17 @@ fn validate_baseline(b: &Baseline, path: &Path, sc: &LoadedScenario, name_arg: &
             sc.path.display(),
             sc.scenario.thresholds.drift_rel,
             sc.scenario.thresholds.rate_abs
+        );
+    }
+    let gated = gated_seeds(sc);
+    if b.seeds != gated {
+        bail!(
+            "{}: recorded with training seeds {:?}, but check gates {:?} (the first {CHECK_SEEDS} of \
+             planner.seeds in {}); run `sim-eval check --update {name_arg}`",
+            path.display(),
+            b.seeds,
+            gated,
+            sc.path.display()
         );
     }
     Ok(())
@@ -510,57 +551,131 @@ fn run_check_tagged(
 ) -> Result<(CheckOutcome, Tagged, Vec<String>)> {
     let all = targets(opts)?;
     let names: Vec<String> = all.iter().map(|t| t.sc.name.clone()).collect();
-    let mine: Vec<usize> = (0..all.len()).filter(|&i| opts.shard.owns(i)).collect();
-    let targets: Vec<Target> = mine.iter().map(|&i| all[i].clone()).collect();
+    // The scenarios this process may take, in the order it takes them.
+    let order: Vec<usize> = match &opts.queue {
+        None => (0..all.len()).filter(|&i| opts.shard.owns(i)).collect(),
+        Some(_) => queue_order(&all),
+    };
     let mut out = CheckOutcome::default();
     let mut tags: Tagged = (Vec::new(), Vec::new(), Vec::new());
-    // What target k added to `out` since `mark`, tagged with its index in the whole list.
-    let tag = |out: &CheckOutcome, mark: (usize, usize, usize), k: usize, tags: &mut Tagged| {
-        let i = mine[k];
+    // What scenario i added to `out` since `mark`, tagged with its index in the whole list.
+    let tag = |out: &CheckOutcome, mark: (usize, usize, usize), i: usize, tags: &mut Tagged| {
         tags.0.extend(out.rows[mark.0..].iter().map(|r| (i, r.clone())));
         tags.1.extend(out.notes[mark.1..].iter().map(|r| (i, r.clone())));
         tags.2.extend(out.updated[mark.2..].iter().map(|r| (i, r.clone())));
     };
     let mark = |out: &CheckOutcome| (out.rows.len(), out.notes.len(), out.updated.len());
     let started = std::time::Instant::now();
-    let done = |k: usize, name: &str| {
+    let mut finished = 0;
+    let mut done = |name: &str| {
+        finished += 1;
         if ctx.progress {
-            crate::util::progress::line(&scenario_done(k, targets.len(), name, started.elapsed()));
+            let line = match &opts.queue {
+                None => scenario_done(finished, order.len(), name, started.elapsed()),
+                Some(_) => format!(
+                    "check {}: {name} done after {:.0} s ({finished} by this process; {} scenarios shared by {} processes)",
+                    opts.shard,
+                    started.elapsed().as_secs_f64(),
+                    all.len(),
+                    opts.shard.count
+                ),
+            };
+            crate::util::progress::line(&line);
         }
     };
-    if opts.update {
-        for (k, t) in targets.iter().enumerate() {
-            let m = mark(&out);
-            update_one(ctx, t, &mut out)?;
-            tag(&out, m, k, &mut tags);
-            done(k + 1, &t.sc.name);
+    // Every baseline must be usable before anything runs (a queue's process may take any).
+    let baselines = if opts.update {
+        BTreeMap::new()
+    } else {
+        usable_baselines(&all, &order)?
+    };
+    for &i in &order {
+        if let Some(dir) = &opts.queue
+            && !claim(dir, i)?
+        {
+            continue;
         }
-        return Ok((out, tags, names));
+        let t = &all[i];
+        let m = mark(&out);
+        if opts.update {
+            update_one(ctx, t, &mut out)?;
+        } else {
+            let run =
+                gated_run(ctx, &t.sc).with_context(|| format!("running scenario {}", t.sc.name))?;
+            compare(t, &baselines[&i], &run.report, &mut out);
+        }
+        tag(&out, m, i, &mut tags);
+        done(&t.sc.name);
     }
-    // Every baseline must be usable before anything runs.
-    let mut baselines = Vec::new();
+    // Tags in list order, as an unsharded check reports them.
+    tags.0.sort_by_key(|r| r.0);
+    tags.1.sort_by_key(|r| r.0);
+    tags.2.sort_by_key(|r| r.0);
+    out.rows = tags.0.iter().map(|r| r.1.clone()).collect();
+    out.notes = tags.1.iter().map(|r| r.1.clone()).collect();
+    out.updated = tags.2.iter().map(|r| r.1.clone()).collect();
+    out.failed = out.rows.iter().any(|r| r.status == Status::Fail);
+    Ok((out, tags, names))
+}
+
+/// The baselines of scenarios `which`, read and validated, or every reason they cannot be
+/// used.
+fn usable_baselines(all: &[Target], which: &[usize]) -> Result<BTreeMap<usize, Baseline>> {
+    let mut baselines = BTreeMap::new();
     let mut errs = Vec::new();
-    for t in &targets {
+    for &i in which {
+        let t = &all[i];
         match read_baseline(&t.path, &t.arg)
             .and_then(|b| validate_baseline(&b, &t.path, &t.sc, &t.arg).map(|_| b))
         {
-            Ok(b) => baselines.push(b),
+            Ok(b) => {
+                baselines.insert(i, b);
+            }
             Err(e) => errs.push(e),
         }
     }
     if !errs.is_empty() {
         return Err(combine(errs));
     }
-    for (k, (t, b)) in targets.iter().zip(&baselines).enumerate() {
-        let run =
-            gated_run(ctx, &t.sc).with_context(|| format!("running scenario {}", t.sc.name))?;
-        let m = mark(&out);
-        compare(t, b, &run.report, &mut out);
-        tag(&out, m, k, &mut tags);
-        done(k + 1, &t.sc.name);
+    Ok(baselines)
+}
+
+/// What a check would refuse before running anything (the scenarios, and without
+/// `update` their baselines), so that `check --processes` reports it once, not per process.
+pub fn preflight(opts: &CheckOptions) -> Result<()> {
+    let all = targets(opts)?;
+    if !opts.update {
+        usable_baselines(&all, &(0..all.len()).collect::<Vec<_>>())?;
     }
-    out.failed = out.rows.iter().any(|r| r.status == Status::Fail);
-    Ok((out, tags, names))
+    Ok(())
+}
+
+/// Every scenario of the list, the most expensive first (by
+/// [`crate::eval::planners::work_estimate`]; ties in list order), so that the processes
+/// sharing a queue do not end waiting on one long scenario taken last.
+fn queue_order(all: &[Target]) -> Vec<usize> {
+    let cost: Vec<f64> = all
+        .iter()
+        .map(|t| crate::eval::planners::work_estimate(&t.sc))
+        .collect();
+    let mut order: Vec<usize> = (0..all.len()).collect();
+    order.sort_by(|&a, &b| cost[b].total_cmp(&cost[a]).then(a.cmp(&b)));
+    order
+}
+
+/// Claim scenario `i` of a shared queue: whether this process created `dir/claim-i` (and so
+/// checks it); false when another process already has.
+fn claim(dir: &Path, i: usize) -> Result<bool> {
+    let path = dir.join(format!("claim-{i}"));
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&path)
+    {
+        Ok(_) => Ok(true),
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => Ok(false),
+        Err(e) => Err(anyhow!("cannot claim {}: {e}", path.display())),
+    }
 }
 
 /// `check: 3/21 scenarios done (NAME) after 95 s, about 570 s left`: the rest estimated
@@ -571,10 +686,11 @@ fn scenario_done(k: usize, n: usize, name: &str, elapsed: std::time::Duration) -
     format!("check: {k}/{n} scenarios done ({name}) after {s:.0} s, about {left:.0} s left")
 }
 
-/// The run `check` gates: the scenario without its replicate seeds, which decide only
-/// whether verdicts replicate, never a checked metric (those are over `planner.seeds`).
+/// The run `check` gates: the scenario on its [`gated_seeds`] and without its replicate
+/// seeds, which decide only whether verdicts replicate, never a checked metric.
 fn gated_run(ctx: &RunContext, sc: &LoadedScenario) -> Result<crate::output::report::RunOutput> {
     let mut sc = sc.clone();
+    sc.scenario.planner.seeds = gated_seeds(&sc);
     sc.scenario.planner.replicate_seeds = None;
     let ctx = RunContext {
         shard: crate::eval::shard::Shard::ALL,
@@ -770,7 +886,7 @@ fn update_one(ctx: &RunContext, t: &Target, out: &mut CheckOutcome) -> Result<()
         None
     };
     let run = gated_run(ctx, &t.sc).with_context(|| format!("running scenario {name}"))?;
-    let new = baseline_from_report(&run.report, &t.sc.scenario.thresholds)?;
+    let new = baseline_from_report(&run.report, &t.sc.scenario.thresholds, gated_seeds(&t.sc))?;
     let tol = &t.sc.scenario.thresholds;
     let mut changed = Vec::new();
     for (planner, nb) in &new.planners {
@@ -1209,6 +1325,7 @@ mod tests {
             scenario: "x".into(),
             scenario_hash: "ab".into(),
             tolerances: t(),
+            seeds: Some(vec![0, 1]),
             planners,
         }
     }

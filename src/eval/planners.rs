@@ -780,3 +780,45 @@ pub fn build_planners(
     }
     Ok(rows)
 }
+
+/// A rough, deterministic estimate of a scenario's work in `check` (its main seeds only), in
+/// seconds on a 2-core machine: optimiser epochs over every learned job (a DAgger job counts
+/// its rounds of rollouts and retraining), plus highway-env's episodes, which step Python.
+/// It only orders the scenarios of `check --processes` (the most expensive first, so that
+/// no long scenario starts last); no result depends on it.
+pub fn work_estimate(sc: &LoadedScenario) -> f64 {
+    let p = &sc.scenario.planner;
+    let highway = sc.scenario.dynamics.model == HIGHWAY_ENV;
+    let seeds = p.seeds.as_ref().map_or(1, Vec::len) as f64;
+    let folds = p.cv_folds.max(1) as f64;
+    let variants = match &p.train {
+        Some(base) => variants(sc, base).unwrap_or_default(),
+        None => Vec::new(),
+    };
+    let mut epochs = 0.0;
+    let mut dagger_rounds = 0.0;
+    for (_, v) in &variants {
+        let rounds = if v.mode == TrainMode::Dagger {
+            v.dagger_iterations as f64
+        } else {
+            0.0
+        };
+        epochs += v.epochs as f64 * (1.0 + 2.0 * rounds);
+        dagger_rounds += rounds;
+    }
+    // About 200 epochs a second over a mini-sized training set.
+    let mut cost = epochs * seeds * folds / 200.0;
+    if highway {
+        let episode_seeds = sc
+            .scenario
+            .highway
+            .as_ref()
+            .map_or(1, |h| h.seeds.len()) as f64;
+        // Every row (learned ones per seed, the expert and baselines once) drives every
+        // episode seed, about 0.6 s each; a DAgger round rolls out and labels the demos.
+        let rows = variants.len() as f64 * seeds + 2.0;
+        cost += rows * episode_seeds * 0.6
+            + dagger_rounds * seeds * p.demo_episodes as f64 * 6.0;
+    }
+    cost
+}
