@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Print the Markdown tables of docs/results.md from the measured reports/*.json: the
-closed-loop rows, then every primary comparison (Holm-adjusted, with its replication).
+closed-loop rows (a row that reads a privileged input is marked †), then every primary
+comparison (Holm-adjusted, with its replication), then the privileged inputs.
 Usage: scripts/results-tables.py reports/NAME.json ..."""
 import json
 import sys
@@ -38,8 +39,10 @@ privileged = []
 for path in sys.argv[1:]:
     r = json.load(open(path))
     name = r["scenario"]
+    marked = set()
     for q in r.get("privileged", []):
         privileged.append((name, q))
+        marked.update(q["rows"])
     for pl in r["planners"]:
         a = pl["aggregate"]
         d = summ(a, "d_mean")
@@ -47,7 +50,7 @@ for path in sys.argv[1:]:
         o = a["offroad_rate"]
         offroad = "-" if o is None else f"{100 * o:.1f}"
         print(
-            f"| `{name}` | {pl['name']} | {r['episodes_per_planner']} / {r['scenes']} | "
+            f"| `{name}` | {pl['name']}{'†' if pl['name'] in marked else ''} | {r['episodes_per_planner']} / {r['scenes']} | "
             f"{fmt(d['mean'])} / {fmt(d['p90'])} | {fmt(summ(a, 'd_final')['mean'])} | "
             f"{fmt(lat and lat['mean'])} | {fmt(lon and lon['mean'])} | {fmt(summ(a, 'ol_d_mean')['mean'], 3)} | "
             f"{fmt(summ(a, 'time_to_divergence_s')['mean'])} | {100 * a['collision_rate']:.1f} | "
