@@ -781,9 +781,10 @@ pub fn build_planners(
     Ok(rows)
 }
 
-/// A rough, deterministic estimate of a scenario's work in `check` (its main seeds only), in
-/// seconds on a 2-core machine: optimiser epochs over every learned job (a DAgger job counts
-/// its rounds of rollouts and retraining), plus highway-env's episodes, which step Python.
+/// A rough, deterministic estimate of a scenario's work (over `planner.seeds`), in seconds of
+/// one core of the order of the 2-core CI machines: optimiser epochs over every learned job (a
+/// DAgger job counts its rounds of rollouts and retraining), plus highway-env's episodes,
+/// which step Python.
 /// It only orders the scenarios of `check --processes` (the most expensive first, so that
 /// no long scenario starts last); no result depends on it.
 pub fn work_estimate(sc: &LoadedScenario) -> f64 {
