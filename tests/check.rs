@@ -621,7 +621,10 @@ fn processes_sharing_a_queue_check_every_scenario_once_in_list_order() {
     let ws = Ws::new();
     let a = ws.scenario("queue-a", EXPERT);
     let b = ws.scenario("queue-b", &learned(3));
-    let c = ws.scenario("queue-c", &EXPERT.replace("max_starts_per_scene = 2", "max_starts_per_scene = 1"));
+    let c = ws.scenario(
+        "queue-c",
+        &EXPERT.replace("max_starts_per_scene = 2", "max_starts_per_scene = 1"),
+    );
     let list = vec![a, b, c];
     let base = CheckOptions {
         scenarios: list.clone(),
@@ -657,7 +660,11 @@ fn processes_sharing_a_queue_check_every_scenario_once_in_list_order() {
                 .unwrap()
             })
             .collect();
-        assert_eq!(shards[0].rows.len(), want.rows.len(), "the first process takes all");
+        assert_eq!(
+            shards[0].rows.len(),
+            want.rows.len(),
+            "the first process takes all"
+        );
         assert!(shards[1..].iter().all(|s| s.rows.is_empty()));
         let got = merge_check(shards).unwrap();
         assert_eq!(render_json(&got), render_json(&want), "{n} processes");
@@ -689,16 +696,25 @@ fn the_queue_takes_the_most_expensive_scenario_first() {
     let longer = work_estimate(&load("cost-bc-long", &learned(400)));
     let dagger = work_estimate(&load(
         "cost-dagger",
-        &learned(100).replace("epochs = 100", "epochs = 100\nmode = \"dagger\"\ndagger_iterations = 4"),
+        &learned(100).replace(
+            "epochs = 100",
+            "epochs = 100\nmode = \"dagger\"\ndagger_iterations = 4",
+        ),
     ));
-    assert!(expert < bc && bc < longer && bc < dagger, "{expert} {bc} {longer} {dagger}");
+    assert!(
+        expert < bc && bc < longer && bc < dagger,
+        "{expert} {bc} {longer} {dagger}"
+    );
 }
 
 #[test]
 fn check_gates_the_first_two_seeds_and_refuses_a_baseline_of_other_seeds() {
     use sim_eval::eval::check::CHECK_SEEDS;
     let ws = Ws::new();
-    let text = learned(2).replace("baselines = false\n", "baselines = false\nseeds = [4, 7, 9]\n");
+    let text = learned(2).replace(
+        "baselines = false\n",
+        "baselines = false\nseeds = [4, 7, 9]\n",
+    );
     let sc = ws.scenario("three-seeds", &text);
     let o = run_check(&ws.ctx(), &ws.opts(&sc, true)).unwrap();
     assert!(!o.failed);
@@ -708,9 +724,10 @@ fn check_gates_the_first_two_seeds_and_refuses_a_baseline_of_other_seeds() {
     assert_eq!(b["seeds"], serde_json::json!([4, 7]), "{b}");
     assert!(!run_check(&ws.ctx(), &ws.opts(&sc, false)).unwrap().failed);
     // The same baseline, edited to claim other seeds, is refused before anything runs.
-    let edited = std::fs::read_to_string(&path)
-        .unwrap()
-        .replace("\"seeds\": [\n    4,\n    7\n  ]", "\"seeds\": [\n    4,\n    9\n  ]");
+    let edited = std::fs::read_to_string(&path).unwrap().replace(
+        "\"seeds\": [\n    4,\n    7\n  ]",
+        "\"seeds\": [\n    4,\n    9\n  ]",
+    );
     assert_ne!(edited, std::fs::read_to_string(&path).unwrap());
     std::fs::write(&path, edited).unwrap();
     let e = err_text(run_check(&ws.no_data_ctx(), &ws.opts(&sc, false)));

@@ -199,7 +199,8 @@ fn perturbed_start_begins_offset_from_the_log() {
         let d = (s.sim.pose.x - s.log.x).hypot(s.sim.pose.y - s.log.y);
         assert!((d - 1.0).abs() < 1e-9, "initial offset {d}");
         // Left of the log (y left in its frame), or right of it when mirrored.
-        let left = -(s.sim.pose.x - s.log.x) * s.log.yaw.sin() + (s.sim.pose.y - s.log.y) * s.log.yaw.cos();
+        let left = -(s.sim.pose.x - s.log.x) * s.log.yaw.sin()
+            + (s.sim.pose.y - s.log.y) * s.log.yaw.cos();
         assert!((left - side).abs() < 1e-9, "{left}");
         let dyaw = sim_eval::data::types::wrap_angle(s.sim.pose.yaw - s.log.yaw);
         assert!((dyaw - side * 5f64.to_radians()).abs() < 1e-9);
@@ -220,16 +221,26 @@ fn two_scenes_give_numbers_but_no_verdict() {
     assert!(!out.report.paired.is_empty());
     for p in &out.report.paired {
         assert_eq!(p.test.scenes, 2);
-        assert_eq!(p.test.verdict, sim_eval::util::stats::Verdict::TooFewScenes, "{p:?}");
+        assert_eq!(
+            p.test.verdict,
+            sim_eval::util::stats::Verdict::TooFewScenes,
+            "{p:?}"
+        );
         assert!(p.test.mean_diff.is_finite());
     }
     let table = sim_eval::output::report::render_table(&out.report);
-    assert!(table.contains("too few scenes (2) for a verdict"), "{table}");
+    assert!(
+        table.contains("too few scenes (2) for a verdict"),
+        "{table}"
+    );
 }
 
 /// The compounding factor (docs/metrics.md): closed-loop d(T) over d(T) of the same start
 /// driven with the first plan kept; `planner(k)` drives start k alone.
-fn factors<'a>(planner: impl Fn() -> Box<dyn sim_eval::planner::Planner + 'a>, lateral_m: f64) -> Vec<f64> {
+fn factors<'a>(
+    planner: impl Fn() -> Box<dyn sim_eval::planner::Planner + 'a>,
+    lateral_m: f64,
+) -> Vec<f64> {
     use sim_eval::data::types::DrivingLog;
     use sim_eval::observation::LogScene;
     use sim_eval::sim::dynamics::DynamicsKind;
@@ -269,5 +280,8 @@ fn a_planner_that_keeps_its_first_plan_compounds_by_exactly_one_and_an_offset_is
     // Replanning constant velocity differs from keeping its first plan; the factor is
     // finite and not 1 (it is measured, not assumed).
     let f = factors(|| Box::new(CV), 1.0);
-    assert!(f.iter().all(|x| x.is_finite()) && f.iter().any(|x| *x != 1.0), "{f:?}");
+    assert!(
+        f.iter().all(|x| x.is_finite()) && f.iter().any(|x| *x != 1.0),
+        "{f:?}"
+    );
 }

@@ -38,7 +38,13 @@ fn report_bytes(out: &sim_eval::output::report::RunOutput) -> Vec<u8> {
 }
 
 /// Shard `k/n` of `sc` as its file holds it (serialised and read back).
-fn shard_file(base: &RunContext, sc: &LoadedScenario, k: usize, n: usize, dir: &std::path::Path) -> std::path::PathBuf {
+fn shard_file(
+    base: &RunContext,
+    sc: &LoadedScenario,
+    k: usize,
+    n: usize,
+    dir: &std::path::Path,
+) -> std::path::PathBuf {
     let c = RunContext {
         shard: Shard { index: k, count: n },
         ..base.clone()
@@ -78,7 +84,10 @@ fn any_thread_count_and_any_sharding_give_the_same_report_bytes() {
             .map(|k| shard_file(&ctx(cache.path()), &sc, k, n, sdir.path()))
             .collect();
         let out = merged(&paths).unwrap();
-        assert!(report_bytes(&out) == want, "{n} shards merged differ from the unsharded run");
+        assert!(
+            report_bytes(&out) == want,
+            "{n} shards merged differ from the unsharded run"
+        );
     }
 }
 
@@ -119,11 +128,19 @@ fn merge_refuses_mixed_missing_and_doubled_shards() {
     std::fs::copy(&a1, &copy).unwrap();
     assert!(err(&[a1.clone(), copy, a2.clone()]).contains("are both shard 1/2"));
     // Another scenario, and the same name from another scenario file.
-    let b = scenario(dir.path(), "b", &BODY.replace("lateral_m = 0.5", "lateral_m = 0.7"));
+    let b = scenario(
+        dir.path(),
+        "b",
+        &BODY.replace("lateral_m = 0.5", "lateral_m = 0.7"),
+    );
     let bdir = tempfile::tempdir().unwrap();
     let b2 = shard_file(&base, &b, 2, 2, bdir.path());
     assert!(err(&[a1.clone(), b2]).contains("different scenarios (a vs b)"));
-    let a_other = scenario(bdir.path(), "a", &BODY.replace("lateral_m = 0.5", "lateral_m = 0.7"));
+    let a_other = scenario(
+        bdir.path(),
+        "a",
+        &BODY.replace("lateral_m = 0.5", "lateral_m = 0.7"),
+    );
     let other2 = shard_file(&base, &a_other, 2, 2, bdir.path());
     assert!(err(&[a1.clone(), other2]).contains("different scenario files"));
     // Another shard count.
@@ -152,7 +169,9 @@ fn shard_arguments_are_checked() {
 
 #[test]
 fn a_sharded_comparison_merges_into_the_same_report() {
-    use sim_eval::eval::compare::{CompareCollected, CompareOptions, collect_compare, finish_compare, run_compare};
+    use sim_eval::eval::compare::{
+        CompareCollected, CompareOptions, collect_compare, finish_compare, run_compare,
+    };
     use sim_eval::learn::train::TrainSpec;
     use sim_eval::planner::encoding::{Encoding, Loss};
     let root = common::dataroot();
@@ -200,7 +219,10 @@ fn a_report_with_replications_reads_back_as_written() {
     // under one JSON key.
     let dir = tempfile::tempdir().unwrap();
     let cache = tempfile::tempdir().unwrap();
-    let body = BODY.replace("seeds = [0, 1]\n", "seeds = [0, 1]\nreplicate_seeds = [2, 3]\n");
+    let body = BODY.replace(
+        "seeds = [0, 1]\n",
+        "seeds = [0, 1]\nreplicate_seeds = [2, 3]\n",
+    );
     let sc = scenario(dir.path(), "rep", &body);
     let out = run_scenario(&ctx(cache.path()), &sc).unwrap();
     assert!(out.report.paired.iter().any(|p| p.replication.is_some()));

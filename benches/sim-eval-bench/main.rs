@@ -3821,13 +3821,13 @@ fn run_main(a: BenchArgs) -> Result<()> {
     };
     opts.sections.verdicts = a.verdicts;
     if a.scaling_only {
-        let root = opts
-            .dataroot
-            .clone()
-            .context("--scaling-only needs the nuScenes data root (--dataroot or $NUSCENES_DATAROOT)")?;
+        let root = opts.dataroot.clone().context(
+            "--scaling-only needs the nuScenes data root (--dataroot or $NUSCENES_DATAROOT)",
+        )?;
         let s = scaling::scaling_bench(&root)?;
         print!("{}", scaling::render_scaling(&s));
-        let json = serde_json::json!({ "format": BENCH_FORMAT, "machine": machine_info(), "scaling": s });
+        let json =
+            serde_json::json!({ "format": BENCH_FORMAT, "machine": machine_info(), "scaling": s });
         sim_eval::util::io::write_json(&a.out, &json)?;
         eprintln!("wrote {}", a.out.display());
         return Ok(());

@@ -130,7 +130,9 @@ fn parse_threads(s: &str) -> Result<usize, String> {
         .parse()
         .map_err(|_| format!("--threads {s:?} is not a whole number"))?;
     if !(1..=MAX_THREADS).contains(&n) {
-        return Err(format!("--threads must be within 1..={MAX_THREADS}, got {n}"));
+        return Err(format!(
+            "--threads must be within 1..={MAX_THREADS}, got {n}"
+        ));
     }
     Ok(n)
 }

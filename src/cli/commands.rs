@@ -5,8 +5,8 @@ use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 
 use super::args::{
-    BenchArgs, CalibrateArgs, CheckArgs, MergeArgs, CheckFormat, CompareArgs, EvalArgs, RecordArtifactsArgs, RunArgs,
-    SourceArg, TrainArgs,
+    BenchArgs, CalibrateArgs, CheckArgs, CheckFormat, CompareArgs, EvalArgs, MergeArgs,
+    RecordArtifactsArgs, RunArgs, SourceArg, TrainArgs,
 };
 use crate::data::resolve_dataroot;
 use crate::eval::RunContext;
@@ -233,7 +233,11 @@ pub fn run(a: RunArgs, python_env: Option<PathBuf>) -> Result<()> {
 }
 
 /// `run --processes N`: shards 1/N … N/N in child processes, merged.
-fn run_in_processes(a: &RunArgs, sc: &LoadedScenario, python_env: Option<&Path>) -> Result<RunOutput> {
+fn run_in_processes(
+    a: &RunArgs,
+    sc: &LoadedScenario,
+    python_env: Option<&Path>,
+) -> Result<RunOutput> {
     let n = a.processes;
     let exe = std::env::current_exe().context("cannot locate the sim-eval binary")?;
     let dir = tempfile_dir("run-shards")?;
@@ -249,7 +253,12 @@ fn run_in_processes(a: &RunArgs, sc: &LoadedScenario, python_env: Option<&Path>)
         if let Some(d) = &a.common.dataroot {
             cmd.arg("--dataroot").arg(d);
         }
-        cmd.args(["--threads", &threads.to_string(), "--shard", &format!("{k}/{n}")]);
+        cmd.args([
+            "--threads",
+            &threads.to_string(),
+            "--shard",
+            &format!("{k}/{n}"),
+        ]);
         cmd.arg("--shard-dir").arg(&dir);
         cmd.stdout(std::process::Stdio::null());
         children.push(
@@ -265,11 +274,18 @@ fn run_in_processes(a: &RunArgs, sc: &LoadedScenario, python_env: Option<&Path>)
         }
     }
     if let Some(status) = failed {
-        bail!("a run process of {} failed ({status}); its error is above", sc.name);
+        bail!(
+            "a run process of {} failed ({status}); its error is above",
+            sc.name
+        );
     }
     let paths: Vec<PathBuf> = (1..=n)
         .map(|k| {
-            crate::eval::shard::shard_path(&dir, &sc.name, crate::eval::shard::Shard { index: k, count: n })
+            crate::eval::shard::shard_path(
+                &dir,
+                &sc.name,
+                crate::eval::shard::Shard { index: k, count: n },
+            )
         })
         .collect();
     let parts: Vec<crate::eval::run::Collected> =
@@ -327,7 +343,9 @@ pub fn merge(a: MergeArgs) -> Result<()> {
         }
         if name == "check" {
             let shards: Vec<crate::eval::check::CheckShard> =
-                crate::eval::shard::read_set(&paths, |c: &crate::eval::check::CheckShard| &c.header)?;
+                crate::eval::shard::read_set(&paths, |c: &crate::eval::check::CheckShard| {
+                    &c.header
+                })?;
             let outcome = crate::eval::check::merge_check(shards)?;
             print!("{}", crate::eval::check::render_table(&outcome));
             failed |= outcome.failed;
@@ -336,7 +354,11 @@ pub fn merge(a: MergeArgs) -> Result<()> {
         let parts: Vec<crate::eval::run::Collected> =
             crate::eval::shard::read_set(&paths, |c: &crate::eval::run::Collected| &c.header)?;
         if parts[0].header.kind != "run" {
-            bail!("merge: {} holds {} shards, not run shards", name, parts[0].header.kind);
+            bail!(
+                "merge: {} holds {} shards, not run shards",
+                name,
+                parts[0].header.kind
+            );
         }
         let n = parts.len();
         let out = crate::eval::run::finish(parts)?;
@@ -464,7 +486,12 @@ fn check_in_processes(a: &CheckArgs, python_env: Option<&Path>) -> Result<CheckO
         if let Some(d) = &a.common.dataroot {
             cmd.arg("--dataroot").arg(d);
         }
-        cmd.args(["--threads", &threads.to_string(), "--shard", &format!("{k}/{n}")]);
+        cmd.args([
+            "--threads",
+            &threads.to_string(),
+            "--shard",
+            &format!("{k}/{n}"),
+        ]);
         cmd.arg("--shard-dir").arg(&dir).arg("--queue").arg(&queue);
         cmd.stdout(std::process::Stdio::null());
         children.push(
@@ -481,7 +508,11 @@ fn check_in_processes(a: &CheckArgs, python_env: Option<&Path>) -> Result<CheckO
     }
     let paths: Vec<PathBuf> = (1..=n)
         .map(|k| {
-            crate::eval::shard::shard_path(&dir, "check", crate::eval::shard::Shard { index: k, count: n })
+            crate::eval::shard::shard_path(
+                &dir,
+                "check",
+                crate::eval::shard::Shard { index: k, count: n },
+            )
         })
         .collect();
     let shards: Vec<crate::eval::check::CheckShard> =

@@ -289,7 +289,12 @@ mod tests {
     fn past_its_end_a_log_carries_on_at_its_last_velocity() {
         // 5 m/s heading 90° (north), samples at 0 … 1 s.
         let samples: Vec<(i64, Pose2)> = (0..=10)
-            .map(|k| (k * 100_000, Pose2::new(0.0, 0.5 * k as f64, std::f64::consts::FRAC_PI_2)))
+            .map(|k| {
+                (
+                    k * 100_000,
+                    Pose2::new(0.0, 0.5 * k as f64, std::f64::consts::FRAC_PI_2),
+                )
+            })
             .collect();
         let log = DrivingLog {
             name: "t".into(),

@@ -164,19 +164,33 @@ fn run_set(ctx: &RunContext, sc: &LoadedScenario, seeds: Vec<u64>) -> Result<Set
 
 /// The previous verdict: scene bootstrap of the seed-averaged episode differences, 2000
 /// resamples, with the 4-of-5 sign rule.
-fn bootstrap_verdict(a: &[Vec<Option<f64>>], b: &[Vec<Option<f64>>], scenes: &[String]) -> ([f64; 2], Verdict) {
+fn bootstrap_verdict(
+    a: &[Vec<Option<f64>>],
+    b: &[Vec<Option<f64>>],
+    scenes: &[String],
+) -> ([f64; 2], Verdict) {
     let keep: Vec<usize> = (0..scenes.len())
         .filter(|&e| a.iter().chain(b).all(|s| s[e].is_some()))
         .collect();
-    let seed_mean = |s: &[Vec<Option<f64>>], e: usize| mean(&s.iter().map(|x| x[e].expect("kept")).collect::<Vec<_>>());
-    let diffs: Vec<f64> = keep.iter().map(|&e| seed_mean(a, e) - seed_mean(b, e)).collect();
+    let seed_mean = |s: &[Vec<Option<f64>>], e: usize| {
+        mean(&s.iter().map(|x| x[e].expect("kept")).collect::<Vec<_>>())
+    };
+    let diffs: Vec<f64> = keep
+        .iter()
+        .map(|&e| seed_mean(a, e) - seed_mean(b, e))
+        .collect();
     let clusters: Vec<&str> = keep.iter().map(|&e| scenes[e].as_str()).collect();
     let (_, lo, hi) = cluster_bootstrap_mean_ci(&diffs, &clusters, 2000, 0xc105ed, 0.95);
     let per_seed: Vec<f64> = a
         .iter()
         .zip(b)
         .map(|(x, y)| {
-            mean(&keep.iter().map(|&e| x[e].expect("kept") - y[e].expect("kept")).collect::<Vec<_>>())
+            mean(
+                &keep
+                    .iter()
+                    .map(|&e| x[e].expect("kept") - y[e].expect("kept"))
+                    .collect::<Vec<_>>(),
+            )
         })
         .collect();
     ([lo, hi], Verdict::judge([lo, hi], &per_seed))

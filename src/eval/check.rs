@@ -130,7 +130,11 @@ pub fn merge_check(shards: Vec<CheckShard>) -> Result<CheckOutcome> {
     let mut rows = Vec::new();
     let mut notes = Vec::new();
     let mut updated = Vec::new();
-    let first = shards.first().context("merge: no check shards")?.scenarios.clone();
+    let first = shards
+        .first()
+        .context("merge: no check shards")?
+        .scenarios
+        .clone();
     for s in shards {
         if s.scenarios != first {
             bail!("merge: check shards of different scenario lists");
@@ -560,9 +564,12 @@ fn run_check_tagged(
     let mut tags: Tagged = (Vec::new(), Vec::new(), Vec::new());
     // What scenario i added to `out` since `mark`, tagged with its index in the whole list.
     let tag = |out: &CheckOutcome, mark: (usize, usize, usize), i: usize, tags: &mut Tagged| {
-        tags.0.extend(out.rows[mark.0..].iter().map(|r| (i, r.clone())));
-        tags.1.extend(out.notes[mark.1..].iter().map(|r| (i, r.clone())));
-        tags.2.extend(out.updated[mark.2..].iter().map(|r| (i, r.clone())));
+        tags.0
+            .extend(out.rows[mark.0..].iter().map(|r| (i, r.clone())));
+        tags.1
+            .extend(out.notes[mark.1..].iter().map(|r| (i, r.clone())));
+        tags.2
+            .extend(out.updated[mark.2..].iter().map(|r| (i, r.clone())));
     };
     let mark = |out: &CheckOutcome| (out.rows.len(), out.notes.len(), out.updated.len());
     let started = std::time::Instant::now();

@@ -27,9 +27,9 @@ use crate::data::types::{DrivingLog, NUSCENES_ATTRIBUTION};
 use crate::learn::openloop::{OlMetric, WindowScore, aggregate, evaluate};
 use crate::learn::train::{DataSpec, TrainSpec, train, training_windows};
 use crate::observation::{InputSet, WindowOptions, build_windows};
+use crate::output::report::{Family, seeds_text};
 use crate::planner::encoding::{Encoding, Loss};
 use crate::planner::{ConstantVelocity, LinearRegression, Planner};
-use crate::output::report::{Family, seeds_text};
 use crate::util::stats::{PairTest, Verdict, decide_family, mean, pair_test, std};
 
 /// Scene folds for cross-validation: scene names sorted, shuffled with a fixed seed, dealt
@@ -632,12 +632,8 @@ pub fn collect_compare(
         * (opts.seeds.len() + opts.replicate_seeds.len())
         * (1 + folds.len());
     let mine = (0..trainings).filter(|&k| opts.shard.owns(k)).count();
-    let bar = crate::util::progress::bar(
-        (mine * opts.base.epochs) as u64,
-        "compare",
-        "epochs",
-        true,
-    );
+    let bar =
+        crate::util::progress::bar((mine * opts.base.epochs) as u64, "compare", "epochs", true);
     let val_parts = vec![(train_logs.to_vec(), val_logs.to_vec())];
     let val = split_scores(opts, &val_parts, 0, &bar)?;
     let first_cv = val.jobs[0] + val.jobs[1];
@@ -724,7 +720,10 @@ pub fn run_compare(
     val_logs: &[DrivingLog],
 ) -> Result<CompareReport> {
     if !opts.shard.is_all() {
-        bail!("run_compare runs the whole comparison; shard {} is collected with collect_compare", opts.shard);
+        bail!(
+            "run_compare runs the whole comparison; shard {} is collected with collect_compare",
+            opts.shard
+        );
     }
     finish_compare(vec![collect_compare(opts, train_logs, val_logs)?])
 }
@@ -803,7 +802,10 @@ fn paired_table(out: &mut String, rows: &[Paired]) {
         out,
         "| row | vs | trained loss | metric | family | windows / scenes / clusters | mean diff | 95% CI | change | 95% CI | p | per-seed diffs | verdict | replication |"
     );
-    let _ = writeln!(out, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(
+        out,
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    );
     for p in rows {
         let t = &p.test;
         let seeds: Vec<String> = t.per_seed.iter().map(|v| format!("{v:+.3}")).collect();
@@ -861,10 +863,9 @@ pub fn claim_verdict(paired: &[Paired]) -> String {
             }
         };
         let seeds: Vec<String> = t.per_seed.iter().map(|v| format!("{v:+.4}")).collect();
-        let rep = p
-            .replication
-            .as_ref()
-            .map_or(String::new(), |q| format!(" Replicate {}.", replication_cell(q)));
+        let rep = p.replication.as_ref().map_or(String::new(), |q| {
+            format!(" Replicate {}.", replication_cell(q))
+        });
         let _ = writeln!(
             out,
             "- {} loss: {} vs {} {:+.1}% (95% CI {}; {} windows from {} scenes in {} clusters; p {}; per-seed differences {}). The paper claims −15%: {claim}.{rep}",

@@ -2,8 +2,8 @@
 //! their planner rows ([`planners`]), and the `run`, `compare`, `check`, `train` and `eval`
 //! commands.
 
-pub mod check;
 pub mod calibrate;
+pub mod check;
 pub mod compare;
 pub mod planners;
 pub mod run;

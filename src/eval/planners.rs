@@ -244,8 +244,9 @@ impl TrainingLock {
         let mut name = cache.as_os_str().to_os_string();
         name.push(".locks");
         let dir = std::path::PathBuf::from(name);
-        std::fs::create_dir_all(&dir)
-            .with_context(|| format!("creating the planner cache's lock folder {}", dir.display()))?;
+        std::fs::create_dir_all(&dir).with_context(|| {
+            format!("creating the planner cache's lock folder {}", dir.display())
+        })?;
         let path = dir.join(format!("{key}.lock"));
         let f = std::fs::OpenOptions::new()
             .create(true)
@@ -753,19 +754,19 @@ pub fn build_planners(
     // on logs it adds the log expert's row after them (or is the only row).
     let expert_row = || PlannerRow {
         name: crate::planner::expert::EXPERT_NAME.into(),
-            kind: RowKind::Expert,
-            encoding: None,
-            inputs: None,
-            origin: "the log itself replayed through the controller and dynamics".into(),
-            seeds: vec![SeedDrivers {
-                seed: None,
-                by_scene: scenes
-                    .iter()
-                    .map(|n| (n.clone(), Driver::LogExpert))
-                    .collect(),
-            }],
-            replicate: 0,
-            amounts: Vec::new(),
+        kind: RowKind::Expert,
+        encoding: None,
+        inputs: None,
+        origin: "the log itself replayed through the controller and dynamics".into(),
+        seeds: vec![SeedDrivers {
+            seed: None,
+            by_scene: scenes
+                .iter()
+                .map(|n| (n.clone(), Driver::LogExpert))
+                .collect(),
+        }],
+        replicate: 0,
+        amounts: Vec::new(),
     };
     let log_expert = p.expert && version != HIGHWAY_ENV;
     let mut rows = if p.checkpoint.is_some() {
@@ -810,16 +811,11 @@ pub fn work_estimate(sc: &LoadedScenario) -> f64 {
     // About 200 epochs a second over a mini-sized training set.
     let mut cost = epochs * seeds * folds / 200.0;
     if highway {
-        let episode_seeds = sc
-            .scenario
-            .highway
-            .as_ref()
-            .map_or(1, |h| h.seeds.len()) as f64;
+        let episode_seeds = sc.scenario.highway.as_ref().map_or(1, |h| h.seeds.len()) as f64;
         // Every row (learned ones per seed, the expert and baselines once) drives every
         // episode seed, about 0.6 s each; a DAgger round rolls out and labels the demos.
         let rows = variants.len() as f64 * seeds + 2.0;
-        cost += rows * episode_seeds * 0.6
-            + dagger_rounds * seeds * p.demo_episodes as f64 * 6.0;
+        cost += rows * episode_seeds * 0.6 + dagger_rounds * seeds * p.demo_episodes as f64 * 6.0;
     }
     cost
 }

@@ -15,9 +15,7 @@ use std::collections::BTreeMap;
 
 use super::RunContext;
 use super::compare::scene_folds;
-use super::planners::{
-    Driver, JobAmount, PlannerRow, SeedDrivers, build_planners, driven_source,
-};
+use super::planners::{Driver, JobAmount, PlannerRow, SeedDrivers, build_planners, driven_source};
 use super::scenario::{HIGHWAY_ENV, LoadedScenario, VerdictSpec};
 use super::shard::ShardHeader;
 use super::sources::{SCENARIONET_VERSION, source_logs};
@@ -68,7 +66,11 @@ impl RowInfo {
     }
     /// The scenario's training seeds (empty for untrained rows).
     fn seed_list(&self) -> Vec<u64> {
-        self.seeds[..self.main_seeds()].iter().flatten().copied().collect()
+        self.seeds[..self.main_seeds()]
+            .iter()
+            .flatten()
+            .copied()
+            .collect()
     }
 }
 
@@ -228,9 +230,11 @@ fn batches(
             for (e, ep) in episodes.iter().enumerate() {
                 let li = ep.log;
                 let key = match drivers.by_scene.get(&logs[li].name) {
-                    Some(Driver::Planner(p)) => {
-                        (0, std::sync::Arc::as_ptr(p) as *const () as usize, ep.mirrored)
-                    }
+                    Some(Driver::Planner(p)) => (
+                        0,
+                        std::sync::Arc::as_ptr(p) as *const () as usize,
+                        ep.mirrored,
+                    ),
                     Some(Driver::LogExpert) => (1, li, ep.mirrored),
                     Some(Driver::Elsewhere(j)) => (2, *j, ep.mirrored),
                     None => bail!("row {}: no planner for scene {}", row.name, logs[li].name),
@@ -241,7 +245,8 @@ fn batches(
                 }
             }
             for (key, episodes) in groups {
-                let owned = key.0 != 2 && (row.kind == RowKind::Learned || ctx.shard.owns(out.len()));
+                let owned =
+                    key.0 != 2 && (row.kind == RowKind::Learned || ctx.shard.owns(out.len()));
                 out.push(Batch {
                     row: r,
                     seed: s,
@@ -477,7 +482,12 @@ fn collected(
         clusters: episode_clusters(sc, &episode_scenes),
         episode_scenes,
         verdicts: sc.scenario.verdicts.clone(),
-        replicate_seeds: sc.scenario.planner.replicate_seeds.clone().unwrap_or_default(),
+        replicate_seeds: sc
+            .scenario
+            .planner
+            .replicate_seeds
+            .clone()
+            .unwrap_or_default(),
         logs,
     })
 }
@@ -515,7 +525,16 @@ pub fn collect(ctx: &RunContext, sc: &LoadedScenario) -> Result<Collected> {
         &episode_scenes,
         privileged(&rows, driven_source(&version)),
     );
-    collected(ctx, sc, skel, &rows, n_batches, results, episode_scenes, logs)
+    collected(
+        ctx,
+        sc,
+        skel,
+        &rows,
+        n_batches,
+        results,
+        episode_scenes,
+        logs,
+    )
 }
 
 /// Run a loaded scenario (all of it: the context's shard must be the whole run).
@@ -553,7 +572,10 @@ pub fn finish(parts: Vec<Collected>) -> Result<RunOutput> {
     let mut seen = vec![false; c.batches];
     for b in &c.results {
         if b.batch >= c.batches || std::mem::replace(&mut seen[b.batch], true) {
-            bail!("merge: batch {} of {name} appears twice or is out of range", b.batch);
+            bail!(
+                "merge: batch {} of {name} appears twice or is out of range",
+                b.batch
+            );
         }
     }
     if let Some(k) = seen.iter().position(|s| !s) {
@@ -566,16 +588,25 @@ pub fn finish(parts: Vec<Collected>) -> Result<RunOutput> {
         .iter()
         .map(|r| (0..r.seeds.len()).map(|_| vec![None; n_eps]).collect())
         .collect();
-    let mut traces: Vec<Vec<Option<EpisodeTrace>>> =
-        c.rows.iter().map(|_| (0..n_eps).map(|_| None).collect()).collect();
-    let mut drawn: Vec<Vec<Option<(DrivingLog, DrivingLog)>>> =
-        c.rows.iter().map(|_| (0..n_eps).map(|_| None).collect()).collect();
+    let mut traces: Vec<Vec<Option<EpisodeTrace>>> = c
+        .rows
+        .iter()
+        .map(|_| (0..n_eps).map(|_| None).collect())
+        .collect();
+    let mut drawn: Vec<Vec<Option<(DrivingLog, DrivingLog)>>> = c
+        .rows
+        .iter()
+        .map(|_| (0..n_eps).map(|_| None).collect())
+        .collect();
     for b in results {
         let mut tr = b.traces.into_iter();
         let mut lg = b.logs.into_iter();
         for (&e, m) in b.episodes.iter().zip(b.metrics) {
             if e >= n_eps || b.row >= per.len() || b.seed >= per[b.row].len() {
-                bail!("merge: batch {} of {name} names an episode it cannot have", b.batch);
+                bail!(
+                    "merge: batch {} of {name} names an episode it cannot have",
+                    b.batch
+                );
             }
             per[b.row][b.seed][e] = Some(m);
             if let Some(t) = tr.next() {
@@ -595,7 +626,9 @@ pub fn finish(parts: Vec<Collected>) -> Result<RunOutput> {
                 .map(|eps| {
                     eps.into_iter()
                         .collect::<Option<Vec<_>>>()
-                        .with_context(|| format!("merge: row {} of {name} misses episodes", row.name))
+                        .with_context(|| {
+                            format!("merge: row {} of {name} misses episodes", row.name)
+                        })
                 })
                 .collect::<Result<Vec<_>>>()
         })
@@ -642,7 +675,10 @@ pub fn finish(parts: Vec<Collected>) -> Result<RunOutput> {
         paired,
         ..c.skeleton
     };
-    let traces: Vec<Vec<EpisodeTrace>> = traces.into_iter().map(|t| t.into_iter().flatten().collect()).collect();
+    let traces: Vec<Vec<EpisodeTrace>> = traces
+        .into_iter()
+        .map(|t| t.into_iter().flatten().collect())
+        .collect();
     let (mut logs, mut episode_logs) = (c.logs, Vec::new());
     if drawn.iter().flatten().any(Option::is_some) {
         for row in drawn {

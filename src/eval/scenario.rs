@@ -544,7 +544,11 @@ fn validate_verdicts(v: &VerdictSpec) -> Result<()> {
             bail!(
                 "verdicts.primary: {} is not a compared metric (choose from {})",
                 m.name(),
-                allowed.iter().map(|m| m.name()).collect::<Vec<_>>().join(", ")
+                allowed
+                    .iter()
+                    .map(|m| m.name())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             );
         }
         if v.primary[..i].contains(m) {

@@ -48,7 +48,9 @@ impl std::str::FromStr for Shard {
             .ok_or_else(|| format!("--shard {s:?}: expected k/N, e.g. 1/3"))?;
         let parse = |v: &str, what: &str| {
             v.trim().parse::<usize>().map_err(|_| {
-                format!("--shard {s:?}: the {what} {v:?} is not a whole number (expected k/N, e.g. 1/3)")
+                format!(
+                    "--shard {s:?}: the {what} {v:?} is not a whole number (expected k/N, e.g. 1/3)"
+                )
             })
         };
         let (index, count) = (parse(k, "shard index")?, parse(n, "shard count")?);
@@ -130,7 +132,8 @@ pub fn read_set<T: for<'de> Deserialize<'de>>(
     }
     let mut files: Vec<(PathBuf, T)> = Vec::new();
     for p in paths {
-        let bytes = std::fs::read(p).with_context(|| format!("cannot read shard file {}", p.display()))?;
+        let bytes =
+            std::fs::read(p).with_context(|| format!("cannot read shard file {}", p.display()))?;
         let head: serde_json::Value = serde_json::from_slice(&bytes)
             .with_context(|| format!("{} is not a JSON shard file", p.display()))?;
         let format = head
@@ -166,10 +169,18 @@ pub fn read_set<T: for<'de> Deserialize<'de>>(
             return Err(mismatch("scenario", &h0.name, &h.name));
         }
         if h.spec_hash != h0.spec_hash {
-            return Err(mismatch("scenario file", &h0.spec_hash[..12.min(h0.spec_hash.len())], &h.spec_hash[..12.min(h.spec_hash.len())]));
+            return Err(mismatch(
+                "scenario file",
+                &h0.spec_hash[..12.min(h0.spec_hash.len())],
+                &h.spec_hash[..12.min(h.spec_hash.len())],
+            ));
         }
         if h.binary != h0.binary {
-            return Err(mismatch("sim-eval binarie", &h0.binary[..12.min(h0.binary.len())], &h.binary[..12.min(h.binary.len())]));
+            return Err(mismatch(
+                "sim-eval binarie",
+                &h0.binary[..12.min(h0.binary.len())],
+                &h.binary[..12.min(h.binary.len())],
+            ));
         }
         if h.shard.count != h0.shard.count {
             return Err(mismatch(
@@ -217,7 +228,10 @@ mod tests {
     fn shards_parse_and_partition() {
         let s: Shard = "2/3".parse().unwrap();
         assert_eq!((s.index, s.count), (2, 3));
-        assert_eq!((0..9).filter(|&u| s.owns(u)).collect::<Vec<_>>(), vec![1, 4, 7]);
+        assert_eq!(
+            (0..9).filter(|&u| s.owns(u)).collect::<Vec<_>>(),
+            vec![1, 4, 7]
+        );
         for (bad, want) in [
             ("3/2", "within 1..=2"),
             ("0/0", "at least 1"),

@@ -89,13 +89,7 @@ pub fn paired_episodes(
                 values(x.main, m)
             }
         };
-        pair_test(
-            &side(r),
-            &side(b),
-            clusters,
-            scenes,
-            r.seeded || b.seeded,
-        )
+        pair_test(&side(r), &side(b), clusters, scenes, r.seeded || b.seeded)
     };
     let mut out = Vec::new();
     let mut primary = Vec::new();

@@ -274,7 +274,11 @@ mod tests {
             });
             let s = signals(&tr);
             let mid = s.lat_accel.len() / 2;
-            assert!((s.lat_accel[mid] - 100.0 / r).abs() < 1e-6, "{}", s.lat_accel[mid]);
+            assert!(
+                (s.lat_accel[mid] - 100.0 / r).abs() < 1e-6,
+                "{}",
+                s.lat_accel[mid]
+            );
             assert!((s.yaw_rate[mid] - 10.0 / r).abs() < 1e-9);
             let c = comfort(&tr);
             assert_eq!(c.comfortable, ok, "{c:?}");

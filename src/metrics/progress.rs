@@ -115,9 +115,15 @@ mod tests {
     #[test]
     fn a_creeping_log_cannot_blow_the_ratio_up() {
         // The log creeps 0.3 m over 8 s while the ego drives 40 m: 40 / 2, not 40 / 0.3.
-        let tr = drive(0.3 / 8.0, 8.0, |t, _| VehicleState::new(Pose2::new(5.0 * t, 0.0, 0.0), 5.0));
+        let tr = drive(0.3 / 8.0, 8.0, |t, _| {
+            VehicleState::new(Pose2::new(5.0 * t, 0.0, 0.0), 5.0)
+        });
         let p = progress(&tr);
-        assert!((p.progress_ratio - 20.0).abs() < 1e-9, "{}", p.progress_ratio);
+        assert!(
+            (p.progress_ratio - 20.0).abs() < 1e-9,
+            "{}",
+            p.progress_ratio
+        );
         assert!(!p.stalled);
         // Both standing: 1.
         let p = progress(&drive(0.0, 8.0, |_, log| VehicleState::new(log, 0.0)));
@@ -127,14 +133,18 @@ mod tests {
     #[test]
     fn stopping_with_a_log_that_stops_is_not_a_stall() {
         // The log drives 5 m/s for 6 s, then stands 2 s; the ego stops with it.
-        let tr = drive(5.0, 8.0, |t, log| VehicleState::new(log, if t < 6.0 { 5.0 } else { 0.0 }));
+        let tr = drive(5.0, 8.0, |t, log| {
+            VehicleState::new(log, if t < 6.0 { 5.0 } else { 0.0 })
+        });
         let mut tr = tr;
         for s in tr.steps.iter_mut().filter(|s| s.t_us >= 6_000_000) {
             s.log_speed = 0.0;
         }
         assert!(!progress(&tr).stalled);
         // The same ego against a log still moving at the end: stalled.
-        let tr = drive(5.0, 8.0, |t, log| VehicleState::new(log, if t < 6.0 { 5.0 } else { 0.0 }));
+        let tr = drive(5.0, 8.0, |t, log| {
+            VehicleState::new(log, if t < 6.0 { 5.0 } else { 0.0 })
+        });
         assert!(progress(&tr).stalled);
     }
 

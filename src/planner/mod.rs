@@ -14,8 +14,8 @@ pub mod recovery;
 use crate::observation::{Frame, InputSet, N_FUT, ObsSpec, Observation};
 
 pub use baselines::{ConstantVelocity, LinearRegression, RIDGE};
-pub use kept::KeepFirstPlan;
 pub use expert::LogExpert;
+pub use kept::KeepFirstPlan;
 pub use learned::{DenseLayer, InferenceMlp, LearnedPlanner};
 pub use recovery::{RECOVERY_TAU_S, RecoveryExpert, recovery_plan, recovery_plan_world};
 

@@ -658,8 +658,7 @@ pub fn drive_logs_probed(
         .enumerate()
         .map(|(k, (c, kept))| {
             let (scene, t0) = episodes[k];
-            let mut tr =
-                EpisodeTrace::merge(&scene.log.name, t0, c, open.as_ref().map(|o| &o[k]));
+            let mut tr = EpisodeTrace::merge(&scene.log.name, t0, c, open.as_ref().map(|o| &o[k]));
             tr.kept_first_plan_d = kept;
             tr
         })

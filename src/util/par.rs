@@ -43,13 +43,23 @@ mod tests {
             let v = with_threads(threads, || map(0..100usize, |i| Ok(i * i))).unwrap();
             assert_eq!(v, (0..100).map(|i| i * i).collect::<Vec<_>>());
             let nested = with_threads(threads, || {
-                map(0..4usize, |i| with_threads(threads, || Ok(rayon::current_num_threads() + i)))
+                map(0..4usize, |i| {
+                    with_threads(threads, || Ok(rayon::current_num_threads() + i))
+                })
             })
             .unwrap();
             assert_eq!(nested, (0..4).map(|i| threads + i).collect::<Vec<_>>());
         }
-        let e = with_threads(2, || map(0..10usize, |i| if i >= 3 { anyhow::bail!("job {i}") } else { Ok(i) }))
-            .unwrap_err();
+        let e = with_threads(2, || {
+            map(0..10usize, |i| {
+                if i >= 3 {
+                    anyhow::bail!("job {i}")
+                } else {
+                    Ok(i)
+                }
+            })
+        })
+        .unwrap_err();
         assert_eq!(e.to_string(), "job 3");
     }
 }

@@ -68,7 +68,10 @@ impl TermLike for LineLog {
         self.write_str(s)
     }
     fn write_str(&self, s: &str) -> std::io::Result<()> {
-        self.pending.lock().expect("no panic while logging").push_str(s);
+        self.pending
+            .lock()
+            .expect("no panic while logging")
+            .push_str(s);
         Ok(())
     }
     fn clear_line(&self) -> std::io::Result<()> {

@@ -326,7 +326,13 @@ impl Cells {
         let total: f64 = self.weights.iter().sum();
         self.values
             .iter()
-            .map(|row| row.iter().zip(&self.weights).map(|(v, w)| v * w).sum::<f64>() / total)
+            .map(|row| {
+                row.iter()
+                    .zip(&self.weights)
+                    .map(|(v, w)| v * w)
+                    .sum::<f64>()
+                    / total
+            })
             .collect()
     }
     /// The episode-weighted mean over seeds and clusters: the mean over every paired
@@ -441,14 +447,23 @@ pub fn two_way_interval(cells: &Cells, level: f64) -> Interval {
         return Interval::undefined(m);
     }
     let total: f64 = cells.weights.iter().sum();
-    let h = 1.0 / cells.weights.iter().map(|w| (w / total).powi(2)).sum::<f64>();
+    let h = 1.0
+        / cells
+            .weights
+            .iter()
+            .map(|w| (w / total).powi(2))
+            .sum::<f64>();
     let (kf, gf) = (k as f64, g as f64);
     // Unweighted two-way ANOVA of the cells.
     let grand = cells.values.iter().flatten().sum::<f64>() / (kf * gf);
     let col: Vec<f64> = (0..g)
         .map(|j| cells.values.iter().map(|r| r[j]).sum::<f64>() / kf)
         .collect();
-    let row: Vec<f64> = cells.values.iter().map(|r| r.iter().sum::<f64>() / gf).collect();
+    let row: Vec<f64> = cells
+        .values
+        .iter()
+        .map(|r| r.iter().sum::<f64>() / gf)
+        .collect();
     if k == 1 {
         // The cluster-robust (CR1) variance of the weighted mean of the cluster means.
         let var = gf / (gf - 1.0)
@@ -543,7 +558,10 @@ pub struct PairTest {
 
 /// The per-unit differences of two rows' per-seed values (`row[k][e]`), seeds paired by
 /// index; a row with one value list (no seeds) is paired with every seed of the other.
-fn seed_paired_diffs(row: &[Vec<Option<f64>>], reference: &[Vec<Option<f64>>]) -> Vec<Vec<Option<f64>>> {
+fn seed_paired_diffs(
+    row: &[Vec<Option<f64>>],
+    reference: &[Vec<Option<f64>>],
+) -> Vec<Vec<Option<f64>>> {
     let k = match (row.len(), reference.len()) {
         (1, b) => b,
         (a, 1) => a,
@@ -551,11 +569,11 @@ fn seed_paired_diffs(row: &[Vec<Option<f64>>], reference: &[Vec<Option<f64>>]) -
     };
     (0..k)
         .map(|i| {
-            let (a, b) = (&row[i.min(row.len() - 1)], &reference[i.min(reference.len() - 1)]);
-            a.iter()
-                .zip(b)
-                .map(|(x, y)| Some((*x)? - (*y)?))
-                .collect()
+            let (a, b) = (
+                &row[i.min(row.len() - 1)],
+                &reference[i.min(reference.len() - 1)],
+            );
+            a.iter().zip(b).map(|(x, y)| Some((*x)? - (*y)?)).collect()
         })
         .collect()
 }
@@ -889,7 +907,12 @@ mod tests {
     fn the_t_reference_matches_tables() {
         assert!((t_quantile(0.975, 4.0) - 2.776_445).abs() < 1e-5);
         // scipy.stats.t.ppf(0.975, df)
-        for (df, q) in [(1.5, 6.016_663), (9.0, 2.262_157), (30.0, 2.042_272), (1000.0, 1.962_339)] {
+        for (df, q) in [
+            (1.5, 6.016_663),
+            (9.0, 2.262_157),
+            (30.0, 2.042_272),
+            (1000.0, 1.962_339),
+        ] {
             let got = t_quantile(0.975, df);
             assert!((got - q).abs() < 1e-5, "df {df}: {got} vs {q}");
         }
@@ -990,15 +1013,27 @@ mod tests {
     #[test]
     fn no_verdict_below_six_scenes() {
         let seeds = [-1.0; 5];
-        assert_eq!(Verdict::of_test(1e-9, -1.0, &seeds, 5), Verdict::TooFewScenes);
+        assert_eq!(
+            Verdict::of_test(1e-9, -1.0, &seeds, 5),
+            Verdict::TooFewScenes
+        );
         assert_eq!(Verdict::of_test(1e-9, -1.0, &seeds, 6), Verdict::HoldsLower);
-        assert_eq!(Verdict::of_test(0.2, -1.0, &seeds, 6), Verdict::NotDistinguishable);
-        assert_eq!(Verdict::of_test(f64::NAN, -1.0, &seeds, 9), Verdict::NotDistinguishable);
+        assert_eq!(
+            Verdict::of_test(0.2, -1.0, &seeds, 6),
+            Verdict::NotDistinguishable
+        );
+        assert_eq!(
+            Verdict::of_test(f64::NAN, -1.0, &seeds, 9),
+            Verdict::NotDistinguishable
+        );
         assert_eq!(
             Verdict::of_test(1e-9, 1.0, &[1.0, 1.0, 1.0, -1.0, -1.0], 9),
             Verdict::NotDistinguishable
         );
-        assert_eq!(Verdict::TooFewScenes.text(2), "too few scenes (2) for a verdict");
+        assert_eq!(
+            Verdict::TooFewScenes.text(2),
+            "too few scenes (2) for a verdict"
+        );
         assert!(!Verdict::TooFewScenes.holds());
     }
 

@@ -329,7 +329,10 @@ fn simulate(
 fn expert_run(bridge: &Bridge<'_>, cfg: &HighwayConfig, seed: u64) -> Result<Vec<SimFrame>> {
     type Runs = std::sync::Mutex<std::collections::BTreeMap<String, std::sync::Arc<Vec<SimFrame>>>>;
     static RUNS: std::sync::OnceLock<Runs> = std::sync::OnceLock::new();
-    let key = format!("{}\n{seed}", serde_json::to_string(cfg).expect("settings serialise"));
+    let key = format!(
+        "{}\n{seed}",
+        serde_json::to_string(cfg).expect("settings serialise")
+    );
     let runs = RUNS.get_or_init(Default::default);
     if let Some(f) = runs.lock().expect("no panic holding the runs").get(&key) {
         return Ok(f.as_ref().clone());
