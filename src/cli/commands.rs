@@ -239,41 +239,11 @@ fn run_in_processes(
     python_env: Option<&Path>,
 ) -> Result<RunOutput> {
     let n = a.processes;
-    let exe = std::env::current_exe().context("cannot locate the sim-eval binary")?;
     let dir = tempfile_dir("run-shards")?;
-    let threads = (a.common.threads / n).max(1);
-    let mut children = Vec::new();
-    for k in 1..=n {
-        let mut cmd = std::process::Command::new(&exe);
-        if let Some(p) = python_env {
-            cmd.arg("--python-env").arg(p);
-        }
+    let statuses = run_shard_processes(&a.common, python_env, n, &dir, |cmd| {
         cmd.args(["run", &a.scenario]);
-        cmd.arg("--cache-dir").arg(&a.common.cache_dir);
-        if let Some(d) = &a.common.dataroot {
-            cmd.arg("--dataroot").arg(d);
-        }
-        cmd.args([
-            "--threads",
-            &threads.to_string(),
-            "--shard",
-            &format!("{k}/{n}"),
-        ]);
-        cmd.arg("--shard-dir").arg(&dir);
-        cmd.stdout(std::process::Stdio::null());
-        children.push(
-            cmd.spawn()
-                .with_context(|| format!("cannot start {}", exe.display()))?,
-        );
-    }
-    let mut failed = None;
-    for mut c in children {
-        let status = c.wait().context("waiting for a run process")?;
-        if !status.success() {
-            failed = Some(status);
-        }
-    }
-    if let Some(status) = failed {
+    })?;
+    if let Some(status) = statuses.iter().find(|s| !s.success()) {
         bail!(
             "a run process of {} failed ({status}); its error is above",
             sc.name
@@ -463,17 +433,10 @@ fn check_in_processes(a: &CheckArgs, python_env: Option<&Path>) -> Result<CheckO
         baselines_dir: a.baselines.clone(),
         ..Default::default()
     })?;
-    let exe = std::env::current_exe().context("cannot locate the sim-eval binary")?;
     let dir = tempfile_dir("check-shards")?;
     let queue = dir.join("queue");
     std::fs::create_dir_all(&queue).with_context(|| format!("creating {}", queue.display()))?;
-    let threads = (a.common.threads / n).max(1);
-    let mut children = Vec::new();
-    for k in 1..=n {
-        let mut cmd = std::process::Command::new(&exe);
-        if let Some(p) = python_env {
-            cmd.arg("--python-env").arg(p);
-        }
+    let statuses = run_shard_processes(&a.common, python_env, n, &dir, |cmd| {
         cmd.arg("check").args(&a.scenarios);
         if a.all {
             cmd.arg("--all");
@@ -482,29 +445,14 @@ fn check_in_processes(a: &CheckArgs, python_env: Option<&Path>) -> Result<CheckO
             cmd.arg("--update");
         }
         cmd.arg("--baselines").arg(&a.baselines);
-        cmd.arg("--cache-dir").arg(&a.common.cache_dir);
-        if let Some(d) = &a.common.dataroot {
-            cmd.arg("--dataroot").arg(d);
-        }
-        cmd.args([
-            "--threads",
-            &threads.to_string(),
-            "--shard",
-            &format!("{k}/{n}"),
-        ]);
-        cmd.arg("--shard-dir").arg(&dir).arg("--queue").arg(&queue);
-        cmd.stdout(std::process::Stdio::null());
-        children.push(
-            cmd.spawn()
-                .with_context(|| format!("cannot start {}", exe.display()))?,
-        );
-    }
-    for mut c in children {
-        // A child's exit status 1 is a regression, which the merged outcome carries.
-        let status = c.wait().context("waiting for a check process")?;
-        if !status.success() && status.code() != Some(crate::cli::EXIT_FAILURE as i32) {
-            bail!("a check process failed ({status}); its error is above");
-        }
+        cmd.arg("--queue").arg(&queue);
+    })?;
+    // A child's exit status 1 is a regression, which the merged outcome carries.
+    if let Some(status) = statuses
+        .iter()
+        .find(|s| !s.success() && s.code() != Some(crate::cli::EXIT_FAILURE as i32))
+    {
+        bail!("a check process failed ({status}); its error is above");
     }
     let paths: Vec<PathBuf> = (1..=n)
         .map(|k| {
@@ -520,6 +468,49 @@ fn check_in_processes(a: &CheckArgs, python_env: Option<&Path>) -> Result<CheckO
     let out = crate::eval::check::merge_check(shards);
     let _ = std::fs::remove_dir_all(&dir);
     out
+}
+
+/// Start shards 1/N … N/N of a command as N child processes of this binary and wait for all
+/// of them: `command` adds the subcommand and its own arguments; the options every shard
+/// shares (Python env, cache, data root, threads split N ways, shard, shard folder) are added
+/// here. Returns the exit statuses in shard order.
+fn run_shard_processes(
+    common: &super::args::RunCommon,
+    python_env: Option<&Path>,
+    n: usize,
+    shard_dir: &Path,
+    command: impl Fn(&mut std::process::Command),
+) -> Result<Vec<std::process::ExitStatus>> {
+    let exe = std::env::current_exe().context("cannot locate the sim-eval binary")?;
+    let threads = (common.threads / n).max(1);
+    let mut children = Vec::new();
+    for k in 1..=n {
+        let mut cmd = std::process::Command::new(&exe);
+        if let Some(p) = python_env {
+            cmd.arg("--python-env").arg(p);
+        }
+        command(&mut cmd);
+        cmd.arg("--cache-dir").arg(&common.cache_dir);
+        if let Some(d) = &common.dataroot {
+            cmd.arg("--dataroot").arg(d);
+        }
+        cmd.args([
+            "--threads",
+            &threads.to_string(),
+            "--shard",
+            &format!("{k}/{n}"),
+        ]);
+        cmd.arg("--shard-dir").arg(shard_dir);
+        cmd.stdout(std::process::Stdio::null());
+        children.push(
+            cmd.spawn()
+                .with_context(|| format!("cannot start {}", exe.display()))?,
+        );
+    }
+    children
+        .into_iter()
+        .map(|mut c| c.wait().context("waiting for a shard process"))
+        .collect()
 }
 
 /// A fresh folder under the system's temporary directory.
